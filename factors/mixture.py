@@ -1,0 +1,54 @@
+"""The one mixture computation shared by EM (E-step) and robust least squares (IRLS weight).
+
+For a mixture p(z) = sum_k w_k p_k(z), the responsibility of component k is
+    gamma_k(z) = w_k p_k(z) / p(z)                                   (Bayes' rule)
+EM's E-step uses all gamma_k; a mixture noise model's IRLS weight is gamma_inlier / sigma^2
+(the gradient of -log p w.r.t. the inlier residual is gamma_inlier * r / sigma^2).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+LOG_TINY = -745.0  # log of the smallest positive double: components with zero density
+
+
+def log_mixture(log_weights: np.ndarray, log_components: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """log p(z) = logsumexp_k(log w_k + log p_k(z)) and responsibilities gamma_k(z).
+
+    ``log_weights`` has shape (K,) or broadcasts against ``log_components`` of shape (K, ...).
+    Returns (log_p with shape ..., gamma with shape (K, ...)); gamma sums to 1 over axis 0.
+    """
+    lw = np.asarray(log_weights, dtype=float)
+    lc = np.asarray(log_components, dtype=float)
+    if lw.ndim == 1:
+        lw = lw.reshape((-1,) + (1,) * (lc.ndim - 1))
+    joint = lw + lc
+    m = np.max(joint, axis=0)
+    m_safe = np.where(np.isfinite(m), m, 0.0)
+    e = np.exp(joint - m_safe)
+    s = e.sum(axis=0)
+    with np.errstate(divide="ignore"):
+        log_p = np.log(s) + m_safe
+    gamma = e / np.where(s > 0, s, 1.0)
+    return log_p, gamma
+
+
+def log_normal(r: np.ndarray, sigma: float | np.ndarray) -> np.ndarray:
+    """log N(r; 0, sigma^2) = -r^2 / (2 sigma^2) - log(sqrt(2 pi) sigma)."""
+    r = np.asarray(r, dtype=float)
+    return -0.5 * (r / sigma) ** 2 - np.log(np.sqrt(2.0 * np.pi) * sigma)
+
+
+def gaussian_uniform(r: np.ndarray, sigma: float, w_inlier: float, outlier_density: float
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian + uniform sum-mixture: p(r) = w N(r; 0, sigma^2) + (1 - w) u.
+
+    Returns (log p(r), inlier responsibility gamma(r)). This is the end-point model of the
+    likelihood field (Thrun et al. 2005, table 6.3: z_hit p_hit + z_rand / z_max) and the
+    Gaussian-uniform mixture noise model of the landmark factors.
+    """
+    lw = np.log(np.array([w_inlier, 1.0 - w_inlier]) + 1e-300)
+    r = np.asarray(r, dtype=float)
+    lc = np.stack([log_normal(r, sigma), np.full(r.shape, np.log(outlier_density))])
+    log_p, gamma = log_mixture(lw, lc)
+    return log_p, gamma[0]

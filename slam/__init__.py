@@ -1,0 +1,1 @@
+"""Smoothing pipelines on real and simulated data, built on the ``factors`` GTSAM plugin."""

@@ -1,0 +1,1 @@
+"""One module per ``sensor-slam`` subcommand (see slam/cli.py)."""

@@ -1,0 +1,34 @@
+"""``sensor-slam demo``: the main job on embedded defaults (no download, no arguments needed).
+
+Each section is ``"module:function"``; the function takes the output folder and prints its part.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import time
+from pathlib import Path
+
+SECTIONS: list[tuple[str, str]] = [
+    ("Beam model: EM recovers the mixture parameters of a simulated laser", "slam.demos:beam_em"),
+]
+
+
+def register(sub) -> None:
+    p = sub.add_parser("demo", help="run the main job on its embedded defaults")
+    p.add_argument("--out", type=Path, default=Path("out"), help="folder for PNG plots and results")
+    p.add_argument("--only", default=None, help="run only sections whose title contains this word")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    args.out.mkdir(parents=True, exist_ok=True)
+    for title, target in SECTIONS:
+        if args.only and args.only.lower() not in title.lower():
+            continue
+        module, func = target.split(":")
+        print(f"\n=== {title}")
+        t0 = time.perf_counter()
+        getattr(importlib.import_module(module), func)(args.out)
+        print(f"--- {time.perf_counter() - t0:.1f} s")
+    return 0
