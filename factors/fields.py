@@ -1,0 +1,404 @@
+"""2D likelihood fields: distance grids, bilinear interpolation with gradient, the end-point model.
+
+Thrun, Burgard & Fox, *Probabilistic Robotics* (2005), section 6.4 and table 6.3
+(``likelihood_field_range_finder_model``): each beam end point
+
+    x_z = x + x_s cos(theta) - y_s sin(theta) + z cos(theta + theta_s)
+    y_z = y + y_s cos(theta) + x_s sin(theta) + z sin(theta + theta_s)
+
+is scored by its distance ``d`` to the nearest obstacle,
+
+    p(z | x, m) = z_hit * prob(d, sigma_hit) + z_rand / z_max,
+
+and beams at maximum range are skipped.
+
+Grid convention (shared with ``factors.grid`` and ``factors.raycast``): a boolean or float grid
+has rows = y and columns = x; ``resolution`` is metres per cell; ``origin`` is the world (x, y)
+of the lower-left corner of cell (0, 0); cell (i, j) covers
+x in [ox + j*res, ox + (j+1)*res) and y in [oy + i*res, oy + (i+1)*res). Grid values live at
+cell centres (ox + (j + 0.5) res, oy + (i + 0.5) res).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.special import ndtr, ndtri
+
+from factors.mixture import log_mixture, log_normal
+from factors.validate import as_finite, mixture_weights, positive_scalar, same_length
+
+_CHUNK = 1 << 16  # points per block in interpolate(): keeps temporaries in cache
+
+
+class DistanceField:
+    """Distance (metres) from each cell centre to the nearest occupied cell centre, clamped.
+
+    Built with ``scipy.ndimage.distance_transform_edt`` (exact Euclidean distance transform).
+    Occupied cells have distance 0; values are clamped at ``max_dist``. If the grid has no
+    occupied cell at all, every cell holds ``max_dist``.
+    """
+
+    def __init__(self, occupied: np.ndarray, resolution: float, origin=(0.0, 0.0),
+                 max_dist: float = 2.0) -> None:
+        occ = np.asarray(occupied)
+        if occ.ndim != 2 or occ.shape[0] < 1 or occ.shape[1] < 1:
+            raise ValueError(f"occupied: expected a non-empty 2-D grid, got shape {occ.shape}")
+        self.resolution = positive_scalar("resolution", resolution)
+        self.max_dist = positive_scalar("max_dist", max_dist)
+        o = as_finite("origin", origin, ndim=1)
+        if o.shape != (2,):
+            raise ValueError(f"origin: expected (x, y), got shape {o.shape}")
+        self.origin = o
+        occ = occ.astype(bool)
+        if occ.any():
+            dist = ndimage.distance_transform_edt(~occ, sampling=self.resolution)
+            np.minimum(dist, self.max_dist, out=dist)
+        else:
+            dist = np.full(occ.shape, self.max_dist)
+        self._set_distance(dist)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_distance(cls, distance: np.ndarray, resolution: float, origin=(0.0, 0.0),
+                      max_dist: float | None = None) -> "DistanceField":
+        """Wrap an existing distance grid (metres, same grid convention); clamps at ``max_dist``."""
+        d = as_finite("distance", distance, nonnegative=True, ndim=2)
+        self = cls.__new__(cls)
+        self.resolution = positive_scalar("resolution", resolution)
+        self.max_dist = positive_scalar("max_dist", float(d.max()) if max_dist is None else max_dist)
+        o = as_finite("origin", origin, ndim=1)
+        if o.shape != (2,):
+            raise ValueError(f"origin: expected (x, y), got shape {o.shape}")
+        self.origin = o
+        self._set_distance(np.minimum(d, self.max_dist))
+        return self
+
+    @classmethod
+    def from_points(cls, points_xy: np.ndarray, resolution: float, margin: float | None = None,
+                    max_dist: float = 2.0) -> "DistanceField":
+        """Distance field of a point set (e.g. the end points of one scan).
+
+        The points are rasterised into a grid covering their bounding box plus ``margin``
+        (default ``max_dist``) on every side, then one EDT runs over that box. Distances are
+        to the nearest occupied cell centre, so they are exact up to half a cell diagonal.
+        """
+        pts = as_finite("points_xy", points_xy, ndim=2, nonempty=True)
+        if pts.shape[1] != 2:
+            raise ValueError(f"points_xy: expected shape (N, 2), got {pts.shape}")
+        res = positive_scalar("resolution", resolution)
+        md = positive_scalar("max_dist", max_dist)
+        m = md if margin is None else float(margin)
+        if not np.isfinite(m) or m < 0:
+            raise ValueError(f"margin: must be a finite number >= 0, got {margin!r}")
+        lo = pts.min(axis=0) - m
+        hi = pts.max(axis=0) + m
+        shape_xy = np.maximum(np.ceil((hi - lo) / res).astype(int), 1) + 1
+        # snap the origin to the resolution lattice so that fields of nearby scans align
+        origin = np.floor(lo / res) * res
+        ij = np.floor((pts - origin) / res).astype(np.int64)
+        occ = np.zeros((int(shape_xy[1]), int(shape_xy[0])), dtype=bool)
+        occ[ij[:, 1], ij[:, 0]] = True
+        return cls(occ, res, origin, md)
+
+    def _set_distance(self, dist: np.ndarray) -> None:
+        """Store the grid and precompute the per-cell bilinear coefficients of interpolate()."""
+        self.distance = np.ascontiguousarray(dist, dtype=float)
+        h, w = self.distance.shape
+        self.shape = (h, w)
+        # Replicate the edge by one cell so that points in the outer half cell of the grid
+        # (between the last cell centre and the grid boundary) interpolate the edge values.
+        p = np.pad(self.distance, 1, mode="edge")           # (h+2, w+2)
+        a = p[:-1, :-1]
+        b = p[:-1, 1:]
+        c = p[1:, :-1]
+        d = p[1:, 1:]
+        # Patch over the square between centres (i0, j0)..(i0+1, j0+1) of the padded grid:
+        # f(fu, fv) = c0 + c1 fu + c2 fv + c3 fu fv,  fu, fv in [0, 1)
+        coef = np.stack([a, b - a, c - a, a - b - c + d], axis=-1).reshape(-1, 4)
+        # one extra row: the "outside" sentinel (max_dist, zero gradient)
+        self._coef = np.vstack([coef, [self.max_dist, 0.0, 0.0, 0.0]])
+        self._wp = w + 1                                     # columns of the coefficient table
+        self._sentinel = coef.shape[0]
+        self._inv_res = 1.0 / self.resolution
+
+    # ------------------------------------------------------------------ geometry
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) of the grid in world coordinates."""
+        h, w = self.shape
+        ox, oy = self.origin
+        return ox, ox + w * self.resolution, oy, oy + h * self.resolution
+
+    def cell_centres(self) -> tuple[np.ndarray, np.ndarray]:
+        """World x of the column centres (W,) and y of the row centres (H,)."""
+        h, w = self.shape
+        ox, oy = self.origin
+        return (ox + (np.arange(w) + 0.5) * self.resolution,
+                oy + (np.arange(h) + 0.5) * self.resolution)
+
+    # ------------------------------------------------------------------ the hot path
+    def interpolate(self, points: np.ndarray, *, check: bool = True
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """Bilinear distance at world points (N, 2) and its analytic gradient d d / d(x, y) (N, 2).
+
+        The gradient is that of the bilinear patch itself (exactly consistent with the value;
+        it jumps across cell-centre lines, as a piecewise-bilinear function's gradient does).
+        Points outside the grid extent get ``max_dist`` and a zero gradient. In the outer half
+        cell inside the extent the edge values are replicated (zero normal gradient there).
+        ``check=False`` skips the finiteness check (NaN points are then undefined behaviour).
+        """
+        pts = np.asarray(points, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 2:
+            raise ValueError(f"points: expected shape (N, 2), got {pts.shape}")
+        if check and not np.isfinite(pts).all():
+            i = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
+            raise ValueError(f"points: non-finite point {pts[i]} at index {i}")
+        n = pts.shape[0]
+        dist = np.empty(n)
+        grad = np.empty((n, 2))
+        for s in range(0, n, _CHUNK):
+            e = min(s + _CHUNK, n)
+            self._interp_block(pts[s:e], dist[s:e], grad[s:e])
+        return dist, grad
+
+    def _interp_block(self, pts: np.ndarray, dist: np.ndarray, grad: np.ndarray) -> None:
+        h, w = self.shape
+        inv = self._inv_res
+        # continuous coordinates in the padded grid whose centres sit at integers:
+        # padded centre k <-> real cell k-1, so u = (x - ox)/res - 0.5 + 1
+        u = pts[:, 0] - self.origin[0]
+        u *= inv
+        u += 0.5
+        v = pts[:, 1] - self.origin[1]
+        v *= inv
+        v += 0.5
+        inside = (u >= 0.5) & (u < w + 0.5) & (v >= 0.5) & (v < h + 0.5)
+        j0 = np.floor(u)
+        i0 = np.floor(v)
+        u -= j0                                  # fu in [0, 1)
+        v -= i0                                  # fv in [0, 1)
+        idx = i0 * self._wp
+        idx += j0
+        idx = np.where(inside, idx, self._sentinel).astype(np.intp)
+        c = np.take(self._coef, idx, axis=0)     # (n, 4) in one gather
+        c0, c1, c2, c3 = c[:, 0], c[:, 1], c[:, 2], c[:, 3]
+        gx = c3 * v
+        gx += c1                                 # d f / d fu = c1 + c3 fv
+        gy = c3 * u
+        gy += c2                                 # d f / d fv = c2 + c3 fu
+        # f = c0 + c1 fu + c2 fv + c3 fu fv = c0 + (c1 + c3 fv) fu + c2 fv
+        np.multiply(gx, u, out=dist)
+        dist += c0
+        dist += c2 * v
+        grad[:, 0] = gx
+        grad[:, 0] *= inv
+        grad[:, 1] = gy
+        grad[:, 1] *= inv
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        """Interpolated distance only (see :meth:`interpolate`)."""
+        return self.interpolate(points)[0]
+
+
+LikelihoodField = DistanceField  # the name used by Thrun et al.
+
+
+# ====================================================================== end-point model
+@dataclass(frozen=True)
+class EndPointModel:
+    """End-point (likelihood-field) density of one beam (Thrun et al. 2005, table 6.3).
+
+    ``normalized=True`` (default): a proper density of the end-point distance d on
+    [0, max_dist]::
+
+        p(d) = z_hit * 2 N(d; 0, sigma_hit^2) / (2 Phi(max_dist / sigma_hit) - 1)   # half-normal,
+                                                                                      # truncated
+             + z_rand / max_dist                                                      # uniform
+
+    so that  ∫_0^max_dist p(d) dd = z_hit + z_rand  and, with the point mass z_max on
+    max-range readings, the whole reading model has total mass z_hit + z_rand + z_max = 1.
+
+    ``normalized=False``: the textbook expression  z_hit N(d; 0, sigma_hit^2) + z_rand / range_max
+    (not a density of d; kept for comparison with AMCL / the book).
+
+    Weights z_hit + z_rand + z_max must sum to 1. Max-range beams (z >= range_max) are skipped
+    in :meth:`LikelihoodFieldModel.scan_loglik` unless ``score_max_range`` is set, in which case
+    each contributes log z_max.
+    """
+
+    sigma_hit: float
+    z_hit: float
+    z_rand: float
+    max_dist: float
+    range_max: float
+    z_max: float = 0.0
+    normalized: bool = True
+
+    def __post_init__(self) -> None:
+        positive_scalar("sigma_hit", self.sigma_hit)
+        positive_scalar("max_dist", self.max_dist)
+        positive_scalar("range_max", self.range_max)
+        mixture_weights(("z_hit", "z_rand", "z_max"), (self.z_hit, self.z_rand, self.z_max))
+
+    # component log-densities (K=2, ...) and log-weights
+    def _log_parts(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s = self.sigma_hit
+        with np.errstate(divide="ignore"):
+            lw = np.log(np.array([self.z_hit, self.z_rand]))
+        if self.normalized:
+            log_z = np.log(2.0 * ndtr(self.max_dist / s) - 1.0)
+            hit = log_normal(d, s) + np.log(2.0) - log_z
+            rand = np.full(d.shape, -np.log(self.max_dist))
+        else:
+            hit = log_normal(d, s)
+            rand = np.full(d.shape, -np.log(self.range_max))
+        return lw, np.stack([hit, rand])
+
+    def logpdf_and_grad(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(log p(d), d log p / d d, gamma_hit) — the hit responsibility via factors.mixture.
+
+        d log p / d d = -gamma_hit(d) d / sigma_hit^2 (the uniform part has zero slope): the
+        IRLS weight of the end-point residual is gamma_hit / sigma_hit^2.
+        Values of d outside [0, max_dist] are evaluated by the same formula (the support is
+        enforced by the field, which clamps at max_dist).
+        """
+        d = np.asarray(d, dtype=float)
+        lw, lc = self._log_parts(d)
+        log_p, gamma = log_mixture(lw, lc)
+        g = gamma[0]
+        return log_p, -g * d / self.sigma_hit ** 2, g
+
+    def logpdf(self, d: np.ndarray) -> np.ndarray:
+        """log p(d); for ``normalized`` it is -inf outside [0, max_dist]."""
+        d = np.asarray(d, dtype=float)
+        lp = self.logpdf_and_grad(d)[0]
+        if self.normalized:
+            lp = np.where((d < 0) | (d > self.max_dist), -np.inf, lp)
+        return lp
+
+    def pdf(self, d: np.ndarray) -> np.ndarray:
+        return np.exp(self.logpdf(d))
+
+    def rvs(self, size: int | tuple = 1, random_state=None) -> np.ndarray:
+        """Draw end-point distances from the normalised density (needs z_hit + z_rand > 0).
+
+        A draw is conditional on the reading not being a max-range one (mass z_max excluded).
+        """
+        rng = np.random.default_rng(random_state)
+        n = int(np.prod(size))
+        w_hit = self.z_hit / (self.z_hit + self.z_rand)
+        is_hit = rng.random(n) < w_hit
+        out = rng.uniform(0.0, self.max_dist, n)
+        # truncated half-normal by inverse CDF
+        s = self.sigma_hit
+        top = 2.0 * ndtr(self.max_dist / s) - 1.0
+        q = rng.random(int(is_hit.sum())) * top
+        out[is_hit] = s * ndtri(0.5 + 0.5 * q)
+        return out.reshape(size)
+
+
+def endpoints(pose, ranges: np.ndarray, angles: np.ndarray,
+              sensor_offset=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """World end points (N, 2) of beams (Thrun et al. table 6.3, lines 4-5).
+
+    ``pose`` = (x, y, theta) of the robot; ``sensor_offset`` = (x_s, y_s, theta_s) of the
+    sensor in the robot frame; beam k points at angle theta + theta_s + angles[k].
+    """
+    x, y, th = _pose3("pose", pose)
+    xs, ys, ths = _pose3("sensor_offset", sensor_offset)
+    c, s = np.cos(th), np.sin(th)
+    sx = x + xs * c - ys * s
+    sy = y + xs * s + ys * c
+    a = th + ths + np.asarray(angles, dtype=float)
+    r = np.asarray(ranges, dtype=float)
+    return np.stack([sx + r * np.cos(a), sy + r * np.sin(a)], axis=-1)
+
+
+def _pose3(name: str, p) -> tuple[float, float, float]:
+    if hasattr(p, "theta") and callable(getattr(p, "theta")):   # gtsam.Pose2
+        return float(p.x()), float(p.y()), float(p.theta())
+    a = as_finite(name, p, ndim=1)
+    if a.shape != (3,):
+        raise ValueError(f"{name}: expected (x, y, theta), got shape {a.shape}")
+    return float(a[0]), float(a[1]), float(a[2])
+
+
+def check_scan(ranges, angles, name: str = "ranges") -> tuple[np.ndarray, np.ndarray]:
+    """Validate one scan: finite, non-negative ranges; finite angles; same length; non-empty."""
+    r = as_finite(name, ranges, nonnegative=True, nonempty=True, ndim=1)
+    a = as_finite("angles", angles, nonempty=True, ndim=1)
+    same_length(**{name: r, "angles": a})
+    return r, a
+
+
+class LikelihoodFieldModel:
+    """A distance field plus an end-point density: the scan likelihood of Thrun et al. table 6.3."""
+
+    def __init__(self, field: DistanceField, model: EndPointModel) -> None:
+        if model.max_dist > field.max_dist + 1e-12:
+            raise ValueError(f"model.max_dist={model.max_dist} exceeds field.max_dist="
+                             f"{field.max_dist}: the density's support must fit the field")
+        self.field = field
+        self.model = model
+
+    def _used(self, r: np.ndarray, a: np.ndarray, subsample: int):
+        k = int(subsample)
+        if k < 1:
+            raise ValueError(f"subsample: must be an integer >= 1, got {subsample!r}")
+        r = r[::k]
+        a = a[::k]
+        return r, a, r < self.model.range_max
+
+    def scan_loglik(self, pose, ranges, angles, *, subsample: int = 1, alpha: float = 1.0,
+                    sensor_offset=(0.0, 0.0, 0.0), score_max_range: bool = False) -> float:
+        """alpha * Σ_k log p(z_k | x, m) over used beams (every ``subsample``-th, max-range skipped).
+
+        ``alpha`` in (0, 1] tempers the product of beams treated as independent (against
+        overconfidence). With ``score_max_range`` max-range beams add log z_max each.
+        """
+        return self.scan_loglik_and_grad(pose, ranges, angles, subsample=subsample, alpha=alpha,
+                                         sensor_offset=sensor_offset,
+                                         score_max_range=score_max_range, grad=False)[0]
+
+    def scan_loglik_and_grad(self, pose, ranges, angles, *, subsample: int = 1,
+                             alpha: float = 1.0, sensor_offset=(0.0, 0.0, 0.0),
+                             score_max_range: bool = False, grad: bool = True,
+                             frame: str = "world") -> tuple[float, np.ndarray | None]:
+        """Scan log-likelihood and its gradient w.r.t. the pose.
+
+        ``frame="world"``: gradient w.r.t. (x, y, theta). ``frame="body"``: w.r.t. the Pose2
+        retraction (v_x, v_y, omega) in the body frame, i.e. [R^T g_xy, g_theta] — the
+        tangent space gtsam's Jacobians use.
+        """
+        alpha = positive_scalar("alpha", alpha)
+        if alpha > 1.0:
+            raise ValueError(f"alpha: tempering exponent must be in (0, 1], got {alpha}")
+        if frame not in ("world", "body"):
+            raise ValueError(f"frame: must be 'world' or 'body', got {frame!r}")
+        r, a = check_scan(ranges, angles)
+        r, a, used = self._used(r, a, subsample)
+        x, y, th = _pose3("pose", pose)
+        n_max = int((~used).sum())
+        total = 0.0
+        if score_max_range and n_max:
+            if self.model.z_max <= 0:
+                total = -np.inf
+            else:
+                total = n_max * np.log(self.model.z_max)
+        g = np.zeros(3)
+        if used.any():
+            p = endpoints((x, y, th), r[used], a[used], sensor_offset)
+            d, gd = self.field.interpolate(p, check=False)
+            lp, dlp, _ = self.model.logpdf_and_grad(d)
+            total += float(lp.sum())
+            if grad:
+                w = dlp[:, None] * gd                     # d log p / d end point
+                g[:2] = w.sum(axis=0)
+                # d end point / d theta = perp(p - t) = (-(py - y), px - x)
+                g[2] = float(np.sum(-w[:, 0] * (p[:, 1] - y) + w[:, 1] * (p[:, 0] - x)))
+                if frame == "body":
+                    c, s = np.cos(th), np.sin(th)
+                    g[:2] = [c * g[0] + s * g[1], -s * g[0] + c * g[1]]
+        return alpha * total, (alpha * g if grad else None)
