@@ -1,0 +1,270 @@
+"""Pose3 likelihood-field factors (scan-to-map, scan-to-scan) and a fast one-pose ``align``.
+
+Per point i of a scan (sensor frame p_i) with world point q_i = T p_i (T = R, t):
+    r_i = r(q_i)       field distance (factors.fields3d),
+    -log p(r_i)        with the end-point mixture p (EndPointModel3D, Thrun et al. table 6.3).
+A CustomFactor's error is 0.5 |e|^2, so each point gets the whitened residual
+    e_i = sign(r_i) sqrt(2 (log p(0) - log p(r_i)))
+and error() = -sum_i log p(r_i) + N log p(0): the negative log-likelihood up to a constant.
+de_i/dr_i = gamma_i r_i / (sigma^2 e_i) (gamma_i: inlier responsibility), -> sqrt(gamma_i)/sigma
+at r = 0.
+
+Jacobians follow gtsam's Pose3 tangent convention (rotation first, then translation; right
+perturbation T Exp(xi)): d(T p)/d xi = [-R [p]x, R], so with the body-frame gradient
+h = R^T dr/dq:  dr/d xi = [p x h, h].
+For scan-to-scan, q = T_a^-1 T_b p:  dr/d xi_b = [p x h, h] (h = R_ab^T g),
+dr/d xi_a = [g x q, -g] (g = dr/dq in frame a).
+
+``align(source, target, initial)`` maximises the same likelihood for one pose by
+Gauss-Newton with IRLS weights gamma_i / sigma^2 (the mixture responsibilities: E-step of EM),
+coarse-to-fine over sigma.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field as dc_field
+from typing import Sequence
+
+import gtsam
+import numpy as np
+
+from factors.fields3d import (DistanceField, EndPointModel3D, LikelihoodField3D, NearestPlaneField,
+                              _points, voxel_downsample)
+from factors.validate import positive_scalar
+
+
+def _as_pose3(name: str, T) -> gtsam.Pose3:
+    if isinstance(T, gtsam.Pose3):
+        return T
+    if T is None:
+        return gtsam.Pose3()
+    m = np.asarray(T, dtype=float)
+    if m.shape != (4, 4) or not np.isfinite(m).all():
+        raise ValueError(f"{name}: expected a gtsam.Pose3 or a finite 4x4 matrix, got shape {m.shape}")
+    R = m[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-5):
+        raise ValueError(f"{name}: the 3x3 block is not a rotation")
+    # re-orthonormalise (text matrices carry ~1e-6 rounding)
+    u, _, vt = np.linalg.svd(R)
+    R = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    return gtsam.Pose3(gtsam.Rot3(R), m[:3, 3])
+
+
+def pose_jacobian(points: np.ndarray, R: np.ndarray, grad_world: np.ndarray) -> np.ndarray:
+    """dr/d xi (N, 6) for q = T p, right perturbation: [p x (R^T g), R^T g]."""
+    h = grad_world @ R  # rows: R^T g
+    return np.hstack([np.cross(points, h), h])
+
+
+def whiten(model: EndPointModel3D, r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Whitened residual e (0.5 e^2 = log p(0) - log p(r)), de/dr, log p(r), gamma(r).
+
+    Inside the support p(r)/p(0) = 1 - gamma_0 (1 - exp(-r^2 / 2 sigma^2)) (gamma_0: inlier
+    responsibility at r = 0), so e^2 = -2 log1p(gamma_0 expm1(-r^2 / 2 sigma^2)) without the
+    cancellation of log p(0) - log p(r) at small r.
+    """
+    r = np.asarray(r, dtype=float)
+    log_p, gamma = model.logpdf_and_weight(r)
+    log_p0 = float(model.logpdf(np.zeros(1))[0])
+    gamma0 = float(model.responsibility(np.zeros(1))[0])
+    inside = np.abs(r) <= model.max_dist
+    e2 = np.where(inside, -2.0 * np.log1p(gamma0 * np.expm1(-0.5 * (r / model.sigma) ** 2)),
+                  2.0 * (log_p0 - log_p))
+    e = np.sign(r) * np.sqrt(np.maximum(e2, 0.0))
+    small = np.abs(e) < 1e-150
+    de = np.where(small, np.sqrt(gamma0) / model.sigma,
+                  gamma * r / (model.sigma ** 2 * np.where(small, 1.0, e)))
+    return e, de, log_p, gamma
+
+
+class _FactorBase:
+    def __init__(self, field: DistanceField, points: np.ndarray, sigma: float, w_hit: float):
+        self.points = _points("points", points)
+        self.likelihood = LikelihoodField3D(field, sigma=sigma, w_hit=w_hit)
+        self.model = self.likelihood.model
+        self.field = field
+
+    def negative_log_likelihood(self, q: np.ndarray) -> float:
+        """-sum_i log p(r(q_i)) for world (or reference-frame) points q."""
+        return -self.likelihood.log_likelihood(q)
+
+    def constant(self) -> float:
+        """error() - negative_log_likelihood(): N log p(0)."""
+        return len(self.points) * float(self.model.logpdf(np.zeros(1))[0])
+
+
+class ScanToMapFactor3D(_FactorBase):
+    """Unary Pose3 factor: a scan (sensor frame) against a world-frame field.
+
+    ``.factor`` is the gtsam.CustomFactor (N rows, unit noise: the mixture is in the whitening).
+    """
+
+    def __init__(self, key: int, points: np.ndarray, field: DistanceField, sigma: float = 0.1,
+                 w_hit: float = 0.9):
+        super().__init__(field, points, sigma, w_hit)
+        self.key = key
+        n = len(self.points)
+        self.factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n), [key], self._error)
+
+    def world_points(self, pose: gtsam.Pose3) -> np.ndarray:
+        return self.points @ pose.rotation().matrix().T + pose.translation()
+
+    def _error(self, this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
+        pose = values.atPose3(this.keys()[0])
+        R = pose.rotation().matrix()
+        q = self.points @ R.T + pose.translation()
+        r, g = self.field.distance(q)
+        e, de, _, _ = whiten(self.model, r)
+        if H is not None:
+            J = de[:, None] * pose_jacobian(self.points, R, g)
+            assert J.shape == (len(self.points), 6)
+            H[0] = J
+        return e
+
+
+class ScanToScanFactor3D(_FactorBase):
+    """Binary Pose3 factor: scan b's points scored in scan a's field (built in frame a).
+
+    q = T_a^-1 T_b p;  error = -log-likelihood of scan b given scan a, up to a constant.
+    """
+
+    def __init__(self, key_a: int, key_b: int, points_b: np.ndarray, field_a: DistanceField,
+                 sigma: float = 0.1, w_hit: float = 0.9):
+        super().__init__(field_a, points_b, sigma, w_hit)
+        self.keys = (key_a, key_b)
+        n = len(self.points)
+        self.factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n), [key_a, key_b], self._error)
+
+    def _error(self, this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
+        ka, kb = this.keys()
+        Ta, Tb = values.atPose3(ka), values.atPose3(kb)
+        Tab = Ta.between(Tb)
+        Rab = Tab.rotation().matrix()
+        q = self.points @ Rab.T + Tab.translation()
+        r, g = self.field.distance(q)
+        e, de, _, _ = whiten(self.model, r)
+        if H is not None:
+            Ja = np.hstack([np.cross(g, q), -g]) * de[:, None]
+            Jb = de[:, None] * pose_jacobian(self.points, Rab, g)
+            assert Ja.shape == Jb.shape == (len(self.points), 6)
+            H[0] = Ja
+            H[1] = Jb
+        return e
+
+
+# ---------------------------------------------------------------- one-pose alignment
+@dataclass
+class AlignResult:
+    """Result of ``align``: T_target_source as Pose3 and 4x4, inverse-Hessian covariance
+    (6x6, gtsam tangent order), inlier fraction (mean gamma), mean log p per point."""
+
+    pose: gtsam.Pose3
+    covariance: np.ndarray
+    iterations: int
+    inlier_fraction: float
+    mean_log_likelihood: float
+    converged: bool
+    seconds: float
+    n_points: int
+    history: list[float] = dc_field(default_factory=list)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        return self.pose.matrix()
+
+
+def align(source: np.ndarray, target: np.ndarray | DistanceField, initial=None, *,
+          sigmas: Sequence[float] = (0.5, 0.2, 0.1, 0.05, 0.02, 0.01), w_hit: float = 0.9, max_dist: float = 1.0,
+          voxel: float | None = 0.1, target_voxel: float | None = 0.1, max_iterations: int = 30,
+          tol: float = 1e-5, damping: float = 1e-6) -> AlignResult:
+    """Maximise sum_i log p(r(T p_i)) over T (source -> target frame).
+
+    Gauss-Newton with IRLS weights gamma_i / sigma^2 (mixture responsibilities), one stage per
+    sigma in ``sigmas`` (coarse to fine, for a wide basin). ``target`` is a cloud (a
+    NearestPlaneField is built, after ``target_voxel`` downsampling) or any distance field.
+    The step is accepted only if the mixture log-likelihood does not decrease (else damping x10).
+    The returned covariance is the inverse of the final IRLS Hessian J^T W J.
+    """
+    t0 = time.perf_counter()
+    src = _points("source", source)
+    if voxel:
+        src = voxel_downsample(src, voxel)
+    if isinstance(target, np.ndarray) or isinstance(target, (list, tuple)):
+        tgt = _points("target", target)
+        if target_voxel:
+            tgt = voxel_downsample(tgt, target_voxel)
+        field = NearestPlaneField(tgt, max_dist=max_dist)
+    else:
+        field = target
+    T = _as_pose3("initial", initial)
+    for s in sigmas:
+        positive_scalar("sigmas", s)
+    total_it = 0
+    history: list[float] = []
+    converged = False
+    H = np.eye(6)
+    gamma = np.zeros(len(src))
+    ll = -np.inf
+    for stage, sigma in enumerate(sigmas):
+        model = EndPointModel3D(sigma=sigma, w_hit=w_hit, max_dist=field.max_dist)
+        lam = damping
+        R = T.rotation().matrix()
+        q = src @ R.T + T.translation()
+        r, g = field.distance(q)
+        log_p, gamma = model.logpdf_and_weight(r)
+        ll = float(log_p.sum())
+        converged = False
+        for _ in range(max_iterations):
+            total_it += 1
+            J = pose_jacobian(src, R, g)
+            w = gamma / sigma ** 2
+            Jw = J * w[:, None]
+            H = Jw.T @ J
+            b = -Jw.T @ r
+            accepted = False
+            for _ in range(4):
+                xi = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), b)
+                T_new = T.retract(xi)
+                R_new = T_new.rotation().matrix()
+                q_new = src @ R_new.T + T_new.translation()
+                r_new, g_new = field.distance(q_new)
+                log_p_new, gamma_new = model.logpdf_and_weight(r_new)
+                ll_new = float(log_p_new.sum())
+                if ll_new >= ll - 1e-9 * abs(ll):
+                    accepted = True
+                    break
+                lam *= 10.0
+            if not accepted:
+                converged = True  # no ascent direction left at this sigma
+                break
+            T, R, r, g, gamma = T_new, R_new, r_new, g_new, gamma_new
+            lam = max(lam / 10.0, damping)
+            step = float(np.linalg.norm(xi))
+            gain = ll_new - ll
+            ll = ll_new
+            history.append(-ll)
+            stage_tol = tol if stage == len(sigmas) - 1 else 10 * tol
+            if step < stage_tol or gain < 1e-7 * abs(ll):
+                converged = True
+                break
+    # final Hessian at the solution with the finest sigma
+    J = pose_jacobian(src, T.rotation().matrix(), g)
+    w = gamma / sigmas[-1] ** 2
+    H = (J * w[:, None]).T @ J
+    try:
+        cov = np.linalg.inv(H + 1e-12 * np.eye(6))
+    except np.linalg.LinAlgError:
+        cov = np.full((6, 6), np.inf)
+    return AlignResult(pose=T, covariance=cov, iterations=total_it,
+                       inlier_fraction=float(gamma.mean()), mean_log_likelihood=ll / len(src),
+                       converged=converged, seconds=time.perf_counter() - t0, n_points=len(src),
+                       history=history)
+
+
+def relative_error(T_est, T_ref) -> tuple[float, float]:
+    """(translation error m, rotation error deg) of T_est against T_ref (Pose3 or 4x4)."""
+    a, b = _as_pose3("T_est", T_est), _as_pose3("T_ref", T_ref)
+    d = b.between(a)
+    t_err = float(np.linalg.norm(d.translation()))
+    r_err = float(np.degrees(np.linalg.norm(gtsam.Rot3.Logmap(d.rotation()))))
+    return t_err, r_err
