@@ -1,0 +1,92 @@
+"""``sensor-slam lidar``: 3D LiDAR with Pose3 likelihood-field factors.
+
+  --pair A B [--reference FILE]   align cloud A (source) to B (target) with our Pose3 factor
+  --simulate                      the simulated street-block loop: kiss-icp vs our smoothing
+  --frames DIR                    the pipeline on a folder of clouds (sorted by name)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("lidar", help="3D LiDAR: pair alignment, simulated loop, or a folder of clouds",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    mode = p.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--pair", nargs=2, type=Path, metavar=("SOURCE", "TARGET"),
+                      help="align SOURCE to TARGET (.pcd, .ply, .bin); prints T_target_source")
+    mode.add_argument("--simulate", action="store_true", help="run the simulated loop sequence")
+    mode.add_argument("--frames", type=Path, metavar="DIR", help="run the pipeline on a folder of clouds")
+    p.add_argument("--reference", type=Path, default=None,
+                   help="4x4 T_target_source text file to score --pair against")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--out", type=Path, default=Path("out"), help="folder for the map PLY / plots")
+    p.add_argument("--max-frames", type=int, default=None, help="use only the first N frames")
+    p.add_argument("--seed", type=int, default=0, help="simulation seed")
+    p.set_defaults(func=run)
+
+
+def _pair(args: argparse.Namespace) -> dict:
+    import numpy as np
+
+    from factors.scan3d import align, relative_error
+    from slam.datasets.pointclouds import read_cloud, read_matrix4
+
+    source, target = read_cloud(args.pair[0]), read_cloud(args.pair[1])
+    ref = read_matrix4(args.reference) if args.reference else None
+    res = align(source, target)
+    t_err = r_err = None
+    if ref is not None:
+        t_err, r_err = relative_error(res.pose, ref)
+    return {"t_err_m": t_err, "r_err_deg": r_err, "seconds": res.seconds,
+            "iterations": res.iterations, "inlier_fraction": res.inlier_fraction,
+            "converged": res.converged, "T_target_source": np.round(res.matrix, 9).tolist()}
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.pair:
+        out = _pair(args)
+        if args.json:
+            print(json.dumps(out))
+        else:
+            print("T_target_source =")
+            for row in out["T_target_source"]:
+                print("  " + " ".join(f"{x: .6f}" for x in row))
+            print(f"{out['iterations']} iterations, inlier fraction {out['inlier_fraction']:.3f}, "
+                  f"{out['seconds']:.3f} s")
+            if out["t_err_m"] is not None:
+                print(f"vs reference: t_err {out['t_err_m'] * 100:.2f} cm, r_err {out['r_err_deg']:.4f} deg")
+        return 0
+
+    from slam import lidar3d
+
+    t0 = time.perf_counter()
+    if args.simulate:
+        from slam.datasets.simulated3d import simulate_sequence
+
+        seq = simulate_sequence(seed=args.seed, n_frames=args.max_frames)
+        result = lidar3d.run_pipeline(seq.frames, out_dir=args.out)
+        out = {"frames": len(seq.frames),
+               "ate_rmse_m": lidar3d.ate_rmse(result.poses, seq.poses),
+               "kiss_icp_ate_rmse_m": lidar3d.ate_rmse(result.odometry, seq.poses),
+               "keyframes": len(result.keyframes), "loop_closures": len(result.loops),
+               "seconds": time.perf_counter() - t0, "map": str(result.map_path)}
+    else:
+        from slam.datasets.pointclouds import FolderReader
+
+        reader = FolderReader(args.frames)
+        frames = [reader[i] for i in range(min(len(reader), args.max_frames or len(reader)))]
+        result = lidar3d.run_pipeline(frames, out_dir=args.out)
+        out = {"frames": len(frames), "keyframes": len(result.keyframes),
+               "loop_closures": len(result.loops), "seconds": time.perf_counter() - t0,
+               "map": str(result.map_path)}
+    out["frames_per_second"] = out["frames"] / out["seconds"]
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out.items():
+            print(f"{k:>22}: {v:.4f}" if isinstance(v, float) else f"{k:>22}: {v}")
+    return 0
