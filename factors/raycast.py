@@ -1,0 +1,333 @@
+"""Expected ranges z* by ray casting on an occupancy grid (the z_t^{k*} of Thrun et al. table 6.1).
+
+Grid convention (shared with ``factors.grid`` / ``factors.fields``): ``occupied`` is a bool array
+with rows = y and columns = x; cell (i, j) covers x in [ox + j res, ox + (j+1) res) and
+y in [oy + i res, oy + (i+1) res), where (ox, oy) = ``origin`` is the lower-left corner of cell
+(0, 0) and ``res`` = ``resolution`` (m / cell).
+
+- :func:`cast_rays` — exact grid traversal (Amanatides & Woo 1987, "A fast voxel traversal
+  algorithm"), vectorised in numpy over all rays at once: every iteration advances each active
+  ray by one cell. The range is the distance to the boundary where the ray enters the first
+  occupied cell; a ray starting inside an occupied cell has range 0; rays that leave the map or
+  pass ``range_max`` return ``range_max``. Rays starting outside the map are clipped to it first.
+- :func:`raycast` / :func:`expected_ranges` — (poses, beam angles) -> (N, B) expected ranges.
+- :class:`ExpectedRangeTable` — precomputed z* over (x, y, theta bins) for all free cells.
+- :func:`cast_ray_reference` — brute-force reference for one ray: exact ray/box intersection
+  with every occupied cell (for tests).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from factors.validate import as_finite, positive_scalar
+
+
+@dataclass(frozen=True)
+class GridView:
+    """The minimal grid interface ray casting needs (see module docstring)."""
+
+    occupied: np.ndarray
+    resolution: float
+    origin: tuple[float, float]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.occupied.shape
+
+
+def as_grid(grid, resolution=None, origin=None) -> GridView:
+    """Accept a GridView, an (occupied, resolution, origin) triple, a bool array with
+    ``resolution`` / ``origin`` given, or any object with attributes ``occupied`` (bool array or
+    method, e.g. ``factors.grid.OccupancyGrid``), ``resolution`` and ``origin``."""
+    if isinstance(grid, GridView) and resolution is None:
+        return grid
+    if isinstance(grid, tuple) and len(grid) == 3 and resolution is None:
+        occ, resolution, origin = grid
+    elif hasattr(grid, "occupied") and resolution is None:
+        occ = grid.occupied() if callable(grid.occupied) else grid.occupied
+        resolution, origin = grid.resolution, grid.origin
+    else:
+        occ = grid
+        if resolution is None or origin is None:
+            raise ValueError("grid: a bare occupancy array needs resolution and origin")
+    occ = np.asarray(occ)
+    if occ.ndim != 2 or occ.size == 0:
+        raise ValueError(f"occupied: expected a non-empty 2-D array, got shape {occ.shape}")
+    if occ.dtype != bool:
+        if not np.isin(occ, (0, 1)).all():
+            raise ValueError("occupied: expected a bool array (or 0/1 values)")
+        occ = occ.astype(bool)
+    res = positive_scalar("resolution", resolution)
+    o = as_finite("origin", origin, ndim=1)
+    if o.size == 3 and abs(o[2]) > 1e-12:
+        raise ValueError(f"origin: rotated map origins (yaw={o[2]}) are not supported")
+    if o.size not in (2, 3):
+        raise ValueError(f"origin: expected (x, y), got shape {o.shape}")
+    return GridView(occ, res, (float(o[0]), float(o[1])))
+
+
+# --------------------------------------------------------------------------------------------
+def cast_rays(grid, x, y, theta, range_max: float) -> np.ndarray:
+    """Expected range along each ray from (x, y) in direction theta (broadcast), clipped at
+    ``range_max``: vectorised Amanatides-Woo traversal (see module docstring)."""
+    g = as_grid(grid)
+    R = positive_scalar("range_max", range_max)
+    x = as_finite("x", x)
+    y = as_finite("y", y)
+    theta = as_finite("theta", theta)
+    try:
+        x, y, theta = np.broadcast_arrays(x, y, theta)
+    except ValueError:
+        raise ValueError(f"x, y, theta: shapes {x.shape}, {y.shape}, {theta.shape} do not broadcast") from None
+    shape = x.shape
+    res = g.resolution
+    H, W = g.occupied.shape
+    occ_flat = g.occupied.ravel()
+    gx = ((x - g.origin[0]) / res).ravel()
+    gy = ((y - g.origin[1]) / res).ravel()
+    dx = np.cos(theta).ravel()
+    dy = np.sin(theta).ravel()
+    Rg = R / res
+    n = gx.size
+    out = np.full(n, Rg)
+    if n == 0:
+        return out.reshape(shape) * res
+
+    # ---- clip each ray to the map box [0, W] x [0, H] (slab method); t in cells along the ray
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_dx = np.where(dx != 0, 1.0 / dx, np.inf)
+        inv_dy = np.where(dy != 0, 1.0 / dy, np.inf)
+
+        def slab(p, d, inv, hi):
+            t1, t2 = (0.0 - p) * inv, (hi - p) * inv
+            inside = (p >= 0) & (p < hi)
+            lo_t = np.where(d != 0, np.minimum(t1, t2), np.where(inside, -np.inf, np.inf))
+            hi_t = np.where(d != 0, np.maximum(t1, t2), np.where(inside, np.inf, -np.inf))
+            return lo_t, hi_t
+
+        txl, txh = slab(gx, dx, inv_dx, W)
+        tyl, tyh = slab(gy, dy, inv_dy, H)
+    t_enter = np.maximum(np.maximum(txl, tyl), 0.0)
+    t_exit = np.minimum(txh, tyh)
+    enters = t_enter < np.minimum(t_exit, Rg)
+    idx = np.flatnonzero(enters)
+    if idx.size == 0:
+        return (out * res).reshape(shape)
+
+    # ---- traversal state of the rays that meet the map
+    t = t_enter[idx]
+    px, py, ddx, ddy = gx[idx], gy[idx], dx[idx], dy[idx]
+    ix, iy = inv_dx[idx], inv_dy[idx]
+    texit = np.minimum(t_exit[idx], Rg)
+    j = np.clip(np.floor(px + t * ddx), 0, W - 1).astype(np.int64)
+    i = np.clip(np.floor(py + t * ddy), 0, H - 1).astype(np.int64)
+    sx = np.where(ddx > 0, 1, np.where(ddx < 0, -1, 0)).astype(np.int64)
+    sy = np.where(ddy > 0, 1, np.where(ddy < 0, -1, 0)).astype(np.int64)
+    bx = (sx > 0).astype(np.int64)  # next vertical boundary is j + 1 when moving +x, else j
+    by = (sy > 0).astype(np.int64)
+    with np.errstate(invalid="ignore"):
+        tmx = np.where(sx != 0, (j + bx - px) * ix, np.inf)
+        tmy = np.where(sy != 0, (i + by - py) * iy, np.inf)
+    tdx = np.abs(ix)
+    tdy = np.abs(iy)
+
+    while idx.size:
+        hit = occ_flat[i * W + j]
+        if hit.any():
+            out[idx[hit]] = t[hit]
+        # advance one cell
+        stepx = tmx < tmy
+        t = np.where(stepx, tmx, tmy)
+        j = j + np.where(stepx, sx, 0)
+        i = i + np.where(stepx, 0, sy)
+        tmx = np.where(stepx, tmx + tdx, tmx)
+        tmy = np.where(stepx, tmy, tmy + tdy)
+        keep = ~hit & (t < texit) & (j >= 0) & (j < W) & (i >= 0) & (i < H)
+        if not keep.all():
+            idx, t, i, j, tmx, tmy = idx[keep], t[keep], i[keep], j[keep], tmx[keep], tmy[keep]
+            sx, sy, tdx, tdy, texit = sx[keep], sy[keep], tdx[keep], tdy[keep], texit[keep]
+    return np.minimum(out * res, R).reshape(shape)
+
+
+def _beam_origins(poses: np.ndarray, angles: np.ndarray, sensor_offset):
+    poses = as_finite("poses", poses, ndim=2)
+    if poses.shape[1] != 3:
+        raise ValueError(f"poses: expected (N, 3) rows of (x, y, theta), got {poses.shape}")
+    angles = as_finite("angles", angles, ndim=1, nonempty=True)
+    x, y, th = poses[:, 0], poses[:, 1], poses[:, 2]
+    if sensor_offset is not None:
+        xs, ys, ts = as_finite("sensor_offset", sensor_offset, ndim=1)
+        c, s = np.cos(th), np.sin(th)
+        x, y, th = x + c * xs - s * ys, y + s * xs + c * ys, th + ts
+    return x[:, None], y[:, None], th[:, None] + angles[None, :]
+
+
+def expected_ranges(grid, poses, angles, range_max: float, *, sensor_offset=None) -> np.ndarray:
+    """Expected ranges (N, B) for poses (N, 3) of (x, y, theta) and beam angles (B,) relative to
+    the sensor, optionally mounted at ``sensor_offset`` = (x, y, theta) in the body frame."""
+    x, y, th = _beam_origins(poses, angles, sensor_offset)
+    return cast_rays(grid, x, y, th, range_max)
+
+
+def raycast(occupied, resolution, origin, poses, angles, range_max: float, *,
+            sensor_offset=None) -> np.ndarray:
+    """``expected_ranges`` with the grid given as (occupied, resolution, origin)."""
+    return expected_ranges(as_grid(occupied, resolution, origin), poses, angles, range_max,
+                           sensor_offset=sensor_offset)
+
+
+# --------------------------------------------------------------------------------------------
+def cast_ray_reference(grid, x: float, y: float, theta: float, range_max: float) -> float:
+    """Brute-force reference for ONE ray: exact ray / axis-aligned box intersection with every
+    occupied cell (slab method), nearest entry distance, clipped at ``range_max``."""
+    g = as_grid(grid)
+    ii, jj = np.nonzero(g.occupied)
+    if ii.size == 0:
+        return float(range_max)
+    res, (ox, oy) = g.resolution, g.origin
+    x0, x1 = ox + jj * res, ox + (jj + 1) * res
+    y0, y1 = oy + ii * res, oy + (ii + 1) * res
+    inside = (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
+    if inside.any():
+        return 0.0
+    d = np.array([np.cos(theta), np.sin(theta)])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if d[0] != 0:
+            ta, tb = (x0 - x) / d[0], (x1 - x) / d[0]
+            txl, txh = np.minimum(ta, tb), np.maximum(ta, tb)
+        else:
+            ok = (x >= x0) & (x < x1)
+            txl, txh = np.where(ok, -np.inf, np.inf), np.where(ok, np.inf, -np.inf)
+        if d[1] != 0:
+            ta, tb = (y0 - y) / d[1], (y1 - y) / d[1]
+            tyl, tyh = np.minimum(ta, tb), np.maximum(ta, tb)
+        else:
+            ok = (y >= y0) & (y < y1)
+            tyl, tyh = np.where(ok, -np.inf, np.inf), np.where(ok, np.inf, -np.inf)
+    tl = np.maximum(txl, tyl)
+    th = np.minimum(txh, tyh)
+    hit = (tl <= th) & (th > 0)
+    if not hit.any():
+        return float(range_max)
+    return float(min(max(tl[hit].min(), 0.0), range_max))
+
+
+# --------------------------------------------------------------------------------------------
+class ExpectedRangeTable:
+    """Precomputed expected ranges over (free cell, theta bin) — the lookup table that makes the
+    beam model affordable for many particles / poses (Thrun et al. sec. 6.3.4 / 6.3.5).
+
+    Stored for every free cell centre (x = ox + (j + 1/2) res, ...) and ``n_theta`` bin centres
+    theta_k = 2 pi k / n_theta, as ``dtype`` (float32 by default; uint16 quantises ranges to
+    range_max / 65535). Building raises ValueError if the table would exceed ``max_bytes``.
+    ``lookup`` is nearest-cell (or bilinear over the four surrounding free cell centres) and
+    nearest theta bin; poses outside the free cells of the table are cast directly.
+    """
+
+    def __init__(self, grid, range_max: float, n_theta: int = 360, *, free=None,
+                 dtype=np.float32, max_bytes: int = 512 * 2 ** 20, chunk: int = 1 << 18,
+                 progress: bool = True) -> None:
+        self.grid = as_grid(grid)
+        self.range_max = positive_scalar("range_max", range_max)
+        if int(n_theta) != n_theta or n_theta < 1:
+            raise ValueError(f"n_theta: must be an integer >= 1, got {n_theta!r}")
+        self.n_theta = int(n_theta)
+        occ = self.grid.occupied
+        if free is None:
+            if hasattr(grid, "free") and callable(grid.free):
+                free = grid.free()
+            else:
+                free = ~occ
+        free = np.asarray(free, dtype=bool) & ~occ
+        if free.shape != occ.shape:
+            raise ValueError(f"free: shape {free.shape} differs from the grid's {occ.shape}")
+        self.dtype = np.dtype(dtype)
+        if self.dtype not in (np.dtype(np.float32), np.dtype(np.float64), np.dtype(np.uint16)):
+            raise ValueError(f"dtype: expected float32, float64 or uint16, got {self.dtype}")
+        ci, cj = np.nonzero(free)
+        nbytes = ci.size * self.n_theta * self.dtype.itemsize
+        if nbytes > max_bytes:
+            raise ValueError(
+                f"ExpectedRangeTable: {ci.size} free cells x {self.n_theta} theta bins x "
+                f"{self.dtype.itemsize} B = {nbytes / 2**20:.0f} MiB exceeds max_bytes="
+                f"{max_bytes / 2**20:.0f} MiB; use fewer theta bins, dtype=uint16 or a coarser grid")
+        self.index = np.full(occ.shape, -1, dtype=np.int64)
+        self.index[ci, cj] = np.arange(ci.size)
+        self.nbytes = nbytes
+        res, (ox, oy) = self.grid.resolution, self.grid.origin
+        cx = ox + (cj + 0.5) * res
+        cy = oy + (ci + 0.5) * res
+        self.bin_width = 2.0 * np.pi / self.n_theta
+        thetas = np.arange(self.n_theta) * self.bin_width
+        self.table = np.empty((ci.size, self.n_theta), dtype=self.dtype)
+        rows_per_chunk = max(1, int(chunk) // self.n_theta)
+        it = range(0, ci.size, rows_per_chunk)
+        if progress and ci.size > rows_per_chunk:
+            from tqdm import tqdm
+            it = tqdm(it, desc="expected-range table", unit="chunk", leave=False)
+        for lo in it:
+            sl = slice(lo, min(lo + rows_per_chunk, ci.size))
+            z = cast_rays(self.grid, cx[sl, None], cy[sl, None], thetas[None, :], self.range_max)
+            self.table[sl] = self._encode(z)
+
+    def _encode(self, z: np.ndarray) -> np.ndarray:
+        if self.dtype == np.uint16:
+            return np.round(z / self.range_max * 65535.0).astype(np.uint16)
+        return z.astype(self.dtype)
+
+    def _decode(self, v: np.ndarray) -> np.ndarray:
+        if self.dtype == np.uint16:
+            return v.astype(float) * (self.range_max / 65535.0)
+        return v.astype(float)
+
+    def lookup(self, x, y, theta, *, interpolation: str = "nearest") -> np.ndarray:
+        """Expected ranges for rays (x, y, theta) (broadcast): table lookup, direct cast where
+        the start is not a free cell of the table. ``interpolation``: "nearest" or "bilinear"."""
+        if interpolation not in ("nearest", "bilinear"):
+            raise ValueError(f"interpolation: expected 'nearest' or 'bilinear', got {interpolation!r}")
+        x, y, theta = np.broadcast_arrays(as_finite("x", x), as_finite("y", y), as_finite("theta", theta))
+        shape = x.shape
+        x, y, theta = x.ravel(), y.ravel(), theta.ravel()
+        res, (ox, oy) = self.grid.resolution, self.grid.origin
+        H, W = self.index.shape
+        k = np.rint(theta / self.bin_width).astype(np.int64) % self.n_theta
+        fx, fy = (x - ox) / res, (y - oy) / res
+        j, i = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
+        inmap = (i >= 0) & (i < H) & (j >= 0) & (j < W)
+        row = np.full(x.size, -1, dtype=np.int64)
+        row[inmap] = self.index[i[inmap], j[inmap]]
+        out = np.empty(x.size)
+        ok = row >= 0
+        out[ok] = self._decode(self.table[row[ok], k[ok]])
+        if interpolation == "bilinear" and ok.any():
+            # four surrounding cell centres; only where all four are in the table
+            u, v = fx - 0.5, fy - 0.5
+            j0, i0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+            a, b = u - j0, v - i0
+            inner = ok & (j0 >= 0) & (j0 + 1 < W) & (i0 >= 0) & (i0 + 1 < H)
+            q = np.flatnonzero(inner)
+            rows = np.stack([self.index[i0[q], j0[q]], self.index[i0[q], j0[q] + 1],
+                             self.index[i0[q] + 1, j0[q]], self.index[i0[q] + 1, j0[q] + 1]])
+            full = (rows >= 0).all(axis=0)
+            q, rows = q[full], rows[:, full]
+            kk = k[q]
+            vals = self._decode(self.table[rows, kk[None, :]])
+            aq, bq = a[q], b[q]
+            out[q] = ((1 - aq) * (1 - bq) * vals[0] + aq * (1 - bq) * vals[1]
+                      + (1 - aq) * bq * vals[2] + aq * bq * vals[3])
+        if not ok.all():
+            m = ~ok
+            out[m] = cast_rays(self.grid, x[m], y[m], theta[m], self.range_max)
+        return out.reshape(shape)
+
+    def expected_ranges(self, poses, angles, *, sensor_offset=None,
+                        interpolation: str = "nearest") -> np.ndarray:
+        """Table version of :func:`expected_ranges`: (N, 3) poses x (B,) angles -> (N, B)."""
+        x, y, th = _beam_origins(poses, angles, sensor_offset)
+        return self.lookup(x, y, th, interpolation=interpolation)
+
+
+__all__ = ["GridView", "as_grid", "cast_rays", "expected_ranges", "raycast",
+           "cast_ray_reference", "ExpectedRangeTable"]
