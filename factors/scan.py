@@ -1,0 +1,402 @@
+"""Likelihood-field scan factors for Pose2: scan-to-map and scan-to-scan, vectorised over beams.
+
+The density is the end-point model of Thrun, Burgard & Fox (2005), table 6.3
+(``likelihood_field_range_finder_model``), as implemented by ``factors.fields.EndPointModel``
+(hit Gaussian on the end point's distance d to the nearest obstacle, mixed with the uniform
+term through ``factors.mixture.log_mixture``; max-range beams skipped)::
+
+    p(z_k | x, m) = z_hit N(d_k; 0, sigma^2) + z_rand u,      d_k = D(T(x) p_k)
+
+with ``D`` the bilinear distance field (``factors.fields.DistanceField``) and p_k the end point
+of beam k in the robot frame (sensor offset applied).
+
+Whitened error (the design of this module)
+------------------------------------------
+GTSAM minimises 0.5 ||e||^2. We want that to be the tempered negative log-likelihood, so
+each used beam gets the residual
+
+    e_k = sqrt(2 alpha rho_k),     rho_k = log p(0) - log p(z_k | x, m)  >= 0
+
+(p(0) = the density's maximum, at d = 0), hence  0.5 ||e||^2 = -alpha sum_k log p_k + const
+exactly: LM's step acceptance sees the true mixture, not a quadratic approximation. Its
+Jacobian is
+
+    de_k/dx = alpha gamma_k d_k / (sigma^2 e_k) * dd_k/dx
+
+(gamma_k = inlier responsibility, the IRLS weight). For d_k -> 0, rho_k ~ gamma_0 d_k^2/(2 sigma^2)
+and the ratio tends to sqrt(alpha gamma_0)/sigma, which we use below a tiny threshold (no 0/0).
+In Gauss-Newton, J^T J = sum_k (alpha gamma_k d_k / (sigma^2 e_k))^2 grad d grad d^T: an outlier
+beam (gamma_k -> 0) drops out, an inlier beam weighs ~ alpha gamma_k / sigma^2 as in IRLS.
+
+Tangent convention: gtsam's Pose2 retraction, body-frame (v_x, v_y, omega). For a robot-frame
+point p and pose (R, t): d(R p + t)/dv = R, d(R p + t)/domega = R (-p_y, p_x)^T.
+
+Tempering ``alpha`` in (0, 1] (beams are not independent) and beam ``subsample`` (every k-th
+beam) are both available; the noise model is Unit of dimension = number of used beams.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from factors.fields import DistanceField, EndPointModel
+from factors.validate import as_finite, positive_scalar, same_length
+
+_TINY_E = 1e-9
+
+
+# ---------------------------------------------------------------------- beams -> points
+def scan_points(ranges, angles, *, max_range: float, min_range: float = 0.0, subsample: int = 1,
+                sensor_offset=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Robot-frame end points (n, 2) of the used beams: every ``subsample``-th beam with
+    min_range < z < max_range (max-range / no-return beams are skipped, Thrun table 6.3 line 3).
+
+    ``sensor_offset`` = (x_s, y_s, theta_s) of the laser in the robot frame.
+    """
+    r = as_finite("ranges", ranges, nonnegative=True, nonempty=True, ndim=1)
+    a = as_finite("angles", angles, nonempty=True, ndim=1)
+    same_length(ranges=r, angles=a)
+    max_range = positive_scalar("max_range", max_range)
+    k = int(subsample)
+    if k < 1 or k != subsample:
+        raise ValueError(f"subsample: must be an integer >= 1, got {subsample!r}")
+    off = as_finite("sensor_offset", sensor_offset, ndim=1)
+    if off.shape != (3,):
+        raise ValueError(f"sensor_offset: expected (x_s, y_s, theta_s), got shape {off.shape}")
+    r, a = r[::k], a[::k]
+    used = (r < max_range) & (r > min_range)
+    r, a = r[used], a[used] + off[2]
+    # laser origin in the robot frame + beam end point
+    return np.stack([off[0] + r * np.cos(a), off[1] + r * np.sin(a)], axis=1) if r.size else np.zeros((0, 2))
+
+
+def _transform(x: float, y: float, th: float, pts: np.ndarray) -> np.ndarray:
+    c, s = np.cos(th), np.sin(th)
+    out = np.empty_like(pts)
+    px, py = pts[:, 0], pts[:, 1]
+    out[:, 0] = c * px - s * py + x
+    out[:, 1] = s * px + c * py + y
+    return out
+
+
+def _pose_tuple(p) -> tuple[float, float, float]:
+    if isinstance(p, gtsam.Pose2):
+        return p.x(), p.y(), p.theta()
+    a = np.asarray(p, dtype=float).reshape(-1)
+    if a.shape != (3,) or not np.isfinite(a).all():
+        raise ValueError(f"pose: expected finite (x, y, theta), got {p!r}")
+    return float(a[0]), float(a[1]), float(a[2])
+
+
+# ---------------------------------------------------------------------- whitened residual
+class EndPointResidual:
+    """Per-beam whitened residual e = sqrt(2 alpha (log p(0) - log p(d))) of an end-point model."""
+
+    def __init__(self, model: EndPointModel, alpha: float = 1.0) -> None:
+        self.model = model
+        self.alpha = positive_scalar("alpha", alpha)
+        if self.alpha > 1.0:
+            raise ValueError(f"alpha: tempering exponent must be in (0, 1], got {alpha}")
+        lp0, _, g0 = model.logpdf_and_grad(np.zeros(1))
+        self.log_p0 = float(lp0[0])
+        self._lim_scale = np.sqrt(self.alpha) / model.sigma_hit
+
+    @classmethod
+    def make(cls, sigma: float = 0.05, z_hit: float = 0.9, max_dist: float = 0.5,
+             range_max: float = 80.0, alpha: float = 1.0) -> "EndPointResidual":
+        """End-point model with z_rand = 1 - z_hit (max-range beams are skipped, z_max = 0)."""
+        return cls(EndPointModel(sigma_hit=sigma, z_hit=z_hit, z_rand=1.0 - z_hit, max_dist=max_dist,
+                                 range_max=range_max, z_max=0.0, normalized=True), alpha)
+
+    def __call__(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(e, de/dd, log p) for distances d."""
+        lp, dlp, gamma = self.model.logpdf_and_grad(d)
+        rho = self.log_p0 - lp
+        np.maximum(rho, 0.0, out=rho)
+        e = np.sqrt(2.0 * self.alpha * rho)
+        small = e < _TINY_E
+        de = -self.alpha * dlp / np.where(small, 1.0, e)
+        if small.any():
+            de = np.where(small, self._lim_scale * np.sqrt(gamma), de)
+        return e, de, lp
+
+    def nll(self, d: np.ndarray) -> float:
+        """-alpha sum log p(d): the tempered negative log-likelihood."""
+        return -self.alpha * float(self.model.logpdf_and_grad(d)[0].sum())
+
+
+# ---------------------------------------------------------------------- scan-to-map
+class ScanToMap:
+    """The numeric core of the scan-to-map factor: error vector and body-frame Jacobian."""
+
+    def __init__(self, field: DistanceField, points: np.ndarray, residual: EndPointResidual) -> None:
+        pts = as_finite("points", points, ndim=2)
+        if pts.shape[1] != 2:
+            raise ValueError(f"points: expected shape (n, 2), got {pts.shape}")
+        if pts.shape[0] == 0:
+            raise ValueError("points: scan has no usable beam (all max-range or subsampled away)")
+        self.field = field
+        self.points = np.ascontiguousarray(pts)
+        self.residual = residual
+
+    @classmethod
+    def from_scan(cls, field: DistanceField, ranges, angles, *, max_range: float, sigma: float = 0.05,
+                  z_hit: float = 0.9, alpha: float = 1.0, subsample: int = 1, min_range: float = 0.0,
+                  sensor_offset=(0.0, 0.0, 0.0)) -> "ScanToMap":
+        pts = scan_points(ranges, angles, max_range=max_range, min_range=min_range, subsample=subsample,
+                          sensor_offset=sensor_offset)
+        return cls(field, pts, EndPointResidual.make(sigma, z_hit, field.max_dist, max_range, alpha))
+
+    def factor(self, key: int) -> gtsam.CustomFactor:
+        return make_scan_to_map_factor(key, self)
+
+    @property
+    def dim(self) -> int:
+        return self.points.shape[0]
+
+    def error_vector(self, pose, jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Whitened error e (n,) and de/dxi (n, 3) for the Pose2 body tangent xi = (v_x, v_y, omega)."""
+        x, y, th = _pose_tuple(pose)
+        pw = _transform(x, y, th, self.points)
+        d, g = self.field.interpolate(pw, check=False)
+        e, de, _ = self.residual(d)
+        if not jacobian:
+            return e, None
+        c, s = np.cos(th), np.sin(th)
+        gbx = c * g[:, 0] + s * g[:, 1]          # R^T grad d
+        gby = -s * g[:, 0] + c * g[:, 1]
+        J = np.empty((e.size, 3))
+        J[:, 0] = de * gbx
+        J[:, 1] = de * gby
+        J[:, 2] = de * (gby * self.points[:, 0] - gbx * self.points[:, 1])
+        return e, J
+
+    def nll(self, pose) -> float:
+        """-alpha sum_k log p(z_k | x, m) (no constant dropped)."""
+        x, y, th = _pose_tuple(pose)
+        d, _ = self.field.interpolate(_transform(x, y, th, self.points), check=False)
+        return self.residual.nll(d)
+
+    def inlier_fraction(self, pose) -> float:
+        """Mean inlier responsibility gamma over the used beams (a match-quality score in [0, 1])."""
+        x, y, th = _pose_tuple(pose)
+        d, _ = self.field.interpolate(_transform(x, y, th, self.points), check=False)
+        return float(self.residual.model.logpdf_and_grad(d)[2].mean())
+
+
+def _check_jacobian(J: np.ndarray, rows: int, name: str) -> np.ndarray:
+    if J.shape != (rows, 3):  # a wrong shape here would crash or silently corrupt gtsam
+        raise RuntimeError(f"{name}: Jacobian shape {J.shape}, expected {(rows, 3)}")
+    return J
+
+
+def scan_to_map_factor(key: int, field: DistanceField, ranges, angles, *, max_range: float,
+                       sigma: float = 0.05, z_hit: float = 0.9, alpha: float = 1.0,
+                       subsample: int = 1, min_range: float = 0.0,
+                       sensor_offset=(0.0, 0.0, 0.0)) -> gtsam.CustomFactor:
+    """Scan-to-map factor on one Pose2: 0.5||e||^2 = -alpha sum_k log p(z_k | x, m) + const."""
+    return make_scan_to_map_factor(key, ScanToMap.from_scan(
+        field, ranges, angles, max_range=max_range, sigma=sigma, z_hit=z_hit, alpha=alpha,
+        subsample=subsample, min_range=min_range, sensor_offset=sensor_offset))
+
+
+def make_scan_to_map_factor(key: int, core: ScanToMap) -> gtsam.CustomFactor:
+    """Wrap a ScanToMap core as a gtsam.CustomFactor (Unit noise of dimension core.dim)."""
+    n = core.dim
+
+    def error_func(this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
+        pose = values.atPose2(this.keys()[0])
+        e, J = core.error_vector(pose, jacobian=H is not None)
+        if H is not None:
+            H[0] = _check_jacobian(J, n, "scan_to_map_factor")
+        return e
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n), [key], error_func)
+
+
+# ---------------------------------------------------------------------- scan-to-scan
+class ScanToScan:
+    """Field of the first scan's end points (first robot frame) scoring the second scan.
+
+    error(x1, x2) = ScanToMap(field_1, points_2).error(x1^-1 x2); Jacobians by the chain rule
+    through gtsam's between: d(x1^-1 x2)/dx1 = -Ad((x1^-1 x2)^-1), d/dx2 = I.
+    """
+
+    def __init__(self, points_first: np.ndarray, points_second: np.ndarray, residual: EndPointResidual,
+                 resolution: float = 0.03, field: DistanceField | None = None) -> None:
+        p1 = as_finite("points_first", points_first, ndim=2)
+        if p1.shape[0] == 0 or p1.shape[1] != 2:
+            raise ValueError(f"points_first: expected a non-empty (n, 2) array, got shape {p1.shape}")
+        if field is None:
+            md = residual.model.max_dist
+            field = DistanceField.from_points(p1, resolution, margin=md, max_dist=md)
+        self.inner = ScanToMap(field, points_second, residual)
+
+    @classmethod
+    def from_scans(cls, ranges1, angles1, ranges2, angles2, *, max_range: float, sigma: float = 0.05,
+                   z_hit: float = 0.9, alpha: float = 1.0, subsample: int = 1, min_range: float = 0.0,
+                   resolution: float = 0.03, max_dist: float = 0.5, sensor_offset=(0.0, 0.0, 0.0)) -> "ScanToScan":
+        p1 = scan_points(ranges1, angles1, max_range=max_range, min_range=min_range, sensor_offset=sensor_offset)
+        p2 = scan_points(ranges2, angles2, max_range=max_range, min_range=min_range, subsample=subsample,
+                         sensor_offset=sensor_offset)
+        return cls(p1, p2, EndPointResidual.make(sigma, z_hit, max_dist, max_range, alpha), resolution)
+
+    def factor(self, key1: int, key2: int) -> gtsam.CustomFactor:
+        return make_scan_to_scan_factor(key1, key2, self)
+
+    @property
+    def dim(self) -> int:
+        return self.inner.dim
+
+    def error_vector(self, pose1, pose2, jacobian: bool = True):
+        p1 = pose1 if isinstance(pose1, gtsam.Pose2) else gtsam.Pose2(*_pose_tuple(pose1))
+        p2 = pose2 if isinstance(pose2, gtsam.Pose2) else gtsam.Pose2(*_pose_tuple(pose2))
+        rel = p1.between(p2)
+        e, Jr = self.inner.error_vector(rel, jacobian)
+        if not jacobian:
+            return e, None, None
+        J1 = -Jr @ rel.inverse().AdjointMap()
+        return e, J1, Jr
+
+    def nll(self, pose1, pose2) -> float:
+        p1 = pose1 if isinstance(pose1, gtsam.Pose2) else gtsam.Pose2(*_pose_tuple(pose1))
+        p2 = pose2 if isinstance(pose2, gtsam.Pose2) else gtsam.Pose2(*_pose_tuple(pose2))
+        return self.inner.nll(p1.between(p2))
+
+
+def scan_to_scan_factor(key1: int, key2: int, ranges1, angles1, ranges2, angles2, *, max_range: float,
+                        sigma: float = 0.05, z_hit: float = 0.9, alpha: float = 1.0, subsample: int = 1,
+                        min_range: float = 0.0, resolution: float = 0.03, max_dist: float = 0.5,
+                        sensor_offset=(0.0, 0.0, 0.0)) -> gtsam.CustomFactor:
+    """Scan-to-scan factor on two Pose2 keys (likelihood field of scan 1 scores scan 2)."""
+    return make_scan_to_scan_factor(key1, key2, ScanToScan.from_scans(
+        ranges1, angles1, ranges2, angles2, max_range=max_range, sigma=sigma, z_hit=z_hit, alpha=alpha,
+        subsample=subsample, min_range=min_range, resolution=resolution, max_dist=max_dist,
+        sensor_offset=sensor_offset))
+
+
+def make_scan_to_scan_factor(key1: int, key2: int, core: ScanToScan) -> gtsam.CustomFactor:
+    n = core.dim
+
+    def error_func(this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
+        k = this.keys()
+        e, J1, J2 = core.error_vector(values.atPose2(k[0]), values.atPose2(k[1]), jacobian=H is not None)
+        if H is not None:
+            H[0] = _check_jacobian(J1, n, "scan_to_scan_factor")
+            H[1] = _check_jacobian(J2, n, "scan_to_scan_factor")
+        return e
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n), [key1, key2], error_func)
+
+
+# ---------------------------------------------------------------------- matching
+@dataclass
+class MatchResult:
+    pose: np.ndarray        # (3,) x y theta
+    covariance: np.ndarray  # (3, 3) inverse Gauss-Newton Hessian of the tempered NLL (body frame)
+    nll: float
+    iterations: int
+    inlier_fraction: float
+
+
+def refine(core: ScanToMap, pose0, iterations: int = 30, tol: float = 1e-6) -> MatchResult:
+    """Levenberg-Marquardt on one scan-to-map core (3 unknowns, numpy): the per-pair optimisation.
+
+    Steps are applied with the Pose2 retraction (body frame) and accepted only if the true
+    tempered NLL (0.5||e||^2) decreases. Covariance = (J^T J)^-1 at the optimum.
+    """
+    pose = gtsam.Pose2(*_pose_tuple(pose0))
+    e, J = core.error_vector(pose)
+    cost = 0.5 * float(e @ e)
+    lam = 1e-4
+    it = 0
+    for it in range(1, iterations + 1):
+        A = J.T @ J
+        b = -J.T @ e
+        improved = False
+        for _ in range(6):
+            dx = np.linalg.solve(A + lam * (np.diag(np.diag(A)) + 1e-9 * np.eye(3)), b)
+            cand = pose.retract(dx)
+            e2, J2 = core.error_vector(cand)
+            c2 = 0.5 * float(e2 @ e2)
+            if c2 <= cost:
+                pose, e, J = cand, e2, J2
+                done = cost - c2 < tol * max(cost, 1e-12) and np.abs(dx).max() < 1e-5
+                cost = c2
+                lam = max(lam * 0.3, 1e-7)
+                improved = True
+                break
+            lam *= 10.0
+        if not improved or done:
+            break
+    A = J.T @ J
+    try:
+        cov = np.linalg.inv(A + 1e-9 * np.eye(3))
+    except np.linalg.LinAlgError:
+        cov = np.eye(3) * 1e6
+    return MatchResult(np.array([pose.x(), pose.y(), pose.theta()]), cov,
+                       core.residual.log_p0 * -core.residual.alpha * core.dim + cost, it,
+                       core.inlier_fraction(pose))
+
+
+class ScoreGrid:
+    """Per-cell log-likelihood log p(d) of a distance field, for correlative (grid) search.
+
+    Lookups are nearest-cell; the table is padded so that out-of-grid points score as d = max_dist.
+    """
+
+    def __init__(self, field: DistanceField, model: EndPointModel, pad: int = 0) -> None:
+        lp = model.logpdf_and_grad(field.distance.ravel())[0].reshape(field.shape)
+        self.floor = float(model.logpdf_and_grad(np.array([field.max_dist]))[0][0])
+        self.pad = pad
+        self.table = np.pad(lp, pad + 1, constant_values=self.floor)
+        self.res = field.resolution
+        self.origin = field.origin - (pad + 1) * field.resolution
+        self.h, self.w = self.table.shape
+        self.flat = self.table.ravel()
+
+
+def correlative_search(grid: ScoreGrid, points: np.ndarray, center, *, window_xy: float, window_th: float,
+                       step_th: float, step_cells: int = 1, top: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Exhaustive search over a (theta, x, y) lattice around ``center`` scoring sum_k log p(d_k).
+
+    x, y steps are ``step_cells`` grid cells (integer shifts of one gather per theta, fully
+    vectorised over offsets and beams). Returns (poses (top, 3), scores (top,)), best first.
+    """
+    pts = np.asarray(points, dtype=float)
+    cx, cy, cth = _pose_tuple(center)
+    nth = int(np.floor(window_th / step_th))
+    ths = cth + step_th * np.arange(-nth, nth + 1)
+    ncell = int(np.floor(window_xy / (grid.res * step_cells)))
+    offs = step_cells * np.arange(-ncell, ncell + 1)
+    oy, ox = np.meshgrid(offs, offs, indexing="ij")
+    off_flat = (oy * grid.w + ox).ravel()                      # (m,)
+    best_scores = []
+    best_idx = []
+    inv = 1.0 / grid.res
+    for ti, th in enumerate(ths):
+        c, s = np.cos(th), np.sin(th)
+        wx = c * pts[:, 0] - s * pts[:, 1] + cx
+        wy = s * pts[:, 0] + c * pts[:, 1] + cy
+        j = np.floor((wx - grid.origin[0]) * inv).astype(np.intp)
+        i = np.floor((wy - grid.origin[1]) * inv).astype(np.intp)
+        # keep shifted lookups inside the table: clip base cells (edge cells hold the floor score)
+        lim = ncell * step_cells
+        j = np.clip(j, lim, grid.w - 1 - lim)
+        i = np.clip(i, lim, grid.h - 1 - lim)
+        base = i * grid.w + j                                   # (n,)
+        sc = grid.flat[base[None, :] + off_flat[:, None]].sum(axis=1)   # (m,)
+        k = np.argpartition(-sc, min(top, sc.size) - 1)[:top]
+        best_scores.append(sc[k])
+        best_idx.append(np.stack([np.full(k.size, ti), k], axis=1))
+    scores = np.concatenate(best_scores)
+    idx = np.concatenate(best_idx)
+    order = np.argsort(-scores)[:top]
+    out = []
+    for o in order:
+        ti, k = idx[o]
+        dy, dx = oy.ravel()[k], ox.ravel()[k]
+        out.append([cx + dx * grid.res, cy + dy * grid.res, ths[ti]])
+    return np.array(out).reshape(-1, 3), scores[order]

@@ -1,0 +1,407 @@
+"""2D laser SLAM with likelihood-field scan matching and a robust pose graph.
+
+The algorithm, one step per method of :class:`LaserSLAM`::
+
+    for each scan:
+        predict      pose = previous pose (+) odometry increment
+        match        refine it against the local map (likelihood field of the last keyframes)
+        if moved far enough since the last keyframe:
+            add_keyframe        node + BetweenFactorPose2 from the matched relative pose,
+                                covariance = inverse Gauss-Newton Hessian of the tempered NLL
+            close_loops         correlative search (x, y, theta lattice, vectorised) of the
+                                keyframe against submaps of older keyframes nearby, refined by
+                                LM on the likelihood field, accepted by its inlier fraction;
+                                added as a BetweenFactorPose2 whose noise is a Gaussian-uniform
+                                *mixture* (factors.mixture via mEstimator.Custom), so a false
+                                closure is down-weighted to zero inside the optimisation
+            optimise            slam.optimize (gtsam LM on built-in factors), graduated: the
+                                mixture's inlier sigma shrinks 30x -> 1x so that true closures
+                                with large initial error still pull (graduated non-convexity)
+            rebuild_local_map
+    scan poses = optimised keyframe (+) matched offset of the scan from its keyframe
+    occupancy grid (factors.grid) from the optimised keyframe poses
+
+Scan matching = the scan-to-map factor of ``factors.scan`` (same maths, driven by a 3x3 numpy
+LM instead of a gtsam graph, see ``factors.scan.refine``); the pose graph holds only built-in
+gtsam factors, so gtsam's C++ LM runs it (no CustomFactor Values-copy trap).
+"""
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gtsam
+import numpy as np
+
+from factors.fields import DistanceField
+from factors.mixture import gaussian_uniform
+from factors.scan import (EndPointResidual, ScanToMap, ScoreGrid, correlative_search, refine,
+                          scan_points)
+from slam.datasets.carmen import LaserScan
+from slam.optimize import optimize
+
+X = gtsam.symbol_shorthand.X
+
+
+@dataclass
+class LaserConfig:
+    kf_distance: float = 0.25         # new keyframe after this translation (m) ...
+    kf_angle: float = 0.25            # ... or this rotation (rad)
+    resolution: float = 0.025         # likelihood-field cell (m)
+    sigma: float = 0.05               # end-point hit sigma (m)
+    z_hit: float = 0.9
+    max_dist: float = 0.5             # distance field clamp (m)
+    usable_range: float = 20.0        # beams beyond this are ignored (m)
+    beams: int = 180                  # beams per scan used for matching (subsampled to this)
+    alpha: float = 0.1                # tempering of the beam product for the covariances
+    local_keyframes: int = 12         # local map = last N keyframes
+    local_radius: float = 12.0        # ... cropped to this radius around the robot (m)
+    # loop closing
+    loop_radius: float = 4.0          # candidates within this distance of the current estimate
+    loop_min_gap: int = 30            # ... and at least this many keyframes older
+    loop_every: int = 2               # try closing every k-th keyframe
+    loop_candidates: int = 2          # at most this many candidate submaps per try
+    loop_submap: int = 4              # submap = candidate keyframe +- this many keyframes
+    loop_window_xy: float = 1.2       # correlative search window (m, half width)
+    loop_window_th: float = 0.35      # (rad, half width)
+    loop_step_th: float = 0.015
+    loop_coarse_res: float = 0.08     # coarse score grid cell (m)
+    loop_coarse_sigma: float = 0.12
+    loop_min_inliers: float = 0.75    # accept a closure if mean inlier responsibility >= this
+    loop_w_inlier: float = 0.8        # mixture weight of the closure's inlier component
+    loop_outlier_density: float = 1e-3
+    min_sigma_xy: float = 0.01        # floors of edge standard deviations (m, rad)
+    min_sigma_th: float = 0.005
+    optimise_every: int = 10          # re-optimise at most every k keyframes (and at the end)
+    final_iterations: int = 100
+    map_resolution: float = 0.05
+    odometry: str = "flaser"          # "flaser": pose fields of the laser lines; "odom": ODOM lines
+    progress: bool = True
+
+
+@dataclass
+class LoopClosure:
+    kf_from: int
+    kf_to: int
+    relative: np.ndarray      # (3,)
+    inliers: float
+    weight: float = 1.0       # final mixture responsibility of the inlier component
+
+
+@dataclass
+class LaserResult:
+    stamps: list[str]
+    poses: np.ndarray                 # (N, 3) every scan
+    odometry: np.ndarray              # (N, 3) raw odometry of every scan
+    keyframes: list[int]              # scan index of every keyframe
+    keyframe_poses: np.ndarray        # (K, 3)
+    loop_closures: list[LoopClosure]
+    seconds: float
+    optimize_iterations: int = 0
+    graph: gtsam.NonlinearFactorGraph | None = None
+    values: gtsam.Values | None = None
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def accepted_closures(self) -> int:
+        return sum(1 for c in self.loop_closures if c.weight > 0.5)
+
+    def trajectory(self) -> dict[str, np.ndarray]:
+        return {s: p for s, p in zip(self.stamps, self.poses)}
+
+
+# ---------------------------------------------------------------------- small SE(2) helpers
+def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a[2]), np.sin(a[2])
+    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], _wrap(a[2] + b[2])])
+
+
+def _between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a[2]), np.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy, _wrap(b[2] - a[2])])
+
+
+def _wrap(t):
+    return (t + np.pi) % (2 * np.pi) - np.pi
+
+
+def _transform(p: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    c, s = np.cos(p[2]), np.sin(p[2])
+    return np.stack([c * pts[:, 0] - s * pts[:, 1] + p[0], s * pts[:, 0] + c * pts[:, 1] + p[1]], axis=1)
+
+
+def _pose2(p: np.ndarray) -> gtsam.Pose2:
+    return gtsam.Pose2(float(p[0]), float(p[1]), float(p[2]))
+
+
+def _vec(p: gtsam.Pose2) -> np.ndarray:
+    return np.array([p.x(), p.y(), p.theta()])
+
+
+def mixture_noise(base: gtsam.noiseModel.Base, w_inlier: float, outlier_density: float,
+                  scale: float = 1.0) -> gtsam.noiseModel.Base:
+    """Gaussian-uniform mixture on the whitened residual norm r as a robust noise model.
+
+    loss(r) = -log p(r) + log p(0) with p(r) = w N(r; 0, scale^2) + (1 - w) u
+    (factors.mixture.gaussian_uniform, i.e. log_mixture); IRLS weight = gamma(r) / scale^2,
+    gamma = the inlier responsibility. ``scale`` > 1 widens the inlier component (graduated
+    optimisation).
+    """
+    lp0 = float(gaussian_uniform(np.zeros(1), scale, w_inlier, outlier_density)[0][0])
+
+    def weight(r: float) -> float:
+        return float(gaussian_uniform(np.array([r]), scale, w_inlier, outlier_density)[1][0]) / scale ** 2
+
+    def loss(r: float) -> float:
+        return lp0 - float(gaussian_uniform(np.array([r]), scale, w_inlier, outlier_density)[0][0])
+
+    est = gtsam.noiseModel.mEstimator.Custom(weight, loss, gtsam.noiseModel.mEstimator.Base.ReweightScheme.Block,
+                                              "gaussian_uniform")
+    return gtsam.noiseModel.Robust.Create(est, base)
+
+
+def odometry_at_scans(scans: list[LaserScan], odom_times: np.ndarray | None = None,
+                      odom_poses: np.ndarray | None = None, mode: str = "flaser") -> np.ndarray:
+    """(N, 3) odometry pose of every scan: the laser line's own pose fields, or the ODOM lines
+    linearly interpolated at the scan times (``mode="odom"``, for corrected logs)."""
+    if mode == "flaser":
+        return np.array([s.pose for s in scans]).reshape(-1, 3)
+    if mode != "odom":
+        raise ValueError(f"odometry: must be 'flaser' or 'odom', got {mode!r}")
+    if odom_times is None or odom_poses is None or len(odom_times) < 2:
+        raise ValueError("odometry='odom' needs at least two ODOM lines in the log")
+    t = np.array([s.time for s in scans])
+    th = np.unwrap(odom_poses[:, 2])
+    out = np.stack([np.interp(t, odom_times, odom_poses[:, 0]), np.interp(t, odom_times, odom_poses[:, 1]),
+                    _wrap(np.interp(t, odom_times, th))], axis=1)
+    return out
+
+
+class LaserSLAM:
+    """Incremental front end (scan-to-local-map) + loop closing + robust pose graph."""
+
+    def __init__(self, config: LaserConfig | None = None) -> None:
+        self.cfg = config or LaserConfig()
+        c = self.cfg
+        self.res_fine = EndPointResidual.make(c.sigma, c.z_hit, c.max_dist, 1e3, c.alpha)
+        self.res_coarse = EndPointResidual.make(c.loop_coarse_sigma, c.z_hit, c.max_dist, 1e3, 1.0)
+        self.graph = gtsam.NonlinearFactorGraph()
+        self.values = gtsam.Values()
+        self.kf_scan: list[int] = []          # scan index of each keyframe
+        self.kf_pose: list[np.ndarray] = []   # current estimate of each keyframe
+        self.kf_points: list[np.ndarray] = [] # robot-frame end points (full density)
+        self.scan_kf: list[int] = []          # reference keyframe of each scan
+        self.scan_rel: list[np.ndarray] = []  # pose of the scan in its keyframe's frame
+        self.closures: list[LoopClosure] = []
+        self._closure_factors: list[int] = []
+        self.local: ScanToMap | None = None
+        self._submaps: dict[int, tuple] = {}
+        self.opt_iterations = 0
+        self.stats = {"match_s": 0.0, "local_map_s": 0.0, "loop_s": 0.0, "optimise_s": 0.0,
+                      "loop_tries": 0, "optimise_calls": 0}
+
+    # ------------------------------------------------------------------ steps
+    def points(self, scan: LaserScan, dense: bool = False) -> np.ndarray:
+        n = scan.ranges.size
+        sub = 1 if dense else max(1, n // self.cfg.beams)
+        mr = min(scan.max_range, self.cfg.usable_range)
+        return scan_points(scan.ranges, scan.angles, max_range=mr, min_range=0.05, subsample=sub)
+
+    def match(self, pts: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t0 = time.perf_counter()
+        core = ScanToMap(self.local.field, pts, self.res_fine)
+        m = refine(core, guess, iterations=15)
+        self.stats["match_s"] += time.perf_counter() - t0
+        return m.pose, m.covariance
+
+    def rebuild_local_map(self, around: np.ndarray) -> None:
+        t0 = time.perf_counter()
+        c = self.cfg
+        k0 = max(0, len(self.kf_pose) - c.local_keyframes)
+        pts = np.concatenate([_transform(self.kf_pose[k], self.kf_points[k]) for k in range(k0, len(self.kf_pose))])
+        near = np.hypot(pts[:, 0] - around[0], pts[:, 1] - around[1]) < c.local_radius
+        if near.sum() >= 10:
+            pts = pts[near]
+        f = DistanceField.from_points(pts, c.resolution, margin=c.max_dist, max_dist=c.max_dist)
+        self.local = ScanToMap(f, np.zeros((1, 2)), self.res_fine)
+        self.stats["local_map_s"] += time.perf_counter() - t0
+
+    def _edge_noise(self, cov: np.ndarray) -> gtsam.noiseModel.Base:
+        c = self.cfg
+        cov = 0.5 * (cov + cov.T) + np.diag([c.min_sigma_xy ** 2, c.min_sigma_xy ** 2, c.min_sigma_th ** 2])
+        return gtsam.noiseModel.Gaussian.Covariance(cov)
+
+    def add_keyframe(self, scan_index: int, pose: np.ndarray, dense_pts: np.ndarray, cov: np.ndarray | None) -> int:
+        k = len(self.kf_pose)
+        self.kf_scan.append(scan_index)
+        self.kf_pose.append(pose.copy())
+        self.kf_points.append(dense_pts)
+        self.values.insert(X(k), _pose2(pose))
+        if k == 0:
+            self.graph.add(gtsam.PriorFactorPose2(X(0), _pose2(pose), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)))
+        else:
+            rel = _between(self.kf_pose[k - 1], pose)
+            self.graph.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), _pose2(rel), self._edge_noise(cov)))
+        return k
+
+    def _submap(self, k: int):
+        """Likelihood field (fine) and score grid (coarse) of keyframes k +- loop_submap, in k's frame."""
+        if k in self._submaps:
+            return self._submaps[k]
+        c = self.cfg
+        lo, hi = max(0, k - c.loop_submap), min(len(self.kf_pose) - c.loop_min_gap // 2, k + c.loop_submap + 1)
+        hi = max(hi, k + 1)
+        pts = np.concatenate([_transform(_between(self.kf_pose[k], self.kf_pose[j]), self.kf_points[j])
+                              for j in range(lo, hi)])
+        fine = DistanceField.from_points(pts, c.resolution, margin=c.max_dist, max_dist=c.max_dist)
+        pad = int(np.ceil(c.loop_window_xy / c.loop_coarse_res)) + 2
+        coarse_field = DistanceField.from_points(pts, c.loop_coarse_res, margin=c.max_dist, max_dist=c.max_dist)
+        grid = ScoreGrid(coarse_field, self.res_coarse.model, pad=pad)
+        if len(self._submaps) > 400:
+            self._submaps.pop(next(iter(self._submaps)))
+        self._submaps[k] = (fine, grid)
+        return fine, grid
+
+    def close_loops(self, k: int) -> int:
+        """Search older keyframes near keyframe k; add accepted closures. Returns how many."""
+        c = self.cfg
+        if k < c.loop_min_gap or k % c.loop_every:
+            return 0
+        t0 = time.perf_counter()
+        P = np.array(self.kf_pose[: k - c.loop_min_gap + 1])
+        d = np.hypot(P[:, 0] - self.kf_pose[k][0], P[:, 1] - self.kf_pose[k][1])
+        order = np.argsort(d)
+        chosen: list[int] = []
+        for j in order:
+            if d[j] > c.loop_radius or len(chosen) >= c.loop_candidates:
+                break
+            if all(abs(int(j) - q) > 2 * c.loop_submap for q in chosen):
+                chosen.append(int(j))
+        added = 0
+        pts = self.points(self._scans[self.kf_scan[k]])
+        for j in chosen:
+            self.stats["loop_tries"] += 1
+            fine, grid = self._submap(j)
+            guess = _between(self.kf_pose[j], self.kf_pose[k])
+            coarse_pts = pts[:: max(1, pts.shape[0] // 60)]
+            cands, _ = correlative_search(grid, coarse_pts, guess, window_xy=c.loop_window_xy,
+                                          window_th=c.loop_window_th, step_th=c.loop_step_th, top=3)
+            core = ScanToMap(fine, pts, self.res_fine)
+            best = None
+            for cand in cands:
+                m = refine(core, cand, iterations=20)
+                if best is None or m.nll < best.nll:
+                    best = m
+            if best is None or best.inlier_fraction < c.loop_min_inliers:
+                continue
+            self.closures.append(LoopClosure(j, k, best.pose, best.inlier_fraction))
+            self._closure_cov = getattr(self, "_closure_cov", [])
+            self._closure_cov.append(best.covariance)
+            added += 1
+        self.stats["loop_s"] += time.perf_counter() - t0
+        return added
+
+    def _graph_with_closures(self, scale: float) -> gtsam.NonlinearFactorGraph:
+        c = self.cfg
+        g = gtsam.NonlinearFactorGraph(self.graph)
+        for lc, cov in zip(self.closures, self._closure_cov):
+            base = self._edge_noise(cov)
+            g.add(gtsam.BetweenFactorPose2(X(lc.kf_from), X(lc.kf_to), _pose2(lc.relative),
+                                           mixture_noise(base, c.loop_w_inlier, c.loop_outlier_density, scale)))
+        return g
+
+    def optimise(self, final: bool = False) -> None:
+        """Graduated robust optimisation: mixture inlier scale 30 -> 10 -> 3 -> 1."""
+        t0 = time.perf_counter()
+        vals = gtsam.Values(self.values)
+        scales = (30.0, 10.0, 3.0, 1.0) if self.closures else (1.0,)
+        for s in scales:
+            res = optimize(self._graph_with_closures(s), vals, "lm",
+                           max_iterations=self.cfg.final_iterations if final else 30, rel_tol=1e-6, abs_tol=1e-6)
+            vals = res.values
+            self.opt_iterations += res.iterations
+        self.values = vals
+        self.kf_pose = [_vec(vals.atPose2(X(k))) for k in range(len(self.kf_pose))]
+        self._update_closure_weights()
+        self.stats["optimise_s"] += time.perf_counter() - t0
+        self.stats["optimise_calls"] += 1
+
+    def _update_closure_weights(self) -> None:
+        c = self.cfg
+        for lc, cov in zip(self.closures, self._closure_cov):
+            base = self._edge_noise(cov)
+            f = gtsam.BetweenFactorPose2(X(lc.kf_from), X(lc.kf_to), _pose2(lc.relative), base)
+            r = float(np.sqrt(2.0 * f.error(self.values)))
+            lc.weight = float(gaussian_uniform(np.array([r]), 1.0, c.loop_w_inlier, c.loop_outlier_density)[1][0])
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, scans: list[LaserScan], odometry: np.ndarray | None = None) -> LaserResult:
+        t_start = time.perf_counter()
+        c = self.cfg
+        if not scans:
+            raise ValueError("scans: the log holds no laser scan")
+        self._scans = scans
+        self._closure_cov = []
+        odo = odometry_at_scans(scans) if odometry is None else np.asarray(odometry, dtype=float)
+        if odo.shape != (len(scans), 3):
+            raise ValueError(f"odometry: expected shape {(len(scans), 3)}, got {odo.shape}")
+        it = range(len(scans))
+        if c.progress:
+            from tqdm import tqdm
+            it = tqdm(it, desc="laser slam", unit="scan", file=sys.stderr, mininterval=1.0)
+        pose = odo[0].copy()
+        last_kf_pose = None
+        since_opt = pending = 0
+        for i in it:
+            scan = scans[i]
+            if i > 0:
+                pose = _compose(pose, _between(odo[i - 1], odo[i]))          # predict
+            pts = self.points(scan)
+            cov = None
+            if self.local is not None and pts.shape[0] >= 10:
+                pose, cov = self.match(pts, pose)                            # match
+            moved = last_kf_pose is None or (
+                np.hypot(*(pose[:2] - last_kf_pose[:2])) > c.kf_distance or abs(_wrap(pose[2] - last_kf_pose[2])) > c.kf_angle)
+            if moved and (pts.shape[0] >= 10 or last_kf_pose is None):
+                k = self.add_keyframe(i, pose, self.points(scan, dense=True), cov if cov is not None else np.eye(3) * 1e-2)
+                last_kf_pose = pose.copy()
+                since_opt += 1
+                pending += self.close_loops(k)
+                if pending and since_opt >= c.optimise_every:
+                    self.optimise()
+                    since_opt = pending = 0
+                    pose = self.kf_pose[k].copy()
+                    last_kf_pose = pose.copy()
+                self.rebuild_local_map(pose)
+            k_ref = len(self.kf_pose) - 1
+            self.scan_kf.append(k_ref)
+            self.scan_rel.append(_between(self.kf_pose[k_ref], pose))
+        self.optimise(final=True)
+        kp = np.array(self.kf_pose)
+        poses = np.array([_compose(kp[k], r) for k, r in zip(self.scan_kf, self.scan_rel)])
+        return LaserResult(stamps=[s.stamp for s in scans], poses=poses, odometry=odo, keyframes=list(self.kf_scan),
+                           keyframe_poses=kp, loop_closures=self.closures, seconds=time.perf_counter() - t_start,
+                           optimize_iterations=self.opt_iterations, graph=self._graph_with_closures(1.0),
+                           values=self.values, stats=dict(self.stats))
+
+
+def run_laser_slam(scans: list[LaserScan], config: LaserConfig | None = None,
+                   odometry: np.ndarray | None = None) -> LaserResult:
+    """Run the whole pipeline on a list of scans (see the module docstring)."""
+    return LaserSLAM(config).run(scans, odometry)
+
+
+def build_map(result: LaserResult, scans: list[LaserScan], resolution: float = 0.05, progress: bool = True,
+              usable_range: float = 20.0):
+    """Occupancy grid (factors.grid, log-odds) from the optimised keyframe poses."""
+    from factors.grid import OccupancyGrid
+    idx = result.keyframes
+    poses = result.poses[idx]
+    rmax = min(usable_range, min(scans[i].max_range for i in idx))
+    ranges = [np.where(scans[i].ranges >= scans[i].max_range, rmax + 1.0, np.minimum(scans[i].ranges, rmax + 1.0))
+              for i in idx]
+    return OccupancyGrid.from_scans(poses, ranges, [scans[i].angles for i in idx], rmax, resolution,
+                                    progress=progress)
