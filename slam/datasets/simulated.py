@@ -420,10 +420,10 @@ def simulate_landmarks(seed: int = 0, world: LandmarkWorld | None = None,
                        n_steps: int = 200, model=None) -> SimulatedLandmarks:
     """Range/bearing detections of every landmark within ``range_max`` and ``fov``.
 
-    If ``model`` (an object with ``rvs(r_true, b_true, random_state=)`` returning (r, b)) is
-    given, readings are drawn from it; otherwise from ``factors.detection`` when it provides
-    such a model, else from independent Gaussians N(r, sigma_range^2), N(b, sigma_bearing^2)
-    with the bearing wrapped (``sampler`` records which).
+    Readings are drawn from ``model`` (an object with ``rvs(z_exp (K, 2), random_state=)``
+    returning (K, 2) range/bearing), by default ``factors.detection.Detection2D(sigma_range,
+    sigma_bearing)`` (Thrun et al. table 6.4: truncated-normal range, wrapped-normal bearing).
+    ``sampler`` records which model drew them.
     """
     rng = np.random.default_rng(seed)
     world = landmark_world(seed, 30, 20.0) if world is None else world
@@ -441,15 +441,16 @@ def simulate_landmarks(seed: int = 0, world: LandmarkWorld | None = None,
     seen = (r_true <= range_max) & (np.abs(b_true) <= fov / 2)
     pi, li = np.nonzero(seen)
     r0, b0 = r_true[pi, li], b_true[pi, li]
-    sampler = "gaussian"
     if model is None:
         model = _detection_model(sigma_range, sigma_bearing)
     if model is not None:
-        r, b = model.rvs(r0, b0, random_state=rng)
+        z = np.asarray(model.rvs(np.stack([r0, b0], axis=-1), random_state=rng), dtype=float)
+        r, b = z[:, 0], z[:, 1]
         sampler = type(model).__name__
-    else:
+    else:  # factors.detection missing: independent Gaussians, range folded to >= 0
         r = np.abs(r0 + rng.normal(0.0, sigma_range, r0.shape))
         b = b0 + rng.normal(0.0, sigma_bearing, b0.shape)
+        sampler = "gaussian"
     true, noisy = odometry(poses, odometry_sigma, seed=int(rng.integers(2 ** 31)))
     return SimulatedLandmarks(poses, noisy, L, pi, li, np.asarray(r, float),
                               wrap_angle(np.asarray(b, float)), sigma_range, sigma_bearing,
@@ -457,16 +458,9 @@ def simulate_landmarks(seed: int = 0, world: LandmarkWorld | None = None,
 
 
 def _detection_model(sigma_range: float, sigma_bearing: float):
-    """H3's landmark detection density (factors.detection) if it offers rvs(r, b); else None."""
+    """H3's landmark detection density factors.detection.Detection2D (table 6.4) if present."""
     try:
-        from factors import detection
+        from factors.detection import Detection2D
     except ImportError:
         return None
-    cls = getattr(detection, "RangeBearingModel", None) or getattr(detection, "DetectionModel", None)
-    if cls is None:
-        return None
-    try:
-        m = cls(sigma_range=sigma_range, sigma_bearing=sigma_bearing)
-    except TypeError:
-        return None
-    return m if hasattr(m, "rvs") else None
+    return Detection2D(sigma_range=sigma_range, sigma_bearing=sigma_bearing)
