@@ -272,7 +272,7 @@ class BeamMixture:
     # ---------------------------------------------------------------- learning
     @classmethod
     def fit(cls, z, z_exp, range_max, *, groups=None, init=None, tol: float = 1e-6,
-            max_iter: int = 200, max_width: float = 0.05) -> "BeamFit":
+            max_iter: int = 200, max_width: float = 0.05, accelerate: bool = True) -> "BeamFit":
         """EM learning of the intrinsic parameters (Thrun et al. table 6.2,
         learn_intrinsic_parameters), one parameter set per distinct value of ``groups``.
 
@@ -280,7 +280,10 @@ class BeamMixture:
         and lambda_short maximise the expected log-likelihood *with* the truncation normalisers
         (the textbook closed forms sigma^2 = sum e (z - z*)^2 / sum e, lambda = sum e / sum e z are
         the starting point, then fixed-point / Newton steps on the exact stationarity equations).
-        Stops when the change of the mean log-likelihood per reading is below ``tol``.
+        Stops when the change of the mean log-likelihood per reading between successive iterates
+        is below ``tol``. ``accelerate`` (default) extrapolates the EM iterates by SQUAREM
+        (Varadhan & Roland 2008), accepting a step only if it raises the likelihood; EM alone
+        converges slowly on the short/rand split. ``n_iter`` counts E-steps.
         """
         R = positive_scalar("range_max", range_max)
         width = positive_scalar("max_width", max_width)
@@ -305,7 +308,7 @@ class BeamMixture:
             labels, g = np.unique(groups, return_inverse=True)
             g = g.astype(np.intp).ravel()
             G = len(labels)
-        return _em(z, c, R, width, g, G, labels, init, float(tol), int(max_iter))
+        return _em(z, c, R, width, g, G, labels, init, float(tol), int(max_iter), bool(accelerate))
 
 
 @dataclass
@@ -386,29 +389,24 @@ def _estep(z, c, r2, sig, lam, W, R, width, g, G, e_hit, e_short):
     return ll, S, Sr2
 
 
-def _em(z, c, R, width, g, G, labels, init, tol, max_iter) -> BeamFit:
+def _em(z, c, R, width, g, G, labels, init, tol, max_iter, accelerate=True) -> BeamFit:
     n = z.size
-    W, sig, lam = _init_params(z, c, R, g, G, init)
     counts = _gsum(np.ones(n), g, G)
     r2 = (z - c) ** 2
     short_idx = np.flatnonzero((z <= c) & (c > 0))
     z_s, c_s = z[short_idx], c[short_idx]
     g_s = None if g is None else g[short_idx]
     e_hit, e_short = np.empty(n), np.empty(n)
-    hist: list[float] = []
-    converged = False
     sig_min = 1e-9 * R
-    it = 0
-    for it in range(1, max_iter + 1):
+
+    def F(p):
+        """One EM iteration: (log-likelihood at p, M-step parameters)."""
+        W, sig, lam = p
         # ---- E-step
         ll, S, Sr2 = _estep(z, c, r2, sig, lam, W, R, width, g, G, e_hit, e_short)
-        hist.append(ll)
-        if len(hist) > 1 and abs(hist[-1] - hist[-2]) < tol * n:
-            converged = True
-            break
         # ---- M-step: weights
         W = S / counts[:, None]
-    # ---- sigma_hit: textbook weighted variance, then fixed point of the truncated stationarity
+        # ---- sigma_hit: textbook weighted variance, then fixed point of the truncated stationarity
         #      sigma^2 = sum e r^2 / sum e (1 + (a phi(a) - b phi(b)) / Z)
         Sh = S[:, 0]
         ok = Sh > 0
@@ -423,7 +421,6 @@ def _em(z, c, R, width, g, G, labels, init, tol, max_iter) -> BeamFit:
             den = Sh + _gsum(e_b * corr, g_b, G)
             good = ok & (den > 0)
             new_sig[good] = np.sqrt(np.maximum(Sr2[good] / den[good], sig_min ** 2))
-        sig = new_sig
         # ---- lambda_short: Newton on the concave expected log-likelihood of the truncated
         #      exponential, h(l) = S/l - sum e z - sum e c / (e^{l c} - 1) = 0
         e_s = e_short[short_idx]
@@ -441,9 +438,66 @@ def _em(z, c, R, width, g, G, labels, init, tol, max_iter) -> BeamFit:
                 step = np.where(okl & (dh < 0) & np.isfinite(h) & np.isfinite(dh), h / dh, 0.0)
             cand = new_lam - step
             new_lam = np.where(cand > 0, cand, 0.5 * new_lam)
-        lam = np.clip(new_lam, 1e-9 / R, 1e9 / R)
-    if not converged:  # final log-likelihood of the parameters returned
-        hist.append(_estep(z, c, r2, sig, lam, W, R, width, g, G, e_hit, e_short)[0])
+        return ll, (W, new_sig, np.clip(new_lam, 1e-9 / R, 1e9 / R))
+
+    # SQUAREM (Varadhan & Roland 2008) on (log weights, log sigma, log lambda): two EM steps,
+    # an extrapolated point, accepted only if it beats the plain EM step (so the likelihood
+    # never decreases). accelerate=False is the plain EM of table 6.2.
+    def T(p):
+        W, sig, lam = p
+        return np.concatenate([np.log(np.maximum(W, 1e-300)).ravel(), np.log(sig), np.log(lam)])
+
+    def Tinv(v):
+        W = np.exp(v[:4 * G].reshape(G, 4))
+        W /= W.sum(axis=1, keepdims=True)
+        return W, np.exp(v[4 * G:5 * G]), np.exp(v[5 * G:])
+
+    p0 = _init_params(z, c, R, g, G, init)
+    hist: list[float] = []
+    converged = False
+    it = 1
+    ll0, p1 = F(p0)
+    hist.append(ll0)
+    p = p1
+    while it < max_iter:
+        ll1, p2 = F(p1)
+        it += 1
+        if abs(ll1 - ll0) < tol * n:
+            converged, p = True, p1
+            hist.append(ll1)
+            break
+        hist.append(ll1)
+        nxt = None
+        if accelerate and it < max_iter:
+            r = T(p1) - T(p0)
+            v = T(p2) - T(p1) - r
+            nv = float(np.linalg.norm(v))
+            if nv > 0 and np.isfinite(nv):
+                alpha = min(-float(np.linalg.norm(r)) / nv, -1.0)
+                with np.errstate(over="ignore", invalid="ignore"):
+                    q = Tinv(T(p0) - 2.0 * alpha * r + alpha * alpha * v)
+                if all(np.isfinite(x).all() for x in q):
+                    llq, q1 = F(q)
+                    it += 1
+                    if np.isfinite(llq) and llq >= ll1:
+                        nxt = (llq, q, q1)
+        if nxt is None:  # plain EM: p2 is the next iterate
+            if it >= max_iter:
+                p = p2
+                break
+            ll2, p3 = F(p2)
+            it += 1
+            nxt = (ll2, p2, p3)
+        llx, px, px1 = nxt
+        hist.append(llx)
+        if abs(llx - hist[-2]) < tol * n:
+            converged, p = True, px
+            break
+        ll0, p0, p1 = llx, px, px1
+        p = p1
+    if not converged:  # log-likelihood of the parameters returned
+        hist.append(_estep(z, c, r2, *p[1:], p[0], R, width, g, G, e_hit, e_short)[0])
+    W, sig, lam = p
 
     def make(k: int) -> BeamMixture:
         w = W[k] / W[k].sum()
