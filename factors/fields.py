@@ -26,7 +26,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.special import ndtr, ndtri
 
-from factors.mixture import log_mixture, log_normal
+from factors.mixture import log_mixture
 from factors.validate import as_finite, mixture_weights, positive_scalar, same_length
 
 _CHUNK = 1 << 16  # points per block in interpolate(): keeps temporaries in cache
@@ -160,18 +160,32 @@ class DistanceField:
         grad = np.empty((n, 2))
         for s in range(0, n, _CHUNK):
             e = min(s + _CHUNK, n)
-            self._interp_block(pts[s:e], dist[s:e], grad[s:e])
+            self._interp_block(pts[s:e, 0], pts[s:e, 1], dist[s:e], grad[s:e, 0], grad[s:e, 1])
         return dist, grad
 
-    def _interp_block(self, pts: np.ndarray, dist: np.ndarray, grad: np.ndarray) -> None:
+    def interpolate_xy(self, px: np.ndarray, py: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`interpolate` for separate coordinate arrays, without checks:
+        returns contiguous (d, dd/dx, dd/dy). The hot path of the scan factors."""
+        n = px.shape[0]
+        dist = np.empty(n)
+        gx = np.empty(n)
+        gy = np.empty(n)
+        for s in range(0, n, _CHUNK):
+            e = min(s + _CHUNK, n)
+            self._interp_block(px[s:e], py[s:e], dist[s:e], gx[s:e], gy[s:e])
+        return dist, gx, gy
+
+    def _interp_block(self, px: np.ndarray, py: np.ndarray, dist: np.ndarray,
+                      gx: np.ndarray, gy: np.ndarray) -> None:
         h, w = self.shape
         inv = self._inv_res
         # continuous coordinates in the padded grid whose centres sit at integers:
         # padded centre k <-> real cell k-1, so u = (x - ox)/res - 0.5 + 1
-        u = pts[:, 0] - self.origin[0]
+        u = px - self.origin[0]
         u *= inv
         u += 0.5
-        v = pts[:, 1] - self.origin[1]
+        v = py - self.origin[1]
         v *= inv
         v += 0.5
         inside = (u >= 0.5) & (u < w + 0.5) & (v >= 0.5) & (v < h + 0.5)
@@ -184,18 +198,17 @@ class DistanceField:
         idx = np.where(inside, idx, self._sentinel).astype(np.intp)
         c = np.take(self._coef, idx, axis=0)     # (n, 4) in one gather
         c0, c1, c2, c3 = c[:, 0], c[:, 1], c[:, 2], c[:, 3]
-        gx = c3 * v
+        np.multiply(c3, v, out=gx)
         gx += c1                                 # d f / d fu = c1 + c3 fv
-        gy = c3 * u
+        np.multiply(c3, u, out=gy)
         gy += c2                                 # d f / d fv = c2 + c3 fu
         # f = c0 + c1 fu + c2 fv + c3 fu fv = c0 + (c1 + c3 fv) fu + c2 fv
         np.multiply(gx, u, out=dist)
         dist += c0
-        dist += c2 * v
-        grad[:, 0] = gx
-        grad[:, 0] *= inv
-        grad[:, 1] = gy
-        grad[:, 1] *= inv
+        v *= c2
+        dist += v
+        gx *= inv
+        gy *= inv
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         """Interpolated distance only (see :meth:`interpolate`)."""
@@ -241,20 +254,30 @@ class EndPointModel:
         positive_scalar("max_dist", self.max_dist)
         positive_scalar("range_max", self.range_max)
         mixture_weights(("z_hit", "z_rand", "z_max"), (self.z_hit, self.z_rand, self.z_max))
+        s = self.sigma_hit
+        with np.errstate(divide="ignore"):
+            lw = np.log(np.array([self.z_hit, self.z_rand]))
+        const = -np.log(np.sqrt(2.0 * np.pi) * s)
+        if self.normalized:
+            const += np.log(2.0) - np.log(2.0 * ndtr(self.max_dist / s) - 1.0)
+        # cached constants of _log_parts (frozen dataclass: set once here)
+        object.__setattr__(self, "_lw", lw)
+        object.__setattr__(self, "_hit_const", float(const))
+        object.__setattr__(self, "_rand_log",
+                           float(-np.log(self.max_dist if self.normalized else self.range_max)))
 
     # component log-densities (K=2, ...) and log-weights
     def _log_parts(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         s = self.sigma_hit
-        with np.errstate(divide="ignore"):
-            lw = np.log(np.array([self.z_hit, self.z_rand]))
-        if self.normalized:
-            log_z = np.log(2.0 * ndtr(self.max_dist / s) - 1.0)
-            hit = log_normal(d, s) + np.log(2.0) - log_z
-            rand = np.full(d.shape, -np.log(self.max_dist))
-        else:
-            hit = log_normal(d, s)
-            rand = np.full(d.shape, -np.log(self.range_max))
-        return lw, np.stack([hit, rand])
+        lc = np.empty((2,) + d.shape)
+        # hit: log N(d; 0, s^2) [+ log 2 - log(2 Phi(max_dist/s) - 1) when normalised]
+        hit = lc[0, ...]                      # a view, also for 0-d d
+        np.multiply(d, d, out=hit)
+        hit *= -0.5 / (s * s)
+        hit += self._hit_const
+        lc[1] = self._rand_log
+        lw = self._lw
+        return lw, lc
 
     def logpdf_and_grad(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(log p(d), d log p / d d, gamma_hit) — the hit responsibility via factors.mixture.
@@ -333,6 +356,15 @@ def check_scan(ranges, angles, name: str = "ranges") -> tuple[np.ndarray, np.nda
     return r, a
 
 
+@dataclass(frozen=True)
+class PreparedScan:
+    """A validated scan: used end points in the robot frame as rows (x; y), shape (2, M),
+    and the number of max-range beams."""
+
+    local: np.ndarray
+    n_max: int
+
+
 class LikelihoodFieldModel:
     """A distance field plus an end-point density: the scan likelihood of Thrun et al. table 6.3."""
 
@@ -343,13 +375,58 @@ class LikelihoodFieldModel:
         self.field = field
         self.model = model
 
-    def _used(self, r: np.ndarray, a: np.ndarray, subsample: int):
+    def prepare(self, ranges, angles, *, subsample: int = 1,
+                sensor_offset=(0.0, 0.0, 0.0)) -> "PreparedScan":
+        """Validate a scan once and keep its used end points in the robot frame (M, 2).
+
+        Every ``subsample``-th beam is kept; max-range beams (z >= range_max) are dropped and
+        counted. Evaluating the same scan at many poses (an optimiser) then costs only a
+        rotation, the interpolation and the mixture per beam.
+        """
+        r, a = check_scan(ranges, angles)
         k = int(subsample)
         if k < 1:
             raise ValueError(f"subsample: must be an integer >= 1, got {subsample!r}")
-        r = r[::k]
-        a = a[::k]
-        return r, a, r < self.model.range_max
+        r, a = r[::k], a[::k]
+        used = r < self.model.range_max
+        local = endpoints((0.0, 0.0, 0.0), r[used], a[used], sensor_offset)
+        return PreparedScan(np.ascontiguousarray(local.T), int((~used).sum()))
+
+    def loglik_and_grad(self, pose, scan: "PreparedScan", *, alpha: float = 1.0,
+                        score_max_range: bool = False, grad: bool = True,
+                        frame: str = "world") -> tuple[float, np.ndarray | None]:
+        """Fast path of :meth:`scan_loglik_and_grad` for a :meth:`prepare`-d scan."""
+        alpha = positive_scalar("alpha", alpha)
+        if alpha > 1.0:
+            raise ValueError(f"alpha: tempering exponent must be in (0, 1], got {alpha}")
+        if frame not in ("world", "body"):
+            raise ValueError(f"frame: must be 'world' or 'body', got {frame!r}")
+        x, y, th = _pose3("pose", pose)
+        total = 0.0
+        if score_max_range and scan.n_max:
+            total = scan.n_max * np.log(self.model.z_max) if self.model.z_max > 0 else -np.inf
+        g = np.zeros(3)
+        c, s = np.cos(th), np.sin(th)
+        lx, ly = scan.local[0], scan.local[1]
+        for k in range(0, lx.shape[0], _CHUNK):               # blocks stay in cache
+            bx, by = lx[k:k + _CHUNK], ly[k:k + _CHUNK]
+            rx = c * bx
+            rx -= s * by                                        # (R(theta) l)_x
+            ry = s * bx
+            ry += c * by                                        # (R(theta) l)_y
+            d, gx, gy = self.field.interpolate_xy(rx + x, ry + y)
+            lp, dlp, _ = self.model.logpdf_and_grad(d)
+            total += float(lp.sum())
+            if grad:
+                gx *= dlp                                       # d log p / d end point
+                gy *= dlp
+                g[0] += gx.sum()
+                g[1] += gy.sum()
+                # d end point / d theta = perp(R l) = (-(R l)_y, (R l)_x)
+                g[2] += float(np.einsum("i,i->", gy, rx) - np.einsum("i,i->", gx, ry))  # no BLAS threads
+        if grad and frame == "body":
+            g[:2] = [c * g[0] + s * g[1], -s * g[0] + c * g[1]]
+        return alpha * total, (alpha * g if grad else None)
 
     def scan_loglik(self, pose, ranges, angles, *, subsample: int = 1, alpha: float = 1.0,
                     sensor_offset=(0.0, 0.0, 0.0), score_max_range: bool = False) -> float:
@@ -377,28 +454,6 @@ class LikelihoodFieldModel:
             raise ValueError(f"alpha: tempering exponent must be in (0, 1], got {alpha}")
         if frame not in ("world", "body"):
             raise ValueError(f"frame: must be 'world' or 'body', got {frame!r}")
-        r, a = check_scan(ranges, angles)
-        r, a, used = self._used(r, a, subsample)
-        x, y, th = _pose3("pose", pose)
-        n_max = int((~used).sum())
-        total = 0.0
-        if score_max_range and n_max:
-            if self.model.z_max <= 0:
-                total = -np.inf
-            else:
-                total = n_max * np.log(self.model.z_max)
-        g = np.zeros(3)
-        if used.any():
-            p = endpoints((x, y, th), r[used], a[used], sensor_offset)
-            d, gd = self.field.interpolate(p, check=False)
-            lp, dlp, _ = self.model.logpdf_and_grad(d)
-            total += float(lp.sum())
-            if grad:
-                w = dlp[:, None] * gd                     # d log p / d end point
-                g[:2] = w.sum(axis=0)
-                # d end point / d theta = perp(p - t) = (-(py - y), px - x)
-                g[2] = float(np.sum(-w[:, 0] * (p[:, 1] - y) + w[:, 1] * (p[:, 0] - x)))
-                if frame == "body":
-                    c, s = np.cos(th), np.sin(th)
-                    g[:2] = [c * g[0] + s * g[1], -s * g[0] + c * g[1]]
-        return alpha * total, (alpha * g if grad else None)
+        scan = self.prepare(ranges, angles, subsample=subsample, sensor_offset=sensor_offset)
+        return self.loglik_and_grad(pose, scan, alpha=alpha, score_max_range=score_max_range,
+                                    grad=grad, frame=frame)
