@@ -1,0 +1,312 @@
+"""Range, bearing and range-bearing landmark factors, 2D (Pose2/Point2) and 3D (Pose3/Point3).
+
+API
+---
+``range_factor_2d(pose_key, point_key, measured, noise, body_T_sensor=None)``
+``bearing_factor_2d(pose_key, point_key, measured, noise, body_T_sensor=None)``
+``bearing_range_factor_2d(pose_key, point_key, bearing, range, noise, body_T_sensor=None)``
+``range_factor_3d``, ``bearing_factor_3d`` (bearing: gtsam.Unit3 or a 3-vector direction),
+``bearing_range_factor_3d`` — same arguments, Pose3 / Point3 / Unit3.
+``beam_range_factor_2d(pose_key, point_key, beam_range, body_T_sensor=None)`` and ``..._3d``:
+    the exact beam-mixture range factor (factors.noise.BeamRange), whose error is
+    -log p(z | z*) + const for every z* (short readings' asymmetry included).
+``noise`` is any gtsam noise model or one of factors.noise (GaussianUniform, ScaleMixture,
+MaxMixture, BeamRange: anything with ``.model()``). Measured bearings are radians (or Rot2).
+
+Which factor you get
+--------------------
+Without ``body_T_sensor`` these are gtsam's own C++ expression factors (RangeFactor2D/3D,
+BearingFactor2D/3D, BearingRangeFactor2D/3D) carrying our noise model: C++ speed. A range
+factor with ``body_T_sensor`` is gtsam's RangeFactorWithTransform2D/3D. Bearing and
+bearing-range with ``body_T_sensor`` (no gtsam class exists) and the beam factors are
+``gtsam.CustomFactor``s with analytic Jacobians (chain rule over Pose.compose, Pose.bearing,
+Pose.range and Unit3.localCoordinates, all from gtsam): optimise graphs holding them with
+slam.optimize (its Python-driven loop avoids the CustomFactor Values-copy trap).
+
+Error conventions are gtsam's: bearing error = wrap(predicted - measured) (Rot2 Local), range
+error = predicted - measured, bearing-range = [bearing, range]; with a Gaussian noise model the
+error is 0.5 |whitened|^2 = -log of factors.detection.Detection2D's density + const (table 6.4).
+"""
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+
+from factors.detection import wrap_angle
+
+__all__ = ["as_noise_model", "range_factor_2d", "bearing_factor_2d", "bearing_range_factor_2d",
+           "range_factor_3d", "bearing_factor_3d", "bearing_range_factor_3d",
+           "beam_range_factor_2d", "beam_range_factor_3d"]
+
+
+def as_noise_model(noise, dim: int, name: str = "noise") -> gtsam.noiseModel.Base:
+    """A gtsam noise model of dimension ``dim`` from a gtsam model or one of factors.noise."""
+    if isinstance(noise, gtsam.noiseModel.Base):
+        m = noise
+    elif hasattr(noise, "model") and callable(noise.model):
+        m = noise.model()
+    else:
+        raise TypeError(f"{name}: expected a gtsam noise model or a factors.noise model, "
+                        f"got {type(noise).__name__}")
+    if m.dim() != dim:
+        raise ValueError(f"{name}: noise model has dimension {m.dim()}, this factor needs {dim}")
+    return m
+
+
+def _check_key(name: str, k) -> int:
+    if not isinstance(k, (int, np.integer)) or k < 0:
+        raise TypeError(f"{name}: expected a gtsam key (int >= 0), got {k!r}")
+    return int(k)
+
+
+def _range_value(name: str, r) -> float:
+    v = float(r)
+    if not math.isfinite(v) or v < 0:
+        raise ValueError(f"{name}: range must be a finite number >= 0, got {r!r}")
+    return v
+
+
+def _rot2(name: str, b) -> gtsam.Rot2:
+    if isinstance(b, gtsam.Rot2):
+        return b
+    v = float(b)
+    if not math.isfinite(v):
+        raise ValueError(f"{name}: bearing must be finite, got {b!r}")
+    return gtsam.Rot2(v)
+
+
+def _unit3(name: str, b) -> gtsam.Unit3:
+    if isinstance(b, gtsam.Unit3):
+        return b
+    v = np.asarray(b, dtype=float)
+    if v.shape != (3,) or not np.all(np.isfinite(v)) or np.linalg.norm(v) == 0:
+        raise ValueError(f"{name}: bearing must be a gtsam.Unit3 or a finite non-zero 3-vector, got {b!r}")
+    return gtsam.Unit3(v)
+
+
+def _pose(name: str, T, cls):
+    if T is None:
+        return None
+    if not isinstance(T, cls):
+        raise TypeError(f"{name}: expected gtsam.{cls.__name__}, got {type(T).__name__}")
+    return T
+
+
+# ------------------------------------------------------------------------------------------
+# CustomFactor plumbing (analytic Jacobians; shapes checked: a wrong shape segfaults gtsam)
+# ------------------------------------------------------------------------------------------
+def _sensor_2d(values, pose_key, T):
+    X = values.atPose2(pose_key)
+    if T is None:
+        return X, None
+    Hc = np.zeros((3, 3), order="F")
+    return X.compose(T, Hc, None), Hc
+
+
+def _sensor_3d(values, pose_key, T):
+    X = values.atPose3(pose_key)
+    if T is None:
+        return X, None
+    Hc = np.zeros((6, 6), order="F")
+    return X.compose(T, Hc, None), Hc
+
+
+def _chain(Hs: np.ndarray, Hc) -> np.ndarray:
+    return Hs if Hc is None else Hs @ Hc
+
+
+def _set_jacobians(H, J_pose: np.ndarray, J_point: np.ndarray, rows: int, pdim: int, ldim: int) -> None:
+    if J_pose.shape != (rows, pdim) or J_point.shape != (rows, ldim):
+        raise RuntimeError(f"internal: Jacobian shapes {J_pose.shape}, {J_point.shape} != "
+                           f"({rows}, {pdim}), ({rows}, {ldim})")
+    H[0] = J_pose
+    H[1] = J_point
+
+
+def _bearing_2d_error(meas: gtsam.Rot2, T):
+    def f(this, values, H):
+        kx, kl = this.keys()
+        S, Hc = _sensor_2d(values, kx, T)
+        l = values.atPoint2(kl)
+        Hs = np.zeros((1, 3), order="F")
+        Hl = np.zeros((1, 2), order="F")
+        b = S.bearing(l, Hs, Hl)
+        e = np.array([meas.between(b).theta()])
+        if H is not None:
+            _set_jacobians(H, _chain(Hs, Hc), Hl, 1, 3, 2)
+        return e
+    return f
+
+
+def _bearing_range_2d_error(meas_b: gtsam.Rot2, meas_r: float, T):
+    def f(this, values, H):
+        kx, kl = this.keys()
+        S, Hc = _sensor_2d(values, kx, T)
+        l = values.atPoint2(kl)
+        Hbs = np.zeros((1, 3), order="F")
+        Hbl = np.zeros((1, 2), order="F")
+        Hrs = np.zeros((1, 3), order="F")
+        Hrl = np.zeros((1, 2), order="F")
+        b = S.bearing(l, Hbs, Hbl)
+        r = S.range(l, Hrs, Hrl)
+        e = np.array([meas_b.between(b).theta(), r - meas_r])
+        if H is not None:
+            _set_jacobians(H, _chain(np.vstack([Hbs, Hrs]), Hc), np.vstack([Hbl, Hrl]), 2, 3, 2)
+        return e
+    return f
+
+
+def _bearing_3d_terms(S, l, meas: gtsam.Unit3):
+    Hs = np.zeros((2, 6), order="F")
+    Hl = np.zeros((2, 3), order="F")
+    u = S.bearing(l, Hs, Hl)
+    Hu = np.zeros((2, 2), order="F")
+    e = meas.localCoordinates(u, None, Hu)
+    return np.asarray(e).ravel(), Hu @ Hs, Hu @ Hl
+
+
+def _bearing_3d_error(meas: gtsam.Unit3, T):
+    def f(this, values, H):
+        kx, kl = this.keys()
+        S, Hc = _sensor_3d(values, kx, T)
+        l = values.atPoint3(kl)
+        e, Js, Jl = _bearing_3d_terms(S, l, meas)
+        if H is not None:
+            _set_jacobians(H, _chain(Js, Hc), Jl, 2, 6, 3)
+        return e
+    return f
+
+
+def _bearing_range_3d_error(meas_b: gtsam.Unit3, meas_r: float, T):
+    def f(this, values, H):
+        kx, kl = this.keys()
+        S, Hc = _sensor_3d(values, kx, T)
+        l = values.atPoint3(kl)
+        e, Js, Jl = _bearing_3d_terms(S, l, meas_b)
+        Hrs = np.zeros((1, 6), order="F")
+        Hrl = np.zeros((1, 3), order="F")
+        r = S.range(l, Hrs, Hrl)
+        if H is not None:
+            _set_jacobians(H, _chain(np.vstack([Js, Hrs]), Hc), np.vstack([Jl, Hrl]), 3, 6, 3)
+        return np.append(e, r - meas_r)
+    return f
+
+
+def _beam_error(beam_range, T, three_d: bool):
+    pdim, ldim = (6, 3) if three_d else (3, 2)
+
+    def f(this, values, H):
+        kx, kl = this.keys()
+        if three_d:
+            S, Hc = _sensor_3d(values, kx, T)
+            l = values.atPoint3(kl)
+        else:
+            S, Hc = _sensor_2d(values, kx, T)
+            l = values.atPoint2(kl)
+        Hs = np.zeros((1, pdim), order="F")
+        Hl = np.zeros((1, ldim), order="F")
+        r = S.range(l, Hs, Hl)
+        e, de = beam_range.whiten(r)
+        if H is not None:
+            _set_jacobians(H, de * _chain(Hs, Hc), de * Hl, 1, pdim, ldim)
+        return np.array([e])
+    return f
+
+
+# ------------------------------------------------------------------------------------------
+# 2D
+# ------------------------------------------------------------------------------------------
+def range_factor_2d(pose_key, point_key, measured, noise, body_T_sensor: gtsam.Pose2 | None = None):
+    """Range from a Pose2 (or its sensor at body_T_sensor) to a Point2: error = |l - t| - z."""
+    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
+    z = _range_value("measured", measured)
+    m = as_noise_model(noise, 1)
+    T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose2)
+    if T is None:
+        return gtsam.RangeFactor2D(kx, kl, z, m)
+    return gtsam.RangeFactorWithTransform2D(kx, kl, z, m, T)
+
+
+def bearing_factor_2d(pose_key, point_key, measured, noise, body_T_sensor: gtsam.Pose2 | None = None):
+    """Bearing (radians or Rot2) from a Pose2 to a Point2: error = wrap(predicted - measured)."""
+    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
+    b = _rot2("measured", measured)
+    m = as_noise_model(noise, 1)
+    T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose2)
+    if T is None:
+        return gtsam.BearingFactor2D(kx, kl, b, m)
+    return gtsam.CustomFactor(m, [kx, kl], _bearing_2d_error(b, T))
+
+
+def bearing_range_factor_2d(pose_key, point_key, bearing, range, noise,
+                            body_T_sensor: gtsam.Pose2 | None = None):
+    """Bearing and range (Thrun et al. table 6.4 measurement) from a Pose2 to a Point2."""
+    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
+    b = _rot2("bearing", bearing)
+    z = _range_value("range", range)
+    m = as_noise_model(noise, 2)
+    T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose2)
+    if T is None:
+        return gtsam.BearingRangeFactor2D(kx, kl, b, z, m)
+    return gtsam.CustomFactor(m, [kx, kl], _bearing_range_2d_error(b, z, T))
+
+
+def beam_range_factor_2d(pose_key, point_key, beam_range, body_T_sensor: gtsam.Pose2 | None = None):
+    """Exact beam-mixture range factor (factors.noise.BeamRange): 0.5 e^2 = -log p(z | z*) + c."""
+    from factors.noise import BeamRange
+    if not isinstance(beam_range, BeamRange):
+        raise TypeError(f"beam_range: expected factors.noise.BeamRange, got {type(beam_range).__name__}")
+    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
+    T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose2)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [kx, kl], _beam_error(beam_range, T, False))
+
+
+# ------------------------------------------------------------------------------------------
+# 3D
+# ------------------------------------------------------------------------------------------
+def range_factor_3d(pose_key, point_key, measured, noise, body_T_sensor: gtsam.Pose3 | None = None):
+    """Range from a Pose3 (or its sensor at body_T_sensor) to a Point3."""
+    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
+    z = _range_value("measured", measured)
+    m = as_noise_model(noise, 1)
+    T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose3)
+    if T is None:
+        return gtsam.RangeFactor3D(kx, kl, z, m)
+    return gtsam.RangeFactorWithTransform3D(kx, kl, z, m, T)
+
+
+def bearing_factor_3d(pose_key, point_key, measured, noise, body_T_sensor: gtsam.Pose3 | None = None):
+    """Bearing (Unit3 or a direction 3-vector, sensor frame) from a Pose3 to a Point3;
+    error = Unit3 localCoordinates(measured, predicted) (2-D)."""
+    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
+    b = _unit3("measured", measured)
+    m = as_noise_model(noise, 2)
+    T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose3)
+    if T is None:
+        return gtsam.BearingFactor3D(kx, kl, b, m)
+    return gtsam.CustomFactor(m, [kx, kl], _bearing_3d_error(b, T))
+
+
+def bearing_range_factor_3d(pose_key, point_key, bearing, range, noise,
+                            body_T_sensor: gtsam.Pose3 | None = None):
+    """Bearing (Unit3) and range from a Pose3 to a Point3; error = [Unit3 local (2), range]."""
+    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
+    b = _unit3("bearing", bearing)
+    z = _range_value("range", range)
+    m = as_noise_model(noise, 3)
+    T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose3)
+    if T is None:
+        return gtsam.BearingRangeFactor3D(kx, kl, b, z, m)
+    return gtsam.CustomFactor(m, [kx, kl], _bearing_range_3d_error(b, z, T))
+
+
+def beam_range_factor_3d(pose_key, point_key, beam_range, body_T_sensor: gtsam.Pose3 | None = None):
+    """Exact beam-mixture range factor, Pose3 / Point3."""
+    from factors.noise import BeamRange
+    if not isinstance(beam_range, BeamRange):
+        raise TypeError(f"beam_range: expected factors.noise.BeamRange, got {type(beam_range).__name__}")
+    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
+    T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose3)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [kx, kl], _beam_error(beam_range, T, True))
