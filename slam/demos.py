@@ -1,0 +1,85 @@
+"""Demo sections of ``sensor-slam demo`` owned by the beam model (see slam/commands/demo.py)."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from factors.beam import BeamMixture, scan_loglik
+from factors.raycast import expected_ranges
+
+#: the "unknown" sensor of the demo: the parameters EM has to recover
+DEMO_TRUTH = BeamMixture(z_hit=0.7, z_short=0.12, z_max=0.06, z_rand=0.12, sigma_hit=0.08,
+                         lambda_short=0.8, range_max=8.0, max_width=0.05)
+
+
+def _simple_room(res: float = 0.05):
+    """PRIVATE fallback (used only if slam.datasets.simulated is missing): a 12 x 9 m room with
+    a few boxes, as (occupied, resolution, origin), and a loop of poses through it."""
+    occ = np.zeros((int(9 / res), int(12 / res)), bool)
+    occ[:2, :] = occ[-2:, :] = occ[:, :2] = occ[:, -2:] = True
+    for x0, y0, s in ((3, 3, 0.6), (8, 2, 0.4), (6, 6, 0.8), (10, 7, 0.3)):
+        occ[int(y0 / res):int((y0 + s) / res), int(x0 / res):int((x0 + s) / res)] = True
+    t = np.linspace(0, 2 * np.pi, 300, endpoint=False)
+    poses = np.c_[6 + 4 * np.cos(t), 4.5 + 2.8 * np.sin(t), t + np.pi / 2]
+    return (occ, res, (0.0, 0.0)), poses
+
+
+def beam_em(out: Path, seed: int = 0, n_beams: int = 361) -> dict:
+    """Simulate a laser in a room with known mixture parameters (ray casting on the room's
+    occupancy grid, readings drawn from the beam mixture), fit them back by EM (Thrun et al.
+    table 6.2), print true vs fitted, and write ``out/beam_fit.png``."""
+    from slam.commands.fit import format_table, plot_beam_fit
+
+    true = DEMO_TRUTH
+    R = true.range_max
+    t0 = time.perf_counter()
+    try:
+        from slam.datasets.simulated import room_world, simulate_laser
+        world = room_world(seed)
+        sim = simulate_laser(seed, world=world, n_beams=n_beams, fov=2 * np.pi * (1 - 1 / n_beams),
+                             range_max=R, model=true)
+        z_exp, z, poses, angles = sim.expected, sim.ranges, sim.poses, sim.angles
+        grid = (world.occupied, world.resolution, world.origin)
+        where = f"room_world(seed={seed}) {world.occupied.shape[1]}x{world.occupied.shape[0]} cells"
+    except ImportError:
+        grid, poses = _simple_room()
+        angles = np.linspace(-np.pi, np.pi, n_beams, endpoint=False)
+        z_exp = expected_ranges(grid, poses, angles, R)
+        z = true.rvs(z_exp, random_state=seed)
+        where = "a simple 12 x 9 m room"
+    t_sim = time.perf_counter() - t0
+    zf, cf = z.ravel(), z_exp.ravel()
+    print(f"simulated {len(poses)} scans x {len(angles)} beams = {zf.size} readings in {where} "
+          f"(range_max {R} m; {np.mean(cf >= R):.1%} of beams see nothing) in {t_sim:.1f} s")
+
+    t0 = time.perf_counter()
+    res = BeamMixture.fit(zf, cf, R, max_width=true.max_width)
+    t_fit = time.perf_counter() - t0
+    fit = res.model
+    keys = ["z_hit", "z_short", "z_max", "z_rand", "sigma_hit", "lambda_short"]
+    rows = []
+    for k in keys:
+        tv, fv = getattr(true, k), getattr(fit, k)
+        err = f"{fv - tv:+.4f}" if k.startswith("z_") else f"{(fv / tv - 1):+.2%}"
+        rows.append((k, [float(tv), float(fv), err]))
+    print(format_table(rows, ["parameter", "true", "fitted (EM)", "error"]))
+    ll_true = float(true.logpdf(zf, cf).sum())
+    print(f"EM: {res.n_iter} E-steps, converged={res.converged}, {t_fit:.2f} s; "
+          f"log-likelihood fitted {res.loglik:.1f} vs true parameters {ll_true:.1f}")
+
+    # the tempered scan likelihood peaks at the true pose (beam model of a whole scan)
+    k = len(poses) // 3
+    shifts = np.array([-0.3, -0.1, -0.03, 0.0, 0.03, 0.1, 0.3])
+    cand = np.repeat(poses[k:k + 1], len(shifts), axis=0)
+    cand[:, 0] += shifts
+    zc = expected_ranges(grid, cand, angles, R)
+    ll = scan_loglik(fit, z[k], zc, subsample=4, alpha=0.5)
+    print("scan log-likelihood (every 4th beam, alpha=0.5) of scan %d vs x-shift of the pose:" % k)
+    print("  " + "  ".join(f"{s:+.2f} m: {v:8.1f}" for s, v in zip(shifts, ll)))
+
+    png = plot_beam_fit(Path(out) / "beam_fit.png", zf, cf, fit, true=true,
+                        title=f"Beam model: EM on {zf.size} simulated readings")
+    print(f"wrote {png}")
+    return {"true": true, "fit": fit, "result": res, "png": png}
