@@ -178,7 +178,6 @@ class DistanceField:
 
     def _interp_block(self, px: np.ndarray, py: np.ndarray, dist: np.ndarray,
                       gx: np.ndarray, gy: np.ndarray) -> None:
-        h, w = self.shape
         inv = self._inv_res
         # continuous coordinates in the padded grid whose centres sit at integers:
         # padded centre k <-> real cell k-1, so u = (x - ox)/res - 0.5 + 1
@@ -188,6 +187,13 @@ class DistanceField:
         v = py - self.origin[1]
         v *= inv
         v += 0.5
+        self._interp_uv(u, v, dist, gx, gy)
+
+    def _interp_uv(self, u: np.ndarray, v: np.ndarray, dist: np.ndarray,
+                   gx: np.ndarray, gy: np.ndarray) -> None:
+        """Core of the interpolation on padded-grid coordinates u, v (overwritten)."""
+        h, w = self.shape
+        inv = self._inv_res
         inside = (u >= 0.5) & (u < w + 0.5) & (v >= 0.5) & (v < h + 0.5)
         j0 = np.floor(u)
         i0 = np.floor(v)
@@ -363,6 +369,7 @@ class PreparedScan:
 
     local: np.ndarray
     n_max: int
+    cells: np.ndarray | None = None      # local / resolution of the model's field
 
 
 class LikelihoodFieldModel:
@@ -390,7 +397,8 @@ class LikelihoodFieldModel:
         r, a = r[::k], a[::k]
         used = r < self.model.range_max
         local = endpoints((0.0, 0.0, 0.0), r[used], a[used], sensor_offset)
-        return PreparedScan(np.ascontiguousarray(local.T), int((~used).sum()))
+        local = np.ascontiguousarray(local.T)
+        return PreparedScan(local, int((~used).sum()), local * self.field._inv_res)
 
     def loglik_and_grad(self, pose, scan: "PreparedScan", *, alpha: float = 1.0,
                         score_max_range: bool = False, grad: bool = True,
@@ -407,14 +415,20 @@ class LikelihoodFieldModel:
             total = scan.n_max * np.log(self.model.z_max) if self.model.z_max > 0 else -np.inf
         g = np.zeros(3)
         c, s = np.cos(th), np.sin(th)
-        lx, ly = scan.local[0], scan.local[1]
-        for k in range(0, lx.shape[0], _CHUNK):               # blocks stay in cache
-            bx, by = lx[k:k + _CHUNK], ly[k:k + _CHUNK]
-            rx = c * bx
-            rx -= s * by                                        # (R(theta) l)_x
-            ry = s * bx
-            ry += c * by                                        # (R(theta) l)_y
-            d, gx, gy = self.field.interpolate_xy(rx + x, ry + y)
+        F = self.field
+        cells = scan.cells if scan.cells is not None else scan.local * F._inv_res
+        # the end point in padded-grid coordinates: u = (x - ox)/res + 0.5 + (R l)_x / res
+        cu = (x - F.origin[0]) * F._inv_res + 0.5
+        cv = (y - F.origin[1]) * F._inv_res + 0.5
+        for k in range(0, cells.shape[1], _CHUNK):             # blocks stay in cache
+            bx, by = cells[0, k:k + _CHUNK], cells[1, k:k + _CHUNK]
+            n = bx.shape[0]
+            ru = c * bx
+            ru -= s * by                                        # (R(theta) l)_x / res
+            rv = s * bx
+            rv += c * by                                        # (R(theta) l)_y / res
+            d, gx, gy = np.empty(n), np.empty(n), np.empty(n)
+            F._interp_uv(ru + cu, rv + cv, d, gx, gy)
             lp, dlp, _ = self.model.logpdf_and_grad(d)
             total += float(lp.sum())
             if grad:
@@ -422,8 +436,8 @@ class LikelihoodFieldModel:
                 gy *= dlp
                 g[0] += gx.sum()
                 g[1] += gy.sum()
-                # d end point / d theta = perp(R l) = (-(R l)_y, (R l)_x)
-                g[2] += float(np.einsum("i,i->", gy, rx) - np.einsum("i,i->", gx, ry))  # no BLAS threads
+                # d end point / d theta = perp(R l) = (-(R l)_y, (R l)_x); no BLAS threads
+                g[2] += F.resolution * float(np.einsum("i,i->", gy, ru) - np.einsum("i,i->", gx, rv))
         if grad and frame == "body":
             g[:2] = [c * g[0] + s * g[1], -s * g[0] + c * g[1]]
         return alpha * total, (alpha * g if grad else None)

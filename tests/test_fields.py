@@ -242,3 +242,24 @@ def test_bad_scan_inputs_raise():
         lf.scan_loglik(pose, [1.0] * 3, a, subsample=0)
     with pytest.raises(ValueError, match="pose"):
         lf.scan_loglik([1.0, np.nan, 0.0], [1.0] * 3, a)
+
+
+def test_prepared_scan_fast_path_matches_and_spans_chunks():
+    """loglik_and_grad on a prepare()-d scan == scan_loglik_and_grad, also past one block."""
+    from factors import fields
+    lf = _room()
+    rng = np.random.default_rng(9)
+    n = fields._CHUNK + 1234
+    a = rng.uniform(-np.pi, np.pi, n)
+    r = rng.uniform(0.1, 7.0, n)                      # some beyond range_max = 6 (skipped)
+    pose = np.array([3.0, 2.5, -0.4])
+    scan = lf.prepare(r, a, subsample=1)
+    assert scan.local.shape[1] == int((r < 6.0).sum()) and scan.n_max == int((r >= 6.0).sum())
+    ll, g = lf.loglik_and_grad(pose, scan)
+    ll2, g2 = lf.scan_loglik_and_grad(pose, r, a)
+    assert ll == pytest.approx(ll2, rel=1e-12)
+    np.testing.assert_allclose(g, g2, rtol=1e-10)
+    # reference: direct evaluation of the density at the interpolated end-point distances
+    used = r < 6.0
+    d = lf.field(endpoints(pose, r[used], a[used]))
+    assert ll == pytest.approx(float(lf.model.logpdf(d).sum()), rel=1e-10)
