@@ -12,6 +12,7 @@ from pathlib import Path
 SECTIONS: list[tuple[str, str]] = [
     ("Plaza 2 range-only SLAM from the gtsam wheel: ours vs gtsam's example practice", "slam.landmarks:demo"),
     ("Beam model: EM recovers the mixture parameters of a simulated laser", "slam.demos:beam_em"),
+    ("Occupancy grid mapping + likelihood field of a simulated room (map_server PGM/YAML)", "slam.grid_demo:occupancy_demo"),
 ]
 
 
