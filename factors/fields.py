@@ -315,6 +315,8 @@ class EndPointModel:
 
         A draw is conditional on the reading not being a max-range one (mass z_max excluded).
         """
+        if self.z_hit + self.z_rand <= 0:
+            raise ValueError("rvs: z_hit + z_rand = 0, the end-point density is empty")
         rng = np.random.default_rng(random_state)
         n = int(np.prod(size))
         w_hit = self.z_hit / (self.z_hit + self.z_rand)
@@ -411,8 +413,11 @@ class LikelihoodFieldModel:
             raise ValueError(f"frame: must be 'world' or 'body', got {frame!r}")
         x, y, th = _pose3("pose", pose)
         total = 0.0
-        if score_max_range and scan.n_max:
-            total = scan.n_max * np.log(self.model.z_max) if self.model.z_max > 0 else -np.inf
+        if score_max_range:
+            if self.model.z_max <= 0:
+                raise ValueError("score_max_range: needs a model with z_max > 0 (a max-range "
+                                 "reading has probability z_max)")
+            total = scan.n_max * np.log(self.model.z_max)
         g = np.zeros(3)
         c, s = np.cos(th), np.sin(th)
         F = self.field

@@ -242,6 +242,13 @@ def test_bad_scan_inputs_raise():
         lf.scan_loglik(pose, [1.0] * 3, a, subsample=0)
     with pytest.raises(ValueError, match="pose"):
         lf.scan_loglik([1.0, np.nan, 0.0], [1.0] * 3, a)
+    no_max = LikelihoodFieldModel(lf.field, EndPointModel(sigma_hit=0.1, z_hit=0.8, z_rand=0.2,
+                                                          max_dist=1.0, range_max=6.0))
+    with pytest.raises(ValueError, match="z_max"):
+        no_max.scan_loglik(pose, [1.0, 7.0, 1.0], a, score_max_range=True)
+    with pytest.raises(ValueError, match="max_dist"):
+        LikelihoodFieldModel(lf.field, EndPointModel(sigma_hit=0.1, z_hit=0.8, z_rand=0.2,
+                                                     max_dist=2.0, range_max=6.0))
 
 
 def test_prepared_scan_fast_path_matches_and_spans_chunks():
