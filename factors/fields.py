@@ -311,7 +311,8 @@ class EndPointModel:
         return np.exp(self.logpdf(d))
 
     def rvs(self, size: int | tuple = 1, random_state=None) -> np.ndarray:
-        """Draw end-point distances from the normalised density (needs z_hit + z_rand > 0).
+        """Draw end-point distances from the normalised density (needs z_hit + z_rand > 0;
+        ``normalized=False`` models sample the same normalised density).
 
         A draw is conditional on the reading not being a max-range one (mass z_max excluded).
         """
@@ -328,6 +329,63 @@ class EndPointModel:
         q = rng.random(int(is_hit.sum())) * top
         out[is_hit] = s * ndtri(0.5 + 0.5 * q)
         return out.reshape(size)
+
+    @classmethod
+    def fit(cls, d, max_dist: float, range_max: float, *, n_max: int = 0, init=None,
+            tol: float = 1e-8, max_iter: int = 500) -> tuple["EndPointModel", list[float]]:
+        """EM for (z_hit, z_rand, sigma_hit) from end-point distances ``d`` in [0, max_dist]
+        (and ``n_max`` max-range readings, which fix z_max = n_max / (n + n_max)).
+
+        E-step: hit responsibilities from factors.mixture.log_mixture (the same computation as
+        the IRLS weight); M-step: weights = mean responsibilities, sigma_hit = the weighted MLE of
+        the truncated half-normal (1-D bounded search; the closed form sqrt(Σγd²/Σγ) when the
+        truncation is negligible). Returns (model, log-likelihood history), stopping when the
+        log-likelihood changes by less than ``tol`` per reading.
+        """
+        from scipy.optimize import minimize_scalar
+        md = positive_scalar("max_dist", max_dist)
+        d = as_finite("d", d, nonnegative=True, nonempty=True, ndim=1)
+        if (d > md).any():
+            i = int(np.flatnonzero(d > md)[0])
+            raise ValueError(f"d: value {d[i]} at index {i} exceeds max_dist={md}")
+        n_max = int(n_max)
+        if n_max < 0:
+            raise ValueError(f"n_max: must be >= 0, got {n_max}")
+        n = d.size
+        z_max = n_max / (n + n_max)
+        rest = 1.0 - z_max
+        if init is None:
+            init = {"z_hit": 0.5 * rest, "sigma_hit": max(float(np.median(d)), 1e-3 * md)}
+        z_hit = float(init.get("z_hit", 0.5 * rest))
+        sigma = float(init.get("sigma_hit", 0.1 * md))
+        hist: list[float] = []
+        lo_sigma = 1e-6 * md
+        for _ in range(int(max_iter)):
+            m = cls(sigma_hit=sigma, z_hit=z_hit, z_rand=rest - z_hit, z_max=z_max,
+                    max_dist=md, range_max=range_max)
+            lp, _, g = m.logpdf_and_grad(d)
+            ll = float(lp.sum()) + (n_max * np.log(z_max) if n_max else 0.0)
+            hist.append(ll)
+            if len(hist) > 1 and abs(hist[-1] - hist[-2]) < tol * n:
+                break
+            sg = float(g.sum())
+            z_hit = rest * sg / n
+            if sg <= 0:
+                break
+            s2 = float(g @ (d * d)) / sg
+
+            def nll(sig: float) -> float:        # weighted truncated half-normal NLL (up to const)
+                return (s2 * sg) / (2 * sig * sig) + sg * np.log(sig) \
+                    + sg * np.log(2.0 * ndtr(md / sig) - 1.0)
+            s0 = np.sqrt(max(s2, lo_sigma ** 2))
+            if md / s0 > 8.0:                    # truncation below 1e-15: closed form
+                sigma = s0
+            else:
+                sigma = float(minimize_scalar(nll, bounds=(lo_sigma, 10 * md),
+                                              method="bounded", options={"xatol": 1e-10 * md}).x)
+        model = cls(sigma_hit=sigma, z_hit=z_hit, z_rand=rest - z_hit, z_max=z_max, max_dist=md,
+                    range_max=range_max)
+        return model, hist
 
 
 def endpoints(pose, ranges: np.ndarray, angles: np.ndarray,

@@ -270,3 +270,19 @@ def test_prepared_scan_fast_path_matches_and_spans_chunks():
     used = r < 6.0
     d = lf.field(endpoints(pose, r[used], a[used]))
     assert ll == pytest.approx(float(lf.model.logpdf(d).sum()), rel=1e-10)
+
+
+@pytest.mark.parametrize("sigma,z_hit,md", [(0.1, 0.85, 1.0), (0.25, 0.7, 1.0)])
+def test_end_point_fit_recovers_parameters(sigma, z_hit, md):
+    true = EndPointModel(sigma_hit=sigma, z_hit=z_hit * 0.95, z_rand=(1 - z_hit) * 0.95,
+                         z_max=0.05, max_dist=md, range_max=10.0)
+    d = true.rvs(100_000, random_state=1)
+    n_max = int(round(0.05 / 0.95 * d.size))
+    fit, hist = EndPointModel.fit(d, md, 10.0, n_max=n_max)
+    assert np.all(np.diff(hist) > -1e-6 * d.size)          # EM never decreases the likelihood
+    assert fit.z_hit == pytest.approx(true.z_hit, abs=0.01)
+    assert fit.z_rand == pytest.approx(true.z_rand, abs=0.01)
+    assert fit.z_max == pytest.approx(0.05, abs=1e-3)
+    assert fit.sigma_hit == pytest.approx(sigma, rel=0.05)
+    with pytest.raises(ValueError, match="max_dist"):
+        EndPointModel.fit(np.array([0.1, md + 1]), md, 10.0)
