@@ -34,7 +34,6 @@ import math
 import gtsam
 import numpy as np
 
-from factors.detection import wrap_angle
 
 __all__ = ["as_noise_model", "range_factor_2d", "bearing_factor_2d", "bearing_range_factor_2d",
            "range_factor_3d", "bearing_factor_3d", "bearing_range_factor_3d",
