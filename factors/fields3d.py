@@ -31,6 +31,11 @@ from factors.mixture import LOG_TINY, log_mixture, log_normal
 from factors.validate import as_finite, mixture_weights, positive_scalar
 
 MAX_VOXELS = 60_000_000
+PARALLEL_QUERY = 20_000  # KD-tree queries this large use all cores (thread start-up costs more below)
+
+
+def _workers(n: int) -> int:
+    return -1 if n >= PARALLEL_QUERY else 1
 
 
 class DistanceField(Protocol):
@@ -138,7 +143,7 @@ class NearestPointField:
 
     def distance(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         q = np.asarray(q, dtype=float)
-        d, j = self.tree.query(q, k=1, distance_upper_bound=self.max_dist, workers=-1)
+        d, j = self.tree.query(q, k=1, distance_upper_bound=self.max_dist, workers=_workers(len(q)))
         hit = np.isfinite(d) & (d > 1e-12)
         jj = np.where(hit, j, 0)
         grad = np.where(hit[:, None], (q - self.points[jj]) / np.where(hit, d, 1.0)[:, None], 0.0)
@@ -192,7 +197,7 @@ class NearestPlaneField:
 
     def distance(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         q = np.asarray(q, dtype=float)
-        d, j = self.tree.query(q, k=1, distance_upper_bound=self.max_dist, workers=-1)
+        d, j = self.tree.query(q, k=1, distance_upper_bound=self.max_dist, workers=_workers(len(q)))
         hit = np.isfinite(d)
         jj = np.where(hit, j, 0)
         n = self.normals[jj]
