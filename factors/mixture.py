@@ -23,6 +23,8 @@ def log_mixture(log_weights: np.ndarray, log_components: np.ndarray) -> tuple[np
     if lw.ndim == 1:
         lw = lw.reshape((-1,) + (1,) * (lc.ndim - 1))
     joint = lw + lc
+    if joint.shape[0] == 2:
+        return _log_mixture2(joint[0], joint[1])
     m = np.max(joint, axis=0)
     m_safe = np.where(np.isfinite(m), m, 0.0)
     e = np.exp(joint - m_safe)
@@ -31,6 +33,16 @@ def log_mixture(log_weights: np.ndarray, log_components: np.ndarray) -> tuple[np
         log_p = np.log(s) + m_safe
     gamma = e / np.where(s > 0, s, 1.0)
     return log_p, gamma
+
+
+def _log_mixture2(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two components (the common inlier/outlier case): log p = logaddexp(a, b), gamma_k = exp(a_k - log p)."""
+    log_p = np.logaddexp(a, b)
+    safe = np.where(np.isfinite(log_p), log_p, 0.0)
+    g = np.exp(np.stack([a, b]) - safe)
+    if not np.isfinite(log_p).all():
+        g[:, ~np.isfinite(log_p)] = 0.0
+    return log_p, g
 
 
 def log_normal(r: np.ndarray, sigma: float | np.ndarray) -> np.ndarray:
