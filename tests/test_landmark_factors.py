@@ -384,3 +384,42 @@ def test_bad_inputs():
         lm.range_factor_3d(X(0), L(0), 1.0, noise.GaussianUniform([0.1, 0.1], 0.9, 0.01))
     with pytest.raises(TypeError, match="beam_range"):
         lm.beam_range_factor_2d(X(0), L(0), nm1)
+
+
+# ------------------------------------------------------------------------------ self-tuning
+def test_selftune_recovers_mixture_and_improves_estimate():
+    from slam.selftune import selftune
+    poses, lms, meas, odos, odo, init, (sb, sr, zmax) = _slam_2d(outlier_rate=0.3, seed=3, n_poses=40)
+    u = 1 / (2 * math.pi * zmax)
+    wrong = noise.GaussianUniform([3 * sb, 3 * sr], 0.5, u)
+    g = _graph(poses, meas, odos, odo, wrong)
+    fixed = optimize(g, init, "lm")
+    st = selftune(g, init, wrong, max_rounds=8)
+    h = st.loglik_history
+    assert all(b >= a - 1e-6 * abs(a) for a, b in zip(h, h[1:])), h
+    assert st.converged and st.rounds <= 8
+    true_w = 1 - np.mean([m[3] for m in meas])
+    assert st.noise.w_inlier == pytest.approx(true_w, abs=0.05)
+    assert np.allclose(st.noise.sigma, [sb, sr], rtol=0.2), st.noise.sigma
+    # the estimate is as good as with the true mixture (an oracle); a fixed wrong mixture may be
+    # better or worse on one seed, so it is not a reference
+    oracle = optimize(_graph(poses, meas, odos, odo, noise.GaussianUniform([sb, sr], true_w, u)), init, "lm")
+    assert _ate(st.values, poses) <= 1.05 * _ate(oracle.values, poses)
+    assert fixed.converged
+
+
+def test_selftune_with_custom_factors_via_build():
+    from slam.selftune import selftune
+    poses, lms, meas, odos, odo, init, (sb, sr, zmax) = _slam_2d(outlier_rate=0.2, seed=4, n_poses=12)
+    start = noise.GaussianUniform([2 * sb, 2 * sr], 0.6, 1 / (2 * math.pi * zmax))
+
+    def build(nz):
+        g = _graph(poses, meas, odos, odo, nz, factor_T=gtsam.Pose2())  # CustomFactors
+        return g, list(range(g.size() - len(meas), g.size()))
+
+    with pytest.raises(TypeError, match="cannot be re-noised"):
+        g0, idx0 = build(start)
+        selftune(g0, init, start, idx0)
+    st = selftune(build, init, start, max_rounds=5)
+    assert st.loglik_history[-1] > st.loglik_history[0]
+    assert st.results[-1].backend == "python"
