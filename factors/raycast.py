@@ -6,8 +6,8 @@ y in [oy + i res, oy + (i+1) res), where (ox, oy) = ``origin`` is the lower-left
 (0, 0) and ``res`` = ``resolution`` (m / cell).
 
 - :func:`cast_rays` — exact grid traversal (Amanatides & Woo 1987, "A fast voxel traversal
-  algorithm"), vectorised in numpy over all rays at once: every iteration advances each active
-  ray by one cell. The range is the distance to the boundary where the ray enters the first
+  algorithm"), vectorised in numpy over all rays at once and over blocks of grid-line
+  crossings per ray (see the comment in the code). The range is the distance to the boundary where the ray enters the first
   occupied cell; a ray starting inside an occupied cell has range 0; rays that leave the map or
   pass ``range_max`` return ``range_max``. Rays starting outside the map are clipped to it first.
 - :func:`raycast` / :func:`expected_ranges` — (poses, beam angles) -> (N, B) expected ranges.
@@ -116,39 +116,122 @@ def cast_rays(grid, x, y, theta, range_max: float) -> np.ndarray:
     if idx.size == 0:
         return (out * res).reshape(shape)
 
-    # ---- traversal state of the rays that meet the map
-    t = t_enter[idx]
-    px, py, ddx, ddy = gx[idx], gy[idx], dx[idx], dy[idx]
-    ix, iy = inv_dx[idx], inv_dy[idx]
-    texit = np.minimum(t_exit[idx], Rg)
-    j = np.clip(np.floor(px + t * ddx), 0, W - 1).astype(np.int64)
-    i = np.clip(np.floor(py + t * ddy), 0, H - 1).astype(np.int64)
-    sx = np.where(ddx > 0, 1, np.where(ddx < 0, -1, 0)).astype(np.int64)
-    sy = np.where(ddy > 0, 1, np.where(ddy < 0, -1, 0)).astype(np.int64)
-    bx = (sx > 0).astype(np.int64)  # next vertical boundary is j + 1 when moving +x, else j
-    by = (sy > 0).astype(np.int64)
-    with np.errstate(invalid="ignore"):
-        tmx = np.where(sx != 0, (j + bx - px) * ix, np.inf)
-        tmy = np.where(sy != 0, (i + by - py) * iy, np.inf)
-    tdx = np.abs(ix)
-    tdy = np.abs(iy)
-
-    while idx.size:
-        hit = occ_flat[i * W + j]
-        if hit.any():
-            out[idx[hit]] = t[hit]
-        # advance one cell
-        stepx = tmx < tmy
-        t = np.where(stepx, tmx, tmy)
-        j = j + np.where(stepx, sx, 0)
-        i = i + np.where(stepx, 0, sy)
-        tmx = np.where(stepx, tmx + tdx, tmx)
-        tmy = np.where(stepx, tmy, tmy + tdy)
-        keep = ~hit & (t < texit) & (j >= 0) & (j < W) & (i >= 0) & (i < H)
-        if not keep.all():
-            idx, t, i, j, tmx, tmy = idx[keep], t[keep], i[keep], j[keep], tmx[keep], tmy[keep]
-            sx, sy, tdx, tdy, texit = sx[keep], sy[keep], tdx[keep], tdy[keep], texit[keep]
+    out[idx] = _traverse(g, gx[idx], gy[idx], dx[idx], dy[idx], inv_dx[idx], inv_dy[idx],
+                         t_enter[idx], np.minimum(t_exit[idx], Rg), Rg)
     return np.minimum(out * res, R).reshape(shape)
+
+
+_SAFE_CACHE: dict = {}
+_SQRT2 = float(np.sqrt(2.0))
+
+
+def _safe_radius(occ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per cell, a lower bound (in cells) on the distance from ANY point of the cell to any
+    occupied cell: EDT between cell centres minus sqrt(2) (half a diagonal at each end).
+    Returned flat with a one-cell border (value 0), together with the occupancy padded by a
+    one-cell free border: index (i + 1) * (W + 2) + (j + 1). Cached per occupancy content."""
+    import hashlib
+    key = (occ.shape, hashlib.blake2b(np.ascontiguousarray(occ).view(np.uint8), digest_size=16).digest())
+    hit = _SAFE_CACHE.get(key)
+    if hit is None:
+        from scipy.ndimage import distance_transform_edt
+        if occ.any():
+            d = distance_transform_edt(~occ)
+        else:
+            d = np.full(occ.shape, float(sum(occ.shape)) + 2.0)
+        safe = np.zeros((occ.shape[0] + 2, occ.shape[1] + 2))
+        safe[1:-1, 1:-1] = np.maximum(d - _SQRT2 - 1e-6, 0.0)
+        pad = np.zeros(safe.shape, bool)
+        pad[1:-1, 1:-1] = occ
+        hit = (safe.ravel(), pad.ravel())
+        if len(_SAFE_CACHE) >= 8:
+            _SAFE_CACHE.pop(next(iter(_SAFE_CACHE)))
+        _SAFE_CACHE[key] = hit
+    return hit
+
+
+def _traverse(g: GridView, px, py, dx, dy, ix, iy, t, texit, Rg, K: int = 2, jump: float = 1.5,
+              jumps: int = 6):
+    """Exact first-hit distance (in cells) for rays already clipped to the map (t = entry).
+
+    Empty space is skipped by safe jumps (the distance bound of :func:`_safe_radius`: no
+    occupied cell within it, so the traversal cannot miss one). Near obstacles, the exact
+    Amanatides-Woo traversal runs for K grid-line crossings per axis: every cell a ray enters,
+    it enters through a vertical line x = const (crossings t = tMaxX + k tDeltaX) or a
+    horizontal one, and the cell entered at a crossing is known in closed form, so the K
+    crossings of all such rays are tested at once. Repeat until every ray hit or left.
+    (Indices use the padded grids of :func:`_safe_radius`: points on the map's edge, up to
+    rounding, index the border instead of needing bound checks.)"""
+    H, W = g.occupied.shape
+    safe, occ = _safe_radius(g.occupied)
+    S = W + 2
+    px1, py1 = px + 1.0, py + 1.0  # padded cell coordinates: floor(p + 1) = padded index
+    n = px.size
+    best = np.full(n, np.inf)
+    live = np.arange(n)
+    sx_all = np.sign(dx).astype(np.int64)
+    sy_all = np.sign(dy).astype(np.int64)
+    tdx_all = np.where(dx != 0, np.abs(ix), 0.0)  # (no crossings at all: tMax = inf)
+    tdy_all = np.where(dy != 0, np.abs(iy), 0.0)
+    n0 = max(n, 1)
+    while live.size:
+        # the tail of long grazing rays gets longer blocks (same work per round, fewer rounds)
+        Kr = int(min(128, K * max(1.0, np.sqrt(n0 / live.size))))
+        kk = np.arange(Kr)
+        tl = t[live]
+        qx = px1[live] + tl * dx[live]
+        qy = py1[live] + tl * dy[live]
+        j = qx.astype(np.int64)  # floor, as q >= 0 up to rounding (then the border cell)
+        i = qy.astype(np.int64)
+        s = safe[i * S + j]
+        far = s >= jump
+        f = live[far]
+        if f.size:
+            tf = np.minimum(tl[far] + s[far], texit[f])
+            pxf, pyf, dxf, dyf, tef = px1[f], py1[f], dx[f], dy[f], texit[f]
+            # skip empty space: several safe jumps per round (many more for the last few rays)
+            for _ in range(jumps - 1 if f.size > 1024 else 64):
+                sf = safe[(pyf + tf * dyf).astype(np.int64) * S + (pxf + tf * dxf).astype(np.int64)]
+                go = sf >= jump
+                if not go.any():
+                    break
+                tf = np.where(go, np.minimum(tf + sf, tef), tf)
+            t[f] = tf
+        near = ~far
+        if near.any():
+            m = live[near]
+            qx, qy, j, i, tm = qx[near], qy[near], j[near], i[near], tl[near]
+            hit0 = occ[i * S + j]
+            best[m[hit0]] = tm[hit0]
+            sx, sy, tdx, tdy = sx_all[m], sy_all[m], tdx_all[m], tdy_all[m]
+            with np.errstate(invalid="ignore"):
+                tmx = np.where(sx != 0, tm + (j + (sx > 0) - qx) * ix[m], np.inf)
+                tmy = np.where(sy != 0, tm + (i + (sy > 0) - qy) * iy[m], np.inf)
+            lim = np.minimum(texit[m], best[m])[:, None]
+            # x crossings: enter column j + (k+1) sx, row floor(y at the crossing)
+            tx = tmx[:, None] + kk[None, :] * tdx[:, None]
+            okx = tx < lim
+            with np.errstate(invalid="ignore"):
+                flat = ((py1[m, None] + tx * dy[m, None]).astype(np.int64) * S
+                        + j[:, None] + (kk[None, :] + 1) * sx[:, None])
+            hx = okx & occ[np.where(okx, flat, 0)]
+            # y crossings: enter row i + (k+1) sy, column floor(x at the crossing)
+            ty = tmy[:, None] + kk[None, :] * tdy[:, None]
+            oky = ty < lim
+            with np.errstate(invalid="ignore"):
+                flat = ((i[:, None] + (kk[None, :] + 1) * sy[:, None]) * S
+                        + (px1[m, None] + ty * dx[m, None]).astype(np.int64))
+            hy = oky & occ[np.where(oky, flat, 0)]
+            bx = np.where(hx.any(axis=1), tx[np.arange(m.size), hx.argmax(axis=1)], np.inf)
+            by = np.where(hy.any(axis=1), ty[np.arange(m.size), hy.argmax(axis=1)], np.inf)
+            best[m] = np.minimum(best[m], np.minimum(bx, by))
+            # everything before the next untested crossing is now known
+            t[m] = np.minimum(tmx + Kr * tdx, tmy + Kr * tdy)
+        # a hit is final once every crossing before it has been tested (the two axes advance
+        # at different rates, so a hit on one may lie beyond the other's tested crossings)
+        done = (best[live] <= t[live]) | (t[live] >= texit[live])
+        live = live[~done]
+    return np.minimum(best, Rg)
 
 
 def _beam_origins(poses: np.ndarray, angles: np.ndarray, sensor_offset):
