@@ -176,13 +176,14 @@ class AlignResult:
 def align(source: np.ndarray, target: np.ndarray | DistanceField, initial=None, *,
           sigmas: Sequence[float] = (0.5, 0.2, 0.1, 0.05, 0.02, 0.01), w_hit: float = 0.9, max_dist: float = 1.0,
           voxel: float | None = 0.1, target_voxel: float | None = 0.1, max_iterations: int = 30,
-          tol: float = 1e-5, damping: float = 1e-6) -> AlignResult:
+          tol: float = 1e-5, coarse_tol: float = 1e-3, damping: float = 1e-6) -> AlignResult:
     """Maximise sum_i log p(r(T p_i)) over T (source -> target frame).
 
     Gauss-Newton with IRLS weights gamma_i / sigma^2 (mixture responsibilities), one stage per
     sigma in ``sigmas`` (coarse to fine, for a wide basin). ``target`` is a cloud (a
     NearestPlaneField is built, after ``target_voxel`` downsampling) or any distance field.
-    The step is accepted only if the mixture log-likelihood does not decrease (else damping x10).
+    The step is accepted only if the mixture log-likelihood does not decrease (else damping x10);
+    a stage ends when the step norm drops below ``tol`` (``coarse_tol`` before the last stage).
     The returned covariance is the inverse of the final IRLS Hessian J^T W J.
     """
     t0 = time.perf_counter()
@@ -205,13 +206,14 @@ def align(source: np.ndarray, target: np.ndarray | DistanceField, initial=None, 
     H = np.eye(6)
     gamma = np.zeros(len(src))
     ll = -np.inf
+    R = T.rotation().matrix()
+    r, g = field.distance(src @ R.T + T.translation())
     for stage, sigma in enumerate(sigmas):
         model = EndPointModel3D(sigma=sigma, w_hit=w_hit, max_dist=field.max_dist)
+        final = stage == len(sigmas) - 1
+        stage_tol = tol if final else coarse_tol
         lam = damping
-        R = T.rotation().matrix()
-        q = src @ R.T + T.translation()
-        r, g = field.distance(q)
-        log_p, gamma = model.logpdf_and_weight(r)
+        log_p, gamma = model.logpdf_and_weight(r)  # same field distances, new sigma
         ll = float(log_p.sum())
         converged = False
         for _ in range(max_iterations):
@@ -222,12 +224,14 @@ def align(source: np.ndarray, target: np.ndarray | DistanceField, initial=None, 
             H = Jw.T @ J
             b = -Jw.T @ r
             accepted = False
-            for _ in range(4):
+            for _ in range(3):
                 xi = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), b)
+                step = float(np.linalg.norm(xi))
+                if step < stage_tol:
+                    break  # the IRLS step vanished: converged at this sigma
                 T_new = T.retract(xi)
                 R_new = T_new.rotation().matrix()
-                q_new = src @ R_new.T + T_new.translation()
-                r_new, g_new = field.distance(q_new)
+                r_new, g_new = field.distance(src @ R_new.T + T_new.translation())
                 log_p_new, gamma_new = model.logpdf_and_weight(r_new)
                 ll_new = float(log_p_new.sum())
                 if ll_new >= ll - 1e-9 * abs(ll):
@@ -235,16 +239,14 @@ def align(source: np.ndarray, target: np.ndarray | DistanceField, initial=None, 
                     break
                 lam *= 10.0
             if not accepted:
-                converged = True  # no ascent direction left at this sigma
+                converged = True  # vanishing step or no ascent left at this sigma
                 break
             T, R, r, g, gamma = T_new, R_new, r_new, g_new, gamma_new
             lam = max(lam / 10.0, damping)
-            step = float(np.linalg.norm(xi))
             gain = ll_new - ll
             ll = ll_new
             history.append(-ll)
-            stage_tol = tol if stage == len(sigmas) - 1 else 10 * tol
-            if step < stage_tol or gain < 1e-7 * abs(ll):
+            if gain < 1e-7 * abs(ll):
                 converged = True
                 break
     # final Hessian at the solution with the finest sigma

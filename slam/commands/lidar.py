@@ -46,6 +46,38 @@ def _pair(args: argparse.Namespace) -> dict:
             "converged": res.converged, "T_target_source": np.round(res.matrix, 9).tolist()}
 
 
+def _plot_trajectories(path: Path, gt, result) -> Path:
+    """Top view: ground truth, kiss-icp alone, our smoothed trajectory (SE(3)-aligned)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from slam.lidar3d import align_se3
+
+    g = np.array([p.translation() for p in gt])
+    fig, ax = plt.subplots(figsize=(7, 5.5))
+    ax.plot(g[:, 0], g[:, 1], "k-", lw=2, label="ground truth")
+    for poses, style, name in ((result.odometry, "r--", "kiss-icp"), (result.poses, "b-", "ours (smoothed)")):
+        e = np.array([p.translation() for p in poses])
+        R, t = align_se3(e, g)
+        e = e @ R.T + t
+        ax.plot(e[:, 0], e[:, 1], style, lw=1, label=name)
+    for lc in result.loops:
+        a, b = result.keyframes[lc.i].index, result.keyframes[lc.j].index
+        ax.plot(g[[a, b], 0], g[[a, b], 1], "g-", lw=0.8)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"simulated LiDAR loop: {len(result.loops)} loop closures (green)")
+    ax.legend()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def run(args: argparse.Namespace) -> int:
     if args.pair:
         out = _pair(args)
@@ -68,8 +100,12 @@ def run(args: argparse.Namespace) -> int:
         from slam.datasets.simulated3d import simulate_sequence
 
         seq = simulate_sequence(seed=args.seed, n_frames=args.max_frames)
+        t_pipe = time.perf_counter()
         result = lidar3d.run_pipeline(seq.frames, out_dir=args.out)
-        out = {"frames": len(seq.frames),
+        t_pipe = time.perf_counter() - t_pipe
+        plot = _plot_trajectories(args.out / "lidar3d_simulated.png", seq.poses, result)
+        out = {"frames": len(seq.frames), "pipeline_seconds": t_pipe,
+               "pipeline_frames_per_second": len(seq.frames) / t_pipe, "plot": str(plot),
                "ate_rmse_m": lidar3d.ate_rmse(result.poses, seq.poses),
                "kiss_icp_ate_rmse_m": lidar3d.ate_rmse(result.odometry, seq.poses),
                "keyframes": len(result.keyframes), "loop_closures": len(result.loops),
