@@ -151,7 +151,7 @@ def _safe_radius(occ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _traverse(g: GridView, px, py, dx, dy, ix, iy, t, texit, Rg, K: int = 2, jump: float = 1.5,
-              jumps: int = 6):
+              jumps: int = 64):
     """Exact first-hit distance (in cells) for rays already clipped to the map (t = entry).
 
     Empty space is skipped by safe jumps (the distance bound of :func:`_safe_radius`: no
@@ -189,13 +189,22 @@ def _traverse(g: GridView, px, py, dx, dy, ix, iy, t, texit, Rg, K: int = 2, jum
         if f.size:
             tf = np.minimum(tl[far] + s[far], texit[f])
             pxf, pyf, dxf, dyf, tef = px1[f], py1[f], dx[f], dy[f], texit[f]
-            # skip empty space: several safe jumps per round (many more for the last few rays)
-            for _ in range(jumps - 1 if f.size > 1024 else 64):
+            # skip empty space: keep jumping while the bound allows (rays that got near an
+            # obstacle or out of range drop out, and are compacted away once they are many)
+            for _ in range(jumps):
                 sf = safe[(pyf + tf * dyf).astype(np.int64) * S + (pxf + tf * dxf).astype(np.int64)]
-                go = sf >= jump
-                if not go.any():
+                go = (sf >= jump) & (tf < tef)
+                ng = np.count_nonzero(go)
+                if ng == 0:
                     break
-                tf = np.where(go, np.minimum(tf + sf, tef), tf)
+                if ng < 0.75 * go.size:
+                    stop = ~go
+                    t[f[stop]] = tf[stop]
+                    f, tf, sf, pxf, pyf, dxf, dyf, tef = (
+                        a[go] for a in (f, tf, sf, pxf, pyf, dxf, dyf, tef))
+                    tf = np.minimum(tf + sf, tef)
+                else:
+                    tf = np.where(go, np.minimum(tf + sf, tef), tf)
             t[f] = tf
         near = ~far
         if near.any():
