@@ -301,11 +301,13 @@ class MatchResult:
     inlier_fraction: float
 
 
-def refine(core: ScanToMap, pose0, iterations: int = 30, tol: float = 1e-6) -> MatchResult:
+def refine(core: ScanToMap, pose0, iterations: int = 30, tol: float = 1e-5, step_tol: float = 2e-4) -> MatchResult:
     """Levenberg-Marquardt on one scan-to-map core (3 unknowns, numpy): the per-pair optimisation.
 
     Steps are applied with the Pose2 retraction (body frame) and accepted only if the true
-    tempered NLL (0.5||e||^2) decreases. Covariance = (J^T J)^-1 at the optimum.
+    tempered NLL (0.5||e||^2) decreases; stops when an accepted step is below ``step_tol``
+    (m / rad) or decreases the cost by less than ``tol`` relatively.
+    Covariance = (J^T J)^-1 at the optimum.
     """
     pose = gtsam.Pose2(*_pose_tuple(pose0))
     e, J = core.error_vector(pose)
@@ -323,7 +325,7 @@ def refine(core: ScanToMap, pose0, iterations: int = 30, tol: float = 1e-6) -> M
             c2 = 0.5 * float(e2 @ e2)
             if c2 <= cost:
                 pose, e, J = cand, e2, J2
-                done = cost - c2 < tol * max(cost, 1e-12) and np.abs(dx).max() < 1e-5
+                done = cost - c2 < tol * abs(cost) or np.abs(dx).max() < step_tol
                 cost = c2
                 lam = max(lam * 0.3, 1e-7)
                 improved = True

@@ -74,7 +74,7 @@ class LaserConfig:
     loop_outlier_density: float = 1e-3
     min_sigma_xy: float = 0.01        # floors of edge standard deviations (m, rad)
     min_sigma_th: float = 0.005
-    optimise_every: int = 10          # re-optimise at most every k keyframes (and at the end)
+    optimise_every: int = 20          # re-optimise at most every k keyframes (and at the end)
     final_iterations: int = 100
     map_resolution: float = 0.05
     odometry: str = "flaser"          # "flaser": pose fields of the laser lines; "odom": ODOM lines
@@ -196,7 +196,8 @@ class LaserSLAM:
         self.scan_kf: list[int] = []          # reference keyframe of each scan
         self.scan_rel: list[np.ndarray] = []  # pose of the scan in its keyframe's frame
         self.closures: list[LoopClosure] = []
-        self._closure_factors: list[int] = []
+        self._closure_cov: list[np.ndarray] = []
+        self._n_optimised_closures = 0
         self.local: ScanToMap | None = None
         self._submaps: dict[int, tuple] = {}
         self.opt_iterations = 0
@@ -278,8 +279,10 @@ class LaserSLAM:
         for j in order:
             if d[j] > c.loop_radius or len(chosen) >= c.loop_candidates:
                 break
-            if all(abs(int(j) - q) > 2 * c.loop_submap for q in chosen):
-                chosen.append(int(j))
+            # submap centres on a lattice of keyframe indices: neighbouring keyframes reuse them
+            jc = min(int(round(j / c.loop_submap)) * c.loop_submap, k - c.loop_min_gap)
+            if jc not in chosen:
+                chosen.append(jc)
         added = 0
         pts = self.points(self._scans[self.kf_scan[k]])
         for j in chosen:
@@ -298,7 +301,6 @@ class LaserSLAM:
             if best is None or best.inlier_fraction < c.loop_min_inliers:
                 continue
             self.closures.append(LoopClosure(j, k, best.pose, best.inlier_fraction))
-            self._closure_cov = getattr(self, "_closure_cov", [])
             self._closure_cov.append(best.covariance)
             added += 1
         self.stats["loop_s"] += time.perf_counter() - t0
@@ -313,14 +315,26 @@ class LaserSLAM:
                                            mixture_noise(base, c.loop_w_inlier, c.loop_outlier_density, scale)))
         return g
 
+    def _closure_residuals(self, first: int = 0) -> np.ndarray:
+        """Whitened residual norms of closures[first:] at the current estimate."""
+        out = []
+        for lc, cov in zip(self.closures[first:], self._closure_cov[first:]):
+            f = gtsam.BetweenFactorPose2(X(lc.kf_from), X(lc.kf_to), _pose2(lc.relative), self._edge_noise(cov))
+            out.append(np.sqrt(2.0 * f.error(self.values)))
+        return np.array(out)
+
     def optimise(self, final: bool = False) -> None:
-        """Graduated robust optimisation: mixture inlier scale 30 -> 10 -> 3 -> 1."""
+        """Graduated robust optimisation: the mixture's inlier scale goes 30 -> 10 -> 3 -> 1 when the
+        new closures are far from the current estimate (so that they still pull), else only 1."""
         t0 = time.perf_counter()
         vals = gtsam.Values(self.values)
-        scales = (30.0, 10.0, 3.0, 1.0) if self.closures else (1.0,)
+        r = self._closure_residuals(self._n_optimised_closures)
+        rmax = float(r.max()) if r.size else 0.0
+        scales = [s for s in (30.0, 10.0, 3.0) if final or s < rmax] + [1.0]
+        self._n_optimised_closures = len(self.closures)
         for s in scales:
             res = optimize(self._graph_with_closures(s), vals, "lm",
-                           max_iterations=self.cfg.final_iterations if final else 30, rel_tol=1e-6, abs_tol=1e-6)
+                           max_iterations=self.cfg.final_iterations if final else 10, rel_tol=1e-5, abs_tol=1e-6)
             vals = res.values
             self.opt_iterations += res.iterations
         self.values = vals
@@ -344,7 +358,6 @@ class LaserSLAM:
         if not scans:
             raise ValueError("scans: the log holds no laser scan")
         self._scans = scans
-        self._closure_cov = []
         odo = odometry_at_scans(scans) if odometry is None else np.asarray(odometry, dtype=float)
         if odo.shape != (len(scans), 3):
             raise ValueError(f"odometry: expected shape {(len(scans), 3)}, got {odo.shape}")
