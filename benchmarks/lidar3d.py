@@ -93,19 +93,21 @@ def pair_benchmark(repeats: int) -> tuple[list[str], dict]:
     return lines, res
 
 
-def loop_benchmark(seed: int, crop_floor: float | None) -> tuple[list[str], dict]:
+def loop_benchmark(seed: int, crop_floor: float | None, fast: bool) -> tuple[list[str], dict]:
     t0 = time.perf_counter()
     seq = simulate_sequence(seed=seed, crop_floor=crop_floor)
     t_sim = time.perf_counter() - t0
+    cfg = lidar3d.LidarConfig(kiss_voxel_size=1.5 if fast else None)
     t0 = time.perf_counter()
-    result = lidar3d.run_pipeline(seq.frames)
+    result = lidar3d.run_pipeline(seq.frames, cfg)
     t_pipe = time.perf_counter() - t0
     ate_ours = lidar3d.ate_rmse(result.poses, seq.poses)
     ate_kiss = lidar3d.ate_rmse(result.odometry, seq.poses)
     n = len(seq.frames)
     pts = float(np.mean([len(f) for f in seq.frames]))
     s = result.seconds
-    label = "no crop" if crop_floor is None else f"floor cropped at z < {crop_floor} m"
+    label = ("no crop" if crop_floor is None else f"floor cropped at z < {crop_floor} m") + \
+        (", kiss-icp voxel 1.5 m (`--fast`)" if fast else ", kiss-icp default (voxel 1.0 m)")
     lines = [f"| {label} | {n} | {pts:.0f} | {len(result.keyframes)} | {len(result.loops)} | "
              f"{ate_kiss:.3f} | {ate_ours:.3f} | {ate_ours / ate_kiss:.2f} | "
              f"{n / s['kiss_icp']:.1f} | {n / t_pipe:.1f} | {t_sim:.1f} |"]
@@ -132,11 +134,12 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
     pair_lines, pair = pair_benchmark(args.repeats)
     loop_rows, loops = [], []
-    for crop in ([None] if args.no_crop_variant else [None, -1.5]):
-        rows, r = loop_benchmark(args.seed, crop)
+    variants = [(None, False), (None, True)] + ([] if args.no_crop_variant else [(-1.5, False)])
+    for crop, fast in variants:
+        rows, r = loop_benchmark(args.seed, crop, fast)
         loop_rows += rows
         loops.append(r)
-    first = loops[0]
+    first, fast = loops[0], loops[1]
     ours_pair = pair["ours: Pose3 likelihood field + mixture (align)"]
     targets = [
         f"- pair within 2 cm and 0.1 deg of relative.txt: {ours_pair[0] * 100:.2f} cm, "
@@ -144,8 +147,11 @@ def main(argv=None) -> int:
         f"- simulated loop ATE <= 0.5 x kiss-icp: {first['ate_ours']:.3f} / {first['ate_kiss']:.3f} = "
         f"{first['ate_ours'] / first['ate_kiss']:.2f} -> {'met' if first['ate_ours'] <= 0.5 * first['ate_kiss'] else 'MISSED'}",
         f"- >= 10 frames/s end to end ({first['points']:.0f}-point frames): {first['fps_pipeline']:.1f} "
-        f"frames/s -> {'met' if first['fps_pipeline'] >= 10 else 'MISSED'} (kiss-icp alone inside the "
-        f"pipeline: {first['fps_kiss']:.1f} frames/s)",
+        f"frames/s with kiss-icp's default config -> {'met' if first['fps_pipeline'] >= 10 else 'MISSED'} "
+        f"(kiss-icp alone inside the pipeline: {first['fps_kiss']:.1f} frames/s); "
+        f"{fast['fps_pipeline']:.1f} frames/s with the `--fast` front end -> "
+        f"{'met' if fast['fps_pipeline'] >= 10 else 'MISSED'} (its ATE {fast['ate_ours']:.3f} m = "
+        f"{fast['ate_ours'] / first['ate_kiss']:.2f} x default kiss-icp's)",
     ]
     text = "\n".join([
         "Command: `.venv/bin/python benchmarks/lidar3d.py --write` "

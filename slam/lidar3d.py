@@ -25,7 +25,7 @@ from typing import Sequence
 import gtsam
 import numpy as np
 
-from factors.fields3d import NearestPlaneField, voxel_downsample
+from factors.fields3d import NearestPlaneField
 from factors.mixture import gaussian_uniform
 from factors.scan3d import AlignResult, align
 
@@ -36,10 +36,10 @@ X = gtsam.symbol_shorthand.X
 class LidarConfig:
     keyframe_distance: float = 2.0      # m of odometry travel between keyframes
     keyframe_angle_deg: float = 10.0    # or this much rotation
-    source_voxel: float = 0.5           # keyframe points used as the aligned scan
+    source_voxel: float = 0.8           # frame points aligned to the keyframe field
     field_voxel: float = 0.2            # keyframe points that make its likelihood field
     max_dist: float = 1.0               # field clamp (uniform part of the mixture)
-    sigmas: tuple[float, ...] = (0.3, 0.1, 0.03)          # odometry-initialised alignment
+    sigmas: tuple[float, ...] = (0.15, 0.03)              # kiss-icp-initialised tracking
     loop_sigmas: tuple[float, ...] = (0.5, 0.2, 0.1, 0.05, 0.03)  # loop closures: wider basin
     w_hit: float = 0.9
     loop_radius: float = 10.0           # candidate if odometry positions are this close
@@ -107,10 +107,17 @@ def is_keyframe(rel: gtsam.Pose3, cfg: LidarConfig) -> bool:
     return bool(np.linalg.norm(rel.translation()) >= cfg.keyframe_distance or angle >= cfg.keyframe_angle_deg)
 
 
+def downsample(frame: np.ndarray, voxel: float) -> np.ndarray:
+    """One point per voxel (kiss-icp's C++ voxel filter: ~7x faster than a numpy centroid filter)."""
+    from kiss_icp.voxelization import voxel_down_sample
+
+    return np.asarray(voxel_down_sample(frame, voxel), dtype=np.float64)
+
+
 def track(frame: np.ndarray, kf: Keyframe, pose: np.ndarray, cfg: LidarConfig) -> AlignResult:
     """T_keyframe_frame: the frame's points aligned to the keyframe's likelihood field,
     initialised by kiss-icp's motion since the keyframe."""
-    points = voxel_downsample(frame, cfg.source_voxel)
+    points = downsample(frame, cfg.source_voxel)
     return align(points, kf.field, np.linalg.inv(kf.odometry) @ pose, sigmas=cfg.sigmas,
                  w_hit=cfg.w_hit, voxel=None)
 
@@ -127,9 +134,9 @@ def estimate_normals_o3d(points: np.ndarray, k: int = 20) -> np.ndarray:
 
 def make_keyframe(index: int, frame: np.ndarray, pose: np.ndarray, path_length: float,
                   cfg: LidarConfig) -> Keyframe:
-    field_points = voxel_downsample(frame, cfg.field_voxel)
+    field_points = downsample(frame, cfg.field_voxel)
     field = NearestPlaneField(field_points, max_dist=cfg.max_dist, normals=estimate_normals_o3d(field_points))
-    return Keyframe(index=index, odometry=pose.copy(), points=voxel_downsample(frame, cfg.source_voxel),
+    return Keyframe(index=index, odometry=pose.copy(), points=downsample(frame, cfg.source_voxel),
                     cloud=field_points, field=field, path_length=path_length)
 
 

@@ -150,3 +150,35 @@ def test_align_real_hdl32_pair(shared_data):
     res = align(src, tgt)
     t_err, r_err = relative_error(res.pose, ref)
     assert t_err < 0.02 and r_err < 0.1, (t_err, r_err)
+
+
+def _room(rng, n=4000):
+    pts = rng.uniform([-5, -4, 0], [5, 4, 3], size=(n, 3))
+    face = rng.integers(0, 7, n)
+    for f, (ax, v) in enumerate([(2, 0), (2, 3), (0, -5), (0, 5), (1, -4), (1, 4)]):
+        pts[face == f, ax] = v
+    box = face == 6
+    pts[box] = rng.uniform([1, 1, 0], [2, 1.5, 1], size=(box.sum(), 3))
+    pts[box, 0] = 1
+    return pts
+
+
+def test_scan_to_scan_factor_in_a_graph():
+    """Prior on X0 + one ScanToScanFactor3D through slam.optimize recovers the relative pose."""
+    from slam.optimize import optimize
+
+    rng = np.random.default_rng(11)
+    pts = _room(rng)
+    T_ab = gtsam.Pose3.Expmap([0.01, 0.02, -0.05, 0.2, 0.1, -0.05])
+    field_a = NearestPlaneField(pts[::2], max_dist=1.0)
+    pts_b = np.asarray([T_ab.transformTo(p) for p in pts[1::2][:800]])
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+    fac = ScanToScanFactor3D(X(0), X(1), pts_b, field_a, sigma=0.05, w_hit=0.9)
+    graph.add(fac.factor)
+    v = gtsam.Values()
+    v.insert(X(0), gtsam.Pose3())
+    v.insert(X(1), gtsam.Pose3())
+    res = optimize(graph, v, method="lm")
+    t_err, r_err = relative_error(res.values.atPose3(X(0)).between(res.values.atPose3(X(1))), T_ab)
+    assert t_err < 0.01 and r_err < 0.2, (t_err, r_err)

@@ -11,6 +11,8 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
+
 
 def register(sub) -> None:
     p = sub.add_parser("lidar", help="3D LiDAR: pair alignment, simulated loop, or a folder of clouds",
@@ -26,6 +28,10 @@ def register(sub) -> None:
     p.add_argument("--out", type=Path, default=Path("out"), help="folder for the map PLY / plots")
     p.add_argument("--max-frames", type=int, default=None, help="use only the first N frames")
     p.add_argument("--seed", type=int, default=0, help="simulation seed")
+    p.add_argument("--crop-floor", type=float, default=None, metavar="Z",
+                   help="simulation: drop points below sensor-frame height Z (e.g. -1.5)")
+    p.add_argument("--fast", action="store_true",
+                   help="kiss-icp front end at voxel 1.5 m (its default: max_range / 100 = 1.0 m)")
     p.set_defaults(func=run)
 
 
@@ -44,6 +50,12 @@ def _pair(args: argparse.Namespace) -> dict:
     return {"t_err_m": t_err, "r_err_deg": r_err, "seconds": res.seconds,
             "iterations": res.iterations, "inlier_fraction": res.inlier_fraction,
             "converged": res.converged, "T_target_source": np.round(res.matrix, 9).tolist()}
+
+
+def _config(args: argparse.Namespace):
+    from slam.lidar3d import LidarConfig
+
+    return LidarConfig(kiss_voxel_size=1.5) if args.fast else LidarConfig()
 
 
 def _plot_trajectories(path: Path, gt, result) -> Path:
@@ -99,9 +111,9 @@ def run(args: argparse.Namespace) -> int:
     if args.simulate:
         from slam.datasets.simulated3d import simulate_sequence
 
-        seq = simulate_sequence(seed=args.seed, n_frames=args.max_frames)
+        seq = simulate_sequence(seed=args.seed, n_frames=args.max_frames, crop_floor=args.crop_floor)
         t_pipe = time.perf_counter()
-        result = lidar3d.run_pipeline(seq.frames, out_dir=args.out)
+        result = lidar3d.run_pipeline(seq.frames, _config(args), out_dir=args.out)
         t_pipe = time.perf_counter() - t_pipe
         plot = _plot_trajectories(args.out / "lidar3d_simulated.png", seq.poses, result)
         out = {"frames": len(seq.frames), "pipeline_seconds": t_pipe,
@@ -115,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
 
         reader = FolderReader(args.frames)
         frames = [reader[i] for i in range(min(len(reader), args.max_frames or len(reader)))]
-        result = lidar3d.run_pipeline(frames, out_dir=args.out)
+        result = lidar3d.run_pipeline(frames, _config(args), out_dir=args.out)
         out = {"frames": len(frames), "keyframes": len(result.keyframes),
                "loop_closures": len(result.loops), "seconds": time.perf_counter() - t0,
                "map": str(result.map_path)}
@@ -126,3 +138,29 @@ def run(args: argparse.Namespace) -> int:
         for k, v in out.items():
             print(f"{k:>22}: {v:.4f}" if isinstance(v, float) else f"{k:>22}: {v}")
     return 0
+
+
+def demo(out_dir: Path) -> None:
+    """``sensor-slam demo`` part: the real HDL-32 pair, then a 60-frame simulated drive."""
+    from factors.scan3d import align, relative_error
+    from slam import lidar3d
+    from slam.datasets import dataset_path
+    from slam.datasets.pointclouds import read_cloud, read_matrix4
+    from slam.datasets.simulated3d import simulate_sequence
+
+    try:
+        d = dataset_path("lidar3d_hdl32_pair")
+    except FileNotFoundError as e:
+        print(f"HDL-32 pair skipped: {e}")
+    else:
+        res = align(read_cloud(d / "251371071.pcd"), read_cloud(d / "251370668.pcd"))
+        t_err, r_err = relative_error(res.pose, read_matrix4(d / "relative.txt"))
+        print(f"HDL-32 pair: Pose3 likelihood-field alignment vs relative.txt: {t_err * 100:.2f} cm, "
+              f"{r_err:.3f} deg ({res.iterations} iterations, {res.seconds:.2f} s)")
+    seq = simulate_sequence(n_frames=60, seed=0, progress=False)
+    result = lidar3d.run_pipeline(seq.frames, out_dir=out_dir, progress=False)
+    plot = _plot_trajectories(out_dir / "lidar3d_demo.png", seq.poses, result)
+    print(f"simulated drive, {len(seq.frames)} frames of ~{np.mean([len(f) for f in seq.frames]):.0f} points: "
+          f"ATE kiss-icp {lidar3d.ate_rmse(result.odometry, seq.poses):.3f} m, ours "
+          f"{lidar3d.ate_rmse(result.poses, seq.poses):.3f} m ({len(result.keyframes)} keyframes); "
+          f"map {result.map_path}, plot {plot}")
