@@ -10,6 +10,8 @@ y in [oy + i res, oy + (i+1) res), where (ox, oy) = ``origin`` is the lower-left
   crossings per ray (see the comment in the code). The range is the distance to the boundary where the ray enters the first
   occupied cell; a ray starting inside an occupied cell has range 0; rays that leave the map or
   pass ``range_max`` return ``range_max``. Rays starting outside the map are clipped to it first.
+  ``backend="open3d"``: the same ranges with the first face found by open3d's Embree ray
+  caster, the distance recomputed exactly (optional; open3d is imported only then).
 - :func:`raycast` / :func:`expected_ranges` — (poses, beam angles) -> (N, B) expected ranges.
 - :class:`ExpectedRangeTable` — precomputed z* over (x, y, theta bins) for all free cells.
 - :func:`cast_ray_reference` — brute-force reference for one ray: exact ray/box intersection
@@ -69,9 +71,15 @@ def as_grid(grid, resolution=None, origin=None) -> GridView:
 
 
 # --------------------------------------------------------------------------------------------
-def cast_rays(grid, x, y, theta, range_max: float) -> np.ndarray:
+def cast_rays(grid, x, y, theta, range_max: float, *, backend: str = "numpy") -> np.ndarray:
     """Expected range along each ray from (x, y) in direction theta (broadcast), clipped at
-    ``range_max``: vectorised Amanatides-Woo traversal (see module docstring)."""
+    ``range_max``: vectorised Amanatides-Woo traversal (see module docstring).
+
+    ``backend="open3d"`` finds the first wall face with open3d's RaycastingScene (Embree, C++)
+    on the occupied cells' boundary faces and recomputes the distance to that face exactly in
+    float64; hits that float32 places off the face are re-cast with the numpy traversal."""
+    if backend not in ("numpy", "open3d"):
+        raise ValueError(f"backend: expected 'numpy' or 'open3d', got {backend!r}")
     g = as_grid(grid)
     R = positive_scalar("range_max", range_max)
     x = as_finite("x", x)
@@ -116,9 +124,93 @@ def cast_rays(grid, x, y, theta, range_max: float) -> np.ndarray:
     if idx.size == 0:
         return (out * res).reshape(shape)
 
-    out[idx] = _traverse(g, gx[idx], gy[idx], dx[idx], dy[idx], inv_dx[idx], inv_dy[idx],
-                         t_enter[idx], np.minimum(t_exit[idx], Rg), Rg)
+    args = (g, gx[idx], gy[idx], dx[idx], dy[idx], inv_dx[idx], inv_dy[idx],
+            t_enter[idx], np.minimum(t_exit[idx], Rg), Rg)
+    out[idx] = _traverse_open3d(*args) if backend == "open3d" else _traverse(*args)
     return np.minimum(out * res, R).reshape(shape)
+
+
+_O3D_CACHE: dict = {}
+
+
+def _o3d_scene(occ: np.ndarray):
+    """RaycastingScene of the faces between occupied and free cells (outside the map is free),
+    as vertical quads z in [-1, 1] in grid units; with each face's axis, line and start."""
+    import hashlib
+    key = (occ.shape, hashlib.blake2b(np.ascontiguousarray(occ).view(np.uint8), digest_size=16).digest())
+    hit = _O3D_CACHE.get(key)
+    if hit is None:
+        import open3d as o3d
+        H, W = occ.shape
+        pad = np.zeros((H + 2, W + 2), bool)
+        pad[1:-1, 1:-1] = occ
+        v = np.argwhere(pad[1:-1, 1:] != pad[1:-1, :-1])   # (i, jj): face x = jj, y in [i, i+1]
+        h = np.argwhere(pad[1:, 1:-1] != pad[:-1, 1:-1])   # (ii, j): face y = ii, x in [j, j+1]
+        # axis 0: x = line, spans y in [lo, lo+1]; axis 1: y = line, spans x in [lo, lo+1]
+        axis = np.r_[np.zeros(len(v)), np.ones(len(h))].astype(np.int8)
+        line = np.r_[v[:, 1], h[:, 0]].astype(float)
+        lo = np.r_[v[:, 0], h[:, 1]].astype(float)
+        # One triangle per face, base at z = -1 and apex at z = +1: its section at z = 0 (the
+        # rays' plane) is the face lengthened by eps at both ends, with no triangle edge
+        # inside it. Neighbouring faces overlap, so a ray through a corner cannot slip through
+        # a float32 crack; a hit on an overhang fails the exact check below and is re-cast.
+        eps = 1e-3
+        mid = lo + 0.5
+        half = 1.0 + 2.0 * eps
+        zero = np.zeros_like(line)
+        along = np.where(axis == 0, 1, 0)  # the face runs along y when axis == 0
+
+        def pt(u, z):
+            xy = np.where(along[:, None] == 1, np.c_[line, u], np.c_[u, line])
+            return np.c_[xy, z + zero]
+
+        nf = len(axis)
+        V = np.empty((3 * nf, 3), np.float32)
+        V[0::3] = pt(mid - half, -1.0)
+        V[1::3] = pt(mid + half, -1.0)
+        V[2::3] = pt(mid, 1.0)
+        T = (np.arange(nf, dtype=np.uint32)[:, None] * 3 + np.arange(3, dtype=np.uint32)).astype(np.uint32)
+        scene = o3d.t.geometry.RaycastingScene()
+        if nf:
+            scene.add_triangles(o3d.core.Tensor(V), o3d.core.Tensor(T))
+        hit = (scene, axis, line, lo, nf, o3d)
+        if len(_O3D_CACHE) >= 4:
+            _O3D_CACHE.pop(next(iter(_O3D_CACHE)))
+        _O3D_CACHE[key] = hit
+    return hit
+
+
+def _traverse_open3d(g: GridView, px, py, dx, dy, ix, iy, t, texit, Rg):
+    """As :func:`_traverse`, with the first face found by Embree (see :func:`cast_rays`)."""
+    scene, axis, line, lo, nf, o3d = _o3d_scene(g.occupied)
+    H, W = g.occupied.shape
+    n = px.size
+    best = np.full(n, np.inf)
+    qx, qy = px + t * dx, py + t * dy
+    j = np.clip(np.floor(qx), 0, W - 1).astype(np.int64)
+    i = np.clip(np.floor(qy), 0, H - 1).astype(np.int64)
+    start_occ = g.occupied[i, j]
+    best[start_occ] = t[start_occ]
+    rest = np.flatnonzero(~start_occ)
+    if rest.size and nf:
+        rays = np.zeros((rest.size, 6), np.float32)
+        rays[:, 0], rays[:, 1] = qx[rest], qy[rest]
+        rays[:, 3], rays[:, 4] = dx[rest], dy[rest]
+        ans = scene.cast_rays(o3d.core.Tensor(rays))
+        pid = ans["primitive_ids"].numpy().astype(np.int64)
+        got = np.isfinite(ans["t_hit"].numpy()) & (pid >= 0) & (pid < nf)
+        r, f = rest[got], pid[got]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            te = np.where(axis[f] == 0, (line[f] - px[r]) * ix[r], (line[f] - py[r]) * iy[r])
+            other = np.where(axis[f] == 0, py[r] + te * dy[r], px[r] + te * dx[r])
+        tol = 1e-9 * (1.0 + np.abs(other))
+        ok = np.isfinite(te) & (te >= t[r] - 1e-9) & (other >= lo[f] - tol) & (other <= lo[f] + 1 + tol)
+        best[r[ok]] = te[ok]
+        bad = r[~ok]  # float32 put the hit just off the face (a near-corner graze): cast exactly
+        if bad.size:
+            best[bad] = _traverse(g, px[bad], py[bad], dx[bad], dy[bad], ix[bad], iy[bad],
+                                  t[bad].copy(), texit[bad], Rg)
+    return np.where(best < texit, best, Rg)
 
 
 _SAFE_CACHE: dict = {}
@@ -256,18 +348,19 @@ def _beam_origins(poses: np.ndarray, angles: np.ndarray, sensor_offset):
     return x[:, None], y[:, None], th[:, None] + angles[None, :]
 
 
-def expected_ranges(grid, poses, angles, range_max: float, *, sensor_offset=None) -> np.ndarray:
+def expected_ranges(grid, poses, angles, range_max: float, *, sensor_offset=None,
+                    backend: str = "numpy") -> np.ndarray:
     """Expected ranges (N, B) for poses (N, 3) of (x, y, theta) and beam angles (B,) relative to
     the sensor, optionally mounted at ``sensor_offset`` = (x, y, theta) in the body frame."""
     x, y, th = _beam_origins(poses, angles, sensor_offset)
-    return cast_rays(grid, x, y, th, range_max)
+    return cast_rays(grid, x, y, th, range_max, backend=backend)
 
 
 def raycast(occupied, resolution, origin, poses, angles, range_max: float, *,
-            sensor_offset=None) -> np.ndarray:
+            sensor_offset=None, backend: str = "numpy") -> np.ndarray:
     """``expected_ranges`` with the grid given as (occupied, resolution, origin)."""
     return expected_ranges(as_grid(occupied, resolution, origin), poses, angles, range_max,
-                           sensor_offset=sensor_offset)
+                           sensor_offset=sensor_offset, backend=backend)
 
 
 # --------------------------------------------------------------------------------------------
@@ -320,7 +413,7 @@ class ExpectedRangeTable:
 
     def __init__(self, grid, range_max: float, n_theta: int = 360, *, free=None,
                  dtype=np.float32, max_bytes: int = 512 * 2 ** 20, chunk: int = 1 << 18,
-                 progress: bool = True) -> None:
+                 progress: bool = True, backend: str = "numpy") -> None:
         self.grid = as_grid(grid)
         self.range_max = positive_scalar("range_max", range_max)
         if int(n_theta) != n_theta or n_theta < 1:
@@ -361,7 +454,8 @@ class ExpectedRangeTable:
             it = tqdm(it, desc="expected-range table", unit="chunk", leave=False)
         for lo in it:
             sl = slice(lo, min(lo + rows_per_chunk, ci.size))
-            z = cast_rays(self.grid, cx[sl, None], cy[sl, None], thetas[None, :], self.range_max)
+            z = cast_rays(self.grid, cx[sl, None], cy[sl, None], thetas[None, :], self.range_max,
+                          backend=backend)
             self.table[sl] = self._encode(z)
 
     def _encode(self, z: np.ndarray) -> np.ndarray:

@@ -33,6 +33,8 @@ def test_vectorised_equals_brute_force(seed):
     z = cast_rays(grid, x, y, th, R)
     ref = np.array([cast_ray_reference(grid, a, b, t, R) for a, b, t in zip(x, y, th)])
     np.testing.assert_allclose(z, ref, rtol=0, atol=1e-9)
+    if seed == 0:  # the optional open3d (Embree) backend gives the same exact ranges
+        np.testing.assert_allclose(cast_rays(grid, x, y, th, R, backend="open3d"), ref, rtol=0, atol=1e-9)
     # the test exercises every case: hits, zero ranges (start in a wall), max-range rays
     assert (z == 0).any() and (z == R).any() and ((z > 0) & (z < R)).mean() > 0.3
 
@@ -48,6 +50,9 @@ def test_known_geometry():
     assert z[3] == pytest.approx(5.0)  # leaves through the top (y = 1.0) before reaching the wall
     assert cast_rays(grid, 0.25, 0.55, 0.0, 0.3) == pytest.approx(0.3)  # clipped at range_max
     assert cast_rays(grid, 0.75, 0.55, 0.0, 5.0) == 0.0  # starts inside the wall
+    empty = (np.zeros((5, 6), bool), 0.5, (0.0, 0.0))
+    for backend in ("numpy", "open3d"):
+        np.testing.assert_array_equal(cast_rays(empty, [1.0, -3.0], 1.0, [0.3, 0.0], 2.0, backend=backend), 2.0)
 
 
 def test_raycast_poses_angles_and_offset():
@@ -97,6 +102,8 @@ def test_bad_inputs():
         cast_rays((occ, res, origin), np.nan, 0.0, 0.0, 3.0)
     with pytest.raises(ValueError, match="range_max"):
         cast_rays((occ, res, origin), 0.0, 0.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="backend"):
+        cast_rays((occ, res, origin), 0.0, 0.0, 0.0, 1.0, backend="gpu")
     with pytest.raises(ValueError, match="poses"):
         raycast(occ, res, origin, np.zeros((4, 2)), np.zeros(3), 3.0)
     with pytest.raises(ValueError, match="angles: is empty"):
