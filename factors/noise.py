@@ -146,11 +146,16 @@ class _MixtureNoise:
     def base(self) -> gtsam.noiseModel.Diagonal:
         return gtsam.noiseModel.Diagonal.Sigmas(self.sigma.copy())
 
+    def _callbacks(self):
+        """(weight, loss) scalar callables handed to gtsam (overridden by fast closed forms)."""
+        return self.weight, self.loss
+
     def model(self) -> gtsam.noiseModel.Robust:
         """The gtsam noise model: Robust(mEstimator.Custom(weight, loss, Block), Diagonal(sigma))."""
         if self._model is None:
-            est = gtsam.noiseModel.mEstimator.Custom.Create(
-                self.weight, self.loss, None, None, _BLOCK, type(self).__name__)
+            weight, loss = self._callbacks()
+            est = gtsam.noiseModel.mEstimator.Custom.Create(weight, loss, None, None, _BLOCK,
+                                                            type(self).__name__)
             self._model = gtsam.noiseModel.Robust.Create(est, self.base())
         return self._model
 
@@ -302,6 +307,27 @@ class GaussianUniform(ScaleMixture):
     def w_inlier(self) -> float:
         return float(self.weights[0])
 
+    def _callbacks(self):
+        """Closed forms of loss / weight for one Gaussian + uniform (the hot path: called per
+        factor per error / linearize from C++): with a = w N(0), b = (1 - w) u,
+        loss(s) = log(a + b) - log(a e^{-s^2/2} + b),  weight(s) = a e^{-s^2/2} / (a e^{-s^2/2} + b)
+        (== gamma_inlier of log_mixture; tests check both against the vectorised path)."""
+        exp, log = math.exp, math.log
+        a = math.exp(self._la[0])
+        b = self.w_outlier * self.outlier_density
+        if b <= 0 or a <= 0 or not math.isfinite(a):
+            return self.weight, self.loss
+        lp0 = log(a + b)
+
+        def loss(s: float) -> float:
+            return lp0 - log(a * exp(-0.5 * s * s) + b)
+
+        def weight(s: float) -> float:
+            t = a * exp(-0.5 * s * s)
+            return t / (t + b)
+
+        return weight, loss
+
     def _replace(self, sigma, scales, weights):
         return GaussianUniform(sigma, float(weights[0]), self.outlier_density)
 
@@ -381,7 +407,9 @@ def robust_model(kind: str, sigma, k: float | None = None, dim: int | None = Non
     base = gtsam.noiseModel.Diagonal.Sigmas(_sigma_vector(sigma, dim))
     kind = kind.lower()
     me = gtsam.noiseModel.mEstimator
-    defaults = {"huber": 1.345, "cauchy": 0.1, "dcs": 1.0, "tukey": 4.6851, "geman_mcclure": 1.0,
+    # 95 %-efficiency constants (Zhang 1997) for huber / cauchy / tukey / welsch; DCS Phi = 1
+    # (Agarwal et al. 2013); Geman-McClure c = 1
+    defaults = {"huber": 1.345, "cauchy": 2.3849, "dcs": 1.0, "tukey": 4.6851, "geman_mcclure": 1.0,
                 "welsch": 2.9846}
     if kind == "gaussian":
         return base

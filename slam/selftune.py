@@ -4,6 +4,9 @@ API
 ---
 ``selftune(graph, initial, noise, factor_indices=None, *, method="lm", max_rounds=10,
            tol=1e-4, em_max_iter=100, progress=False, **optimize_kwargs) -> SelfTuneResult``
+    ``noise`` may also be a list of models (e.g. one for bearing factors, one for range factors),
+    ``factor_indices`` then a list of index lists; each group is refitted on its own residuals
+    and ``SelfTuneResult.noise`` is the list of refitted models.
     ``graph``: a gtsam.NonlinearFactorGraph whose mixture factors carry ``noise.model()`` (found
     by identity unless ``factor_indices`` is given; they are re-noised by
     ``cloneWithNewNoiseModel``), or a callable ``build(noise) -> (graph, factor_indices)`` (needed
@@ -59,15 +62,17 @@ def _find_indices(graph: gtsam.NonlinearFactorGraph, model) -> list[int]:
     return out
 
 
-def _renoise(graph: gtsam.NonlinearFactorGraph, indices: list[int], noise) -> gtsam.NonlinearFactorGraph:
-    model = noise.model()
+def _renoise(graph: gtsam.NonlinearFactorGraph, groups: list[list[int]], noises) -> gtsam.NonlinearFactorGraph:
+    which = {}
+    for k, idx in enumerate(groups):
+        for i in idx:
+            which[i] = noises[k].model()
     g = gtsam.NonlinearFactorGraph()
-    idx = set(indices)
     for i in range(graph.size()):
         f = graph.at(i)
-        if i in idx:
+        if i in which:
             try:
-                f = f.cloneWithNewNoiseModel(model)
+                f = f.cloneWithNewNoiseModel(which[i])
             except RuntimeError as e:
                 raise TypeError(f"graph: factor {i} ({type(f).__name__}) cannot be re-noised by gtsam "
                                 f"({e}); pass graph as a callable build(noise) -> (graph, indices)") from None
@@ -80,16 +85,18 @@ def residuals(graph: gtsam.NonlinearFactorGraph, indices: list[int], values: gts
     return np.array([np.atleast_1d(graph.at(i).unwhitenedError(values)) for i in indices])
 
 
-def _loglik(graph, indices, values, noise, r) -> float:
+def _loglik(graph, groups, values, noises, rs) -> float:
     """Joint log-likelihood up to a parameter-free constant: mixture terms exactly, the other
     factors through -error (their noise does not change)."""
-    mix_err = sum(graph.at(i).error(values) for i in indices)
+    mix_err = sum(graph.at(i).error(values) for idx in groups for i in idx)
     other = graph.error(values) - mix_err
-    lp = noise.logpdf(r if noise.dim > 1 else r[:, 0])
-    return float(np.sum(lp)) - other
+    lp = 0.0
+    for nz, r in zip(noises, rs):
+        lp += float(np.sum(nz.logpdf(r if nz.dim > 1 else r[:, 0])))
+    return lp - other
 
 
-def selftune(graph, initial: gtsam.Values, noise, factor_indices: list[int] | None = None, *,
+def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
              method: str = "lm", max_rounds: int = 10, tol: float = 1e-4, em_max_iter: int = 100,
              progress: bool = False, verbose: bool = False, **optimize_kwargs) -> SelfTuneResult:
     """Alternate optimisation and EM refits of ``noise`` (see module docstring)."""
@@ -97,66 +104,82 @@ def selftune(graph, initial: gtsam.Values, noise, factor_indices: list[int] | No
         raise ValueError(f"max_rounds: must be >= 1, got {max_rounds}")
     if not math.isfinite(tol) or tol < 0:
         raise ValueError(f"tol: must be a finite number >= 0, got {tol}")
-    if not hasattr(noise, "fit") or not hasattr(noise, "model"):
-        raise TypeError(f"noise: expected a factors.noise mixture with fit() and model(), got {type(noise).__name__}")
+    multi = isinstance(noise, (list, tuple))
+    noises0 = list(noise) if multi else [noise]
+    if not noises0:
+        raise ValueError("noise: empty list")
+    for nz in noises0:
+        if not hasattr(nz, "fit") or not hasattr(nz, "model"):
+            raise TypeError(f"noise: expected a factors.noise mixture with fit() and model(), got {type(nz).__name__}")
 
     if callable(graph) and not isinstance(graph, gtsam.NonlinearFactorGraph):
-        build = graph
+        user_build = graph
+
+        def build(nzs):
+            g, idx = user_build(nzs if multi else nzs[0])
+            return g, ([list(x) for x in idx] if multi else [list(idx)])
     else:
         if not isinstance(graph, gtsam.NonlinearFactorGraph):
             raise TypeError(f"graph: expected gtsam.NonlinearFactorGraph or a callable, got {type(graph).__name__}")
         base_graph = graph
-        base_idx = list(factor_indices) if factor_indices is not None else _find_indices(graph, noise.model())
-        if not base_idx:
-            raise ValueError("factor_indices: no factor of the graph carries noise.model(); pass the indices")
-        for i in base_idx:
-            if not 0 <= i < graph.size():
-                raise ValueError(f"factor_indices: {i} out of range for a graph of {graph.size()} factors")
+        if factor_indices is None:
+            groups = [_find_indices(graph, nz.model()) for nz in noises0]
+        else:
+            groups = [list(x) for x in factor_indices] if multi else [list(factor_indices)]
+        if len(groups) != len(noises0):
+            raise ValueError(f"factor_indices: {len(groups)} index lists for {len(noises0)} noise models")
+        for k, idx in enumerate(groups):
+            if not idx:
+                raise ValueError(f"factor_indices: no factor of the graph carries noise model {k}; pass the indices")
+            for i in idx:
+                if not 0 <= i < graph.size():
+                    raise ValueError(f"factor_indices: {i} out of range for a graph of {graph.size()} factors")
 
-        def build(nz):
-            if nz is noise:
-                return base_graph, base_idx
-            return _renoise(base_graph, base_idx, nz), base_idx
+        def build(nzs):
+            if all(a is b for a, b in zip(nzs, noises0)):
+                return base_graph, groups
+            return _renoise(base_graph, groups, nzs), groups
 
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=int(max_rounds), desc="selftune", file=sys.stderr, leave=False)
 
-    cur_noise = noise
-    g, idx = build(cur_noise)
+    cur = noises0
+    g, groups_ = build(cur)
     res = optimize(g, initial, method, **optimize_kwargs)
     values = res.values
-    r = residuals(g, idx, values)
-    n = max(len(idx), 1)
-    hist = [_loglik(g, idx, values, cur_noise, r)]
-    noises = [cur_noise]
+    rs = [residuals(g, idx, values) for idx in groups_]
+    n = max(sum(len(idx) for idx in groups_), 1)
+    hist = [_loglik(g, groups_, values, cur, rs)]
+    noise_hist = [cur if multi else cur[0]]
     results = [res]
-    best = (hist[0], values, cur_noise)
+    best = (hist[0], values, cur)
     converged = False
     rounds = 0
     for _ in range(int(max_rounds)):
         rounds += 1
-        new_noise = cur_noise.fit(r, max_iter=em_max_iter)
-        g, idx = build(new_noise)
+        new = [nz.fit(r, max_iter=em_max_iter) for nz, r in zip(cur, rs)]
+        g, groups_ = build(new)
         res = optimize(g, values, method, **optimize_kwargs)
-        r = residuals(g, idx, res.values)
-        ll = _loglik(g, idx, res.values, new_noise, r)
+        rs = [residuals(g, idx, res.values) for idx in groups_]
+        ll = _loglik(g, groups_, res.values, new, rs)
         hist.append(ll)
-        noises.append(new_noise)
+        noise_hist.append(new if multi else new[0])
         results.append(res)
         if bar is not None:
             bar.update(1)
             bar.set_postfix_str(f"loglik={ll:.6g}")
         if verbose:
-            print(f"  selftune round {rounds}: loglik {ll:.9g} noise {new_noise!r}", file=sys.stderr)
+            print(f"  selftune round {rounds}: loglik {ll:.9g} noise {new!r}", file=sys.stderr)
         improved = ll - hist[-2]
         if ll > best[0]:
-            best = (ll, res.values, new_noise)
-        cur_noise, values = new_noise, res.values
+            best = (ll, res.values, new)
+        cur, values = new, res.values
         if improved < tol * n:
             converged = True
             break
     if bar is not None:
         bar.close()
-    return SelfTuneResult(best[1], best[2], rounds, hist, noises, results, converged)
+    return SelfTuneResult(best[1], best[2] if multi else best[2][0], rounds, hist, noise_hist,
+                          results, converged)

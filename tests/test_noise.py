@@ -112,6 +112,10 @@ def test_weight_is_loss_derivative_over_s_and_scalar_matches_log_mixture(name):
     assert np.allclose([model.loss(x) for x in s], lp0 - lp, rtol=1e-12, atol=1e-10)
     assert np.allclose([model.weight(x) for x in s], model.weights_irls(r if model.dim > 1 else r[:, 0]),
                        rtol=1e-10, atol=1e-14)
+    # the callables handed to gtsam (closed forms for GaussianUniform) == the same numbers
+    cw, cl = model._callbacks()
+    assert np.allclose([cl(x) for x in s], [model.loss(x) for x in s], rtol=1e-12, atol=1e-12)
+    assert np.allclose([cw(x) for x in s], [model.weight(x) for x in s], rtol=1e-12, atol=1e-300)
 
 
 def test_gaussian_uniform_weight_is_inlier_responsibility():

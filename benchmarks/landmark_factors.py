@@ -1,0 +1,335 @@
+"""Landmark factors with mixture noise vs gtsam's built-in losses, one simulated problem.
+
+1000 poses, 100 landmarks, 5000 range-bearing readings (Thrun et al. table 6.4 noise), odometry.
+Outliers at 0 / 10 / 30 / 50 %: half "short" (range uniform in [0, z], bearing as measured),
+half random (range uniform in [0, z_max], bearing uniform). Methods, all on gtsam's own
+BearingRangeFactor2D through slam.optimize (LM), same initial estimate (dead reckoning; each
+landmark at the median of its readings projected from the dead-reckoned poses):
+    gaussian, huber, cauchy, dcs (gtsam mEstimators), gnc (gtsam.GncLMOptimizer, TLS, odometry
+    as known inliers), and ours:
+    ours-fixed       each reading as BearingFactor2D + RangeFactor2D, each with a 1-D
+                     factors.noise.GaussianUniform (nominal sigma, w_inlier = 0.9 at every rate;
+                     bearing outliers uniform on the circle, range outliers at the beam model's
+                     short + rand level 0.5 / median(z) + 0.5 / z_max);
+    ours-selftuned   the same, slam.selftune with one group per dimension, EM started from a broad
+                     mixture (10 x the nominal sigmas, w_inlier = 0.5);
+    ours-joint-*     one 2-D GaussianUniform on the BearingRangeFactor2D (fixed / self-tuned).
+Reports pose ATE (RMSE of positions after SE(2) alignment) and landmark RMSE (same alignment),
+and the time of one linearize + error of the graph with our mixture vs gtsam's Gaussian.
+
+    python benchmarks/landmark_factors.py [--json] [--seed 0] [--rates 0,0.1,0.3,0.5]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+
+import gtsam
+import numpy as np
+
+from factors import landmark as lm
+from factors import noise
+from factors.detection import Detection2D
+from slam.evaluate import align_se2, apply_se2
+from slam.optimize import optimize
+from slam.selftune import selftune
+
+X = gtsam.symbol_shorthand.X
+L = gtsam.symbol_shorthand.L
+
+N_POSES, N_LM, N_MEAS = 1000, 100, 5000
+SIGMA_R, SIGMA_B = 0.1, 0.02
+Z_VIS, Z_MAX = 15.0, 20.0
+ODO_SIGMA = np.array([0.03, 0.03, 0.005])
+W_FIXED = 0.9
+SELFTUNE_SCALE = 10.0
+METHODS = ("gaussian", "huber", "cauchy", "dcs", "gnc", "ours-joint-fixed", "ours-joint-selftuned",
+           "ours-fixed", "ours-selftuned")
+
+
+def simulate(seed: int):
+    """Ground truth, odometry and clean range-bearing readings (exactly 5 per pose)."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 2 * math.pi, N_POSES, endpoint=False)
+    xy = np.stack([25 * np.sin(3 * t), 25 * np.sin(2 * t + 0.5)], axis=1)
+    d = np.roll(xy, -1, axis=0) - xy
+    th = np.arctan2(d[:, 1], d[:, 0])
+    poses = [gtsam.Pose2(float(x), float(y), float(a)) for (x, y), a in zip(xy, th)]
+    lms = rng.uniform(-32, 32, (N_LM, 2))
+    det = Detection2D(SIGMA_R, SIGMA_B)
+    pose_arr = np.column_stack([xy, th])
+    readings = []  # (pose index, landmark index, clean z (range, bearing), true range)
+    for i in range(N_POSES):
+        z_exp = det.expected(np.broadcast_to(pose_arr[i], (N_LM, 3)), lms)
+        vis = np.flatnonzero(z_exp[:, 0] < Z_VIS)
+        if vis.size >= 5:
+            pick = rng.choice(vis, 5, replace=False)
+        else:
+            pick = np.argsort(z_exp[:, 0])[:5]
+        z = det.rvs(z_exp[pick], random_state=rng)
+        for j, zz, ze in zip(pick, z, z_exp[pick]):
+            readings.append((i, int(j), zz, float(ze[0])))
+    odos = []
+    for i in range(1, N_POSES):
+        rel = poses[i - 1].between(poses[i])
+        odos.append(rel.compose(gtsam.Pose2(*rng.normal(0, ODO_SIGMA))))
+    return poses, lms, readings, odos
+
+
+def corrupt(readings, rate: float, seed: int):
+    """Replace a fraction ``rate`` of readings: half short, half random."""
+    rng = np.random.default_rng(seed + 1000)
+    out = []
+    flags = []
+    for i, j, z, z_true in readings:
+        z = z.copy()
+        bad = rng.random() < rate
+        if bad:
+            if rng.random() < 0.5:
+                z[0] = rng.uniform(0, z_true)                    # short: an occluder in front
+            else:
+                z = np.array([rng.uniform(0, Z_MAX), rng.uniform(-math.pi, math.pi)])
+        out.append((i, j, z))
+        flags.append(bad)
+    return out, np.array(flags)
+
+
+def initial_values(poses, odos, meas):
+    v = gtsam.Values()
+    cur = poses[0]
+    dr = [cur]
+    v.insert(X(0), cur)
+    for i, o in enumerate(odos, start=1):
+        cur = cur.compose(o)
+        dr.append(cur)
+        v.insert(X(i), cur)
+    proj: dict[int, list] = {}
+    for i, j, z in meas:
+        p = dr[i].transformFrom(z[0] * np.array([math.cos(z[1]), math.sin(z[1])]))
+        proj.setdefault(j, []).append(p)
+    for j in sorted(proj):
+        v.insert(L(j), np.median(np.array(proj[j]), axis=0))
+    return v
+
+
+def build_graph(poses, odos, meas, nm):
+    g = gtsam.NonlinearFactorGraph()
+    g.add(gtsam.PriorFactorPose2(X(0), poses[0], gtsam.noiseModel.Isotropic.Sigma(3, 1e-4)))
+    odo = gtsam.noiseModel.Diagonal.Sigmas(ODO_SIGMA)
+    for i, o in enumerate(odos, start=1):
+        g.add(gtsam.BetweenFactorPose2(X(i - 1), X(i), o, odo))
+    first = g.size()
+    for i, j, z in meas:
+        g.add(lm.bearing_range_factor_2d(X(i), L(j), z[1], z[0], nm))
+    return g, list(range(first, g.size()))
+
+
+def build_split_graph(poses, odos, meas, nm_bearing, nm_range):
+    """Each reading as gtsam's BearingFactor2D + RangeFactor2D, each with its own 1-D mixture
+    (a short reading keeps its good bearing; outlier levels per dimension)."""
+    g, _ = build_graph(poses, odos, [], None)
+    ib, ir = [], []
+    for i, j, z in meas:
+        ib.append(g.size())
+        g.add(lm.bearing_factor_2d(X(i), L(j), z[1], nm_bearing))
+        ir.append(g.size())
+        g.add(lm.range_factor_2d(X(i), L(j), z[0], nm_range))
+    return g, ib, ir
+
+
+def range_outlier_density(meas) -> float:
+    """Outlier level of a range: the beam model's short (uniform on [0, z]) and rand (uniform on
+    [0, z_max]) components with equal weights, at the median measured range."""
+    zm = float(np.median([z[0] for _, _, z in meas]))
+    return 0.5 / zm + 0.5 / Z_MAX
+
+
+def errors(values, poses, lms, keys) -> tuple[float, float]:
+    """(pose ATE, landmark RMSE) in metres after the SE(2) least-squares alignment of the
+    trajectory to the truth (slam.evaluate.align_se2), the same transform applied to landmarks."""
+    est = np.array([values.atPose2(X(i)).translation() for i in range(len(poses))])
+    gt = np.array([p.translation() for p in poses])
+    R, t = align_se2(est, gt)
+    ate = float(np.sqrt(np.mean(np.sum((apply_se2(R, t, est) - gt) ** 2, axis=1))))
+    le = np.array([values.atPoint2(L(j)) for j in keys])
+    lrmse = float(np.sqrt(np.mean(np.sum((apply_se2(R, t, le) - lms[keys]) ** 2, axis=1))))
+    return ate, lrmse
+
+
+def time_linearize(g, v, repeats: int = 7) -> float:
+    """Best-of-N seconds of one graph.linearize + graph.error (what every iteration pays)."""
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        g.linearize(v)
+        g.error(v)
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def time_lm_iteration(g, v, iterations: int = 5, repeats: int = 5) -> float:
+    """Best-of-N seconds per gtsam LM iteration (linearize + solve + error(s)), fixed count."""
+    p = gtsam.LevenbergMarquardtParams()
+    p.setMaxIterations(iterations)
+    p.setRelativeErrorTol(0.0)
+    p.setAbsoluteErrorTol(0.0)
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        opt = gtsam.LevenbergMarquardtOptimizer(g, v, p)
+        opt.optimize()
+        best = min(best, (time.perf_counter() - t0) / max(opt.iterations(), 1))
+    return best
+
+
+def run_method(name, poses, odos, meas, init):
+    sig = np.array([SIGMA_B, SIGMA_R])
+    u = 1.0 / (2 * math.pi * Z_MAX)
+    t0 = time.perf_counter()
+    if name == "gnc":
+        g, idx = build_graph(poses, odos, meas, gtsam.noiseModel.Diagonal.Sigmas(sig))
+        p = gtsam.GncLMParams()
+        p.setKnownInliers(list(range(idx[0])))  # prior + odometry
+        opt = gtsam.GncLMOptimizer(g, init, p)
+        opt.setInlierCostThresholdsAtProbability(0.99)
+        values = opt.optimize()
+        info = {"iterations": None}
+    elif name in ("ours-fixed", "ours-selftuned"):
+        ub, ur = 1.0 / (2 * math.pi), range_outlier_density(meas)
+        if name == "ours-fixed":
+            g, ib, ir = build_split_graph(poses, odos, meas, noise.GaussianUniform(SIGMA_B, W_FIXED, ub),
+                                          noise.GaussianUniform(SIGMA_R, W_FIXED, ur))
+            r = optimize(g, init, "lm")
+            values = r.values
+            info = {"iterations": r.iterations}
+        else:
+            nb = noise.GaussianUniform(SIGMA_B * SELFTUNE_SCALE, 0.5, ub)
+            nr = noise.GaussianUniform(SIGMA_R * SELFTUNE_SCALE, 0.5, ur)
+            g, ib, ir = build_split_graph(poses, odos, meas, nb, nr)
+            st = selftune(g, init, [nb, nr], [ib, ir], max_rounds=15)
+            values = st.values
+            info = {"iterations": sum(x.iterations for x in st.results), "rounds": st.rounds,
+                    "w_inlier": [m.w_inlier for m in st.noise],
+                    "sigma": [float(m.sigma[0]) for m in st.noise]}
+    elif name.startswith("ours-joint"):
+        fixed = noise.GaussianUniform(sig, W_FIXED, u)
+        g, idx = build_graph(poses, odos, meas, fixed)
+        if name == "ours-joint-fixed":
+            r = optimize(g, init, "lm")
+            values = r.values
+            info = {"iterations": r.iterations}
+        else:
+            # no knowledge of the noise: start EM from a broad mixture (10 x the nominal sigmas,
+            # half inliers); the rounds narrow it to the data (and act as a continuation)
+            broad = noise.GaussianUniform(sig * SELFTUNE_SCALE, 0.5, u)
+            g, idx = build_graph(poses, odos, meas, broad)
+            st = selftune(g, init, broad, idx, max_rounds=15)
+            values = st.values
+            info = {"iterations": sum(x.iterations for x in st.results), "rounds": st.rounds,
+                    "w_inlier": st.noise.w_inlier, "sigma": st.noise.sigma.tolist()}
+    else:
+        g, idx = build_graph(poses, odos, meas, noise.robust_model(name, sig))
+        r = optimize(g, init, "lm")
+        values = r.values
+        info = {"iterations": r.iterations}
+    info["seconds"] = time.perf_counter() - t0
+    return values, info
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--rates", default="0,0.1,0.3,0.5")
+    ap.add_argument("--methods", default=",".join(METHODS))
+    a = ap.parse_args(argv)
+    rates = [float(x) for x in a.rates.split(",")]
+    methods = [m for m in a.methods.split(",") if m]
+    for m in methods:
+        if m not in METHODS:
+            raise SystemExit(f"--methods: unknown method {m!r} (choose from {', '.join(METHODS)})")
+    from tqdm import tqdm
+
+    poses, lms, readings, odos = simulate(a.seed)
+    assert len(readings) == N_MEAS
+
+    # ---- factor cost: one linearize + error, our mixture vs gtsam's Gaussian (same readings)
+    meas0, _ = corrupt(readings, 0.0, a.seed)
+    init0 = initial_values(poses, odos, meas0)
+    sig = np.array([SIGMA_B, SIGMA_R])
+    g_gauss, _ = build_graph(poses, odos, meas0, gtsam.noiseModel.Diagonal.Sigmas(sig))
+    g_mix, _ = build_graph(poses, odos, meas0, noise.GaussianUniform(sig, W_FIXED, 1 / (2 * math.pi * Z_MAX)))
+    t_gauss = time_linearize(g_gauss, init0)
+    t_mix = time_linearize(g_mix, init0)
+    # the same, only the 5000 landmark factors (the odometry factors are identical in both)
+    lm_g = gtsam.NonlinearFactorGraph()
+    lm_m = gtsam.NonlinearFactorGraph()
+    for i in range(N_POSES, g_gauss.size()):
+        lm_g.add(g_gauss.at(i))
+        lm_m.add(g_mix.at(i))
+    t_lm_gauss = time_linearize(lm_g, init0)
+    t_lm_mix = time_linearize(lm_m, init0)
+    g_split, _, _ = build_split_graph(poses, odos, meas0, noise.GaussianUniform(SIGMA_B, W_FIXED, 1 / (2 * math.pi)),
+                                      noise.GaussianUniform(SIGMA_R, W_FIXED, range_outlier_density(meas0)))
+    t_split = time_linearize(g_split, init0)
+    it_gauss = time_lm_iteration(g_gauss, init0)
+    it_mix = time_lm_iteration(g_mix, init0)
+    it_split = time_lm_iteration(g_split, init0)
+
+    ate_tab = {m: {} for m in methods}
+    lm_tab = {m: {} for m in methods}
+    info_tab = {m: {} for m in methods}
+    jobs = [(r, m) for r in rates for m in methods]
+    cache = {}
+    for rate, m in tqdm(jobs, desc="landmark_factors", file=sys.stderr):
+        if rate not in cache:
+            meas, flags = corrupt(readings, rate, a.seed)
+            cache[rate] = (meas, flags, initial_values(poses, odos, meas))
+        meas, flags, init = cache[rate]
+        values, info = run_method(m, poses, odos, meas, init)
+        key = f"{rate:g}"
+        ate_tab[m][key], lm_tab[m][key] = errors(values, poses, lms, sorted({j for _, j, _ in meas}))
+        info["outlier_fraction"] = float(flags.mean())
+        info_tab[m][key] = info
+
+    out = {
+        "problem": {"poses": N_POSES, "landmarks": N_LM, "measurements": N_MEAS, "seed": a.seed,
+                    "sigma_range": SIGMA_R, "sigma_bearing": SIGMA_B, "z_max": Z_MAX},
+        # wall time per LM iteration on the whole problem, ours / gtsam Gaussian (what a user pays):
+        # "ours" = split bearing + range mixtures (10000 factors), "joint" = one 2-D mixture
+        "time_ratio_vs_builtin": {"ours": it_split / it_gauss, "ours-joint": it_mix / it_gauss},
+        # one graph.linearize + graph.error, whole graph and the 5000 landmark factors alone
+        "time_ratio_linearize_error": {"ours": t_split / t_gauss, "ours-joint": t_mix / t_gauss},
+        "time_ratio_landmark_factors_only": t_lm_mix / t_lm_gauss,
+        "seconds": {"lm_iteration gtsam-gaussian": it_gauss, "lm_iteration ours-joint": it_mix,
+                    "lm_iteration ours": it_split, "linearize+error ours": t_split,
+                    "linearize+error gtsam-gaussian": t_gauss, "linearize+error ours-mixture": t_mix,
+                    "landmark-only gtsam-gaussian": t_lm_gauss, "landmark-only ours-mixture": t_lm_mix},
+        "ate_m": ate_tab,
+        "landmark_rmse_m": lm_tab,
+        "details": info_tab,
+    }
+    if a.json:
+        print(json.dumps(out))
+        return 0
+    print(f"problem: {N_POSES} poses, {N_LM} landmarks, {N_MEAS} range-bearing readings, seed {a.seed}")
+    print(f"one LM iteration: gtsam Gaussian {it_gauss * 1e3:.1f} ms, ours {it_split * 1e3:.1f} ms "
+          f"({it_split / it_gauss:.2f}x), ours-joint {it_mix * 1e3:.1f} ms ({it_mix / it_gauss:.2f}x)")
+    print(f"one linearize+error: gtsam Gaussian {t_gauss * 1e3:.2f} ms, ours {t_split * 1e3:.2f} ms "
+          f"({t_split / t_gauss:.2f}x), ours-joint {t_mix * 1e3:.2f} ms ({t_mix / t_gauss:.2f}x); "
+          f"the 5000 landmark factors alone, joint vs Gaussian: {t_lm_mix / t_lm_gauss:.2f}x")
+    head = "| method | " + " | ".join(f"ATE {float(r) * 100:g}%" for r in ate_tab[methods[0]]) + " | " + \
+        " | ".join(f"LM RMSE {float(r) * 100:g}%" for r in ate_tab[methods[0]]) + " | solve s (max) |"
+    print(head)
+    print("|" + "---|" * (2 + 2 * len(rates)))
+    for m in methods:
+        row = [f"{ate_tab[m][k]:.4f}" for k in ate_tab[m]] + [f"{lm_tab[m][k]:.4f}" for k in lm_tab[m]]
+        print(f"| {m} | " + " | ".join(row) + f" | {max(i['seconds'] for i in info_tab[m].values()):.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
