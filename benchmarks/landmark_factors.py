@@ -159,7 +159,7 @@ def errors(values, poses, lms, keys) -> tuple[float, float]:
     return ate, lrmse
 
 
-def time_linearize(g, v, repeats: int = 7) -> float:
+def time_linearize(g, v, repeats: int = 15) -> float:
     """Best-of-N seconds of one graph.linearize + graph.error (what every iteration pays)."""
     best = math.inf
     for _ in range(repeats):
@@ -183,6 +183,30 @@ def time_lm_iteration(g, v, iterations: int = 5, repeats: int = 5) -> float:
         opt.optimize()
         best = min(best, (time.perf_counter() - t0) / max(opt.iterations(), 1))
     return best
+
+
+def time_custom_factor_optimisers(poses, odos, meas, init, iterations: int = 3) -> dict:
+    """The CustomFactor Values-copy trap: the same graph with the 5000 readings as CustomFactors
+    (bearing-range with an identity body_T_sensor), seconds per LM iteration in gtsam's own
+    LevenbergMarquardtOptimizer vs slam.optimize's Python-driven loop."""
+    g, _ = build_graph(poses, odos, [], None)
+    nm = gtsam.noiseModel.Diagonal.Sigmas(np.array([SIGMA_B, SIGMA_R]))
+    for i, j, z in meas:
+        g.add(lm.bearing_range_factor_2d(X(i), L(j), z[1], z[0], nm, body_T_sensor=gtsam.Pose2()))
+    p = gtsam.LevenbergMarquardtParams()
+    p.setMaxIterations(iterations)
+    p.setRelativeErrorTol(0.0)
+    p.setAbsoluteErrorTol(0.0)
+    t0 = time.perf_counter()
+    opt = gtsam.LevenbergMarquardtOptimizer(g, init, p)
+    opt.optimize()
+    t_gtsam = (time.perf_counter() - t0) / max(opt.iterations(), 1)
+    err_gtsam = float(opt.error())
+    r = optimize(g, init, "lm", max_iterations=iterations, rel_tol=0.0, abs_tol=0.0)
+    t_py = r.seconds / max(r.iterations, 1)
+    return {"gtsam_lm_s_per_iteration": t_gtsam, "python_loop_s_per_iteration": t_py,
+            "speedup": t_gtsam / t_py, "gtsam_error": err_gtsam, "python_loop_error": r.final_error,
+            "iterations": iterations}
 
 
 def run_method(name, poses, odos, meas, init):
@@ -245,6 +269,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--rates", default="0,0.1,0.3,0.5")
     ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--no-custom-factor-timing", dest="custom_factor_timing", action="store_false",
+                    help="skip the CustomFactor Values-copy-trap timing (gtsam LM vs slam.optimize)")
     a = ap.parse_args(argv)
     rates = [float(x) for x in a.rates.split(",")]
     methods = [m for m in a.methods.split(",") if m]
@@ -279,6 +305,8 @@ def main(argv=None) -> int:
     it_mix = time_lm_iteration(g_mix, init0)
     it_split = time_lm_iteration(g_split, init0)
 
+    trap = time_custom_factor_optimisers(poses, odos, meas0, init0) if a.custom_factor_timing else None
+
     ate_tab = {m: {} for m in methods}
     lm_tab = {m: {} for m in methods}
     info_tab = {m: {} for m in methods}
@@ -308,6 +336,7 @@ def main(argv=None) -> int:
                     "lm_iteration ours": it_split, "linearize+error ours": t_split,
                     "linearize+error gtsam-gaussian": t_gauss, "linearize+error ours-mixture": t_mix,
                     "landmark-only gtsam-gaussian": t_lm_gauss, "landmark-only ours-mixture": t_lm_mix},
+        "custom_factor_lm": trap,
         "ate_m": ate_tab,
         "landmark_rmse_m": lm_tab,
         "details": info_tab,
@@ -321,6 +350,12 @@ def main(argv=None) -> int:
     print(f"one linearize+error: gtsam Gaussian {t_gauss * 1e3:.2f} ms, ours {t_split * 1e3:.2f} ms "
           f"({t_split / t_gauss:.2f}x), ours-joint {t_mix * 1e3:.2f} ms ({t_mix / t_gauss:.2f}x); "
           f"the 5000 landmark factors alone, joint vs Gaussian: {t_lm_mix / t_lm_gauss:.2f}x")
+    if trap is not None:
+        print(f"5000 CustomFactors, one LM iteration: gtsam LevenbergMarquardtOptimizer "
+              f"{trap['gtsam_lm_s_per_iteration']:.2f} s, slam.optimize Python loop "
+              f"{trap['python_loop_s_per_iteration']:.3f} s -> {trap['speedup']:.1f}x faster "
+              f"(errors after {trap['iterations']} iterations {trap['gtsam_error']:.6g} vs "
+              f"{trap['python_loop_error']:.6g})")
     head = "| method | " + " | ".join(f"ATE {float(r) * 100:g}%" for r in ate_tab[methods[0]]) + " | " + \
         " | ".join(f"LM RMSE {float(r) * 100:g}%" for r in ate_tab[methods[0]]) + " | solve s (max) |"
     print(head)

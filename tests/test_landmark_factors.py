@@ -423,3 +423,27 @@ def test_selftune_with_custom_factors_via_build():
     st = selftune(build, init, start, max_rounds=5)
     assert st.loglik_history[-1] > st.loglik_history[0]
     assert st.results[-1].backend == "python"
+
+
+def test_selftune_groups_split_bearing_and_range():
+    """Two noise groups (bearing factors, range factors), each refitted on its own residuals."""
+    from slam.selftune import selftune
+    poses, lms, meas, odos, odo, init, (sb, sr, zmax) = _slam_2d(outlier_rate=0.3, seed=6, n_poses=40)
+    nb = noise.GaussianUniform(5 * sb, 0.5, 1 / (2 * math.pi))
+    nr = noise.GaussianUniform(5 * sr, 0.5, 1 / zmax)
+    g, _ = _graph(poses, [], odos, odo, None), None
+    ib, ir = [], []
+    for i, j, z, _ in meas:
+        ib.append(g.size())
+        g.add(lm.bearing_factor_2d(X(i), L(j), z[1], nb))
+        ir.append(g.size())
+        g.add(lm.range_factor_2d(X(i), L(j), z[0], nr))
+    st = selftune(g, init, [nb, nr], [ib, ir], max_rounds=10)
+    fb, fr = st.noise
+    h = st.loglik_history
+    assert all(b >= a - 1e-6 * abs(a) for a, b in zip(h, h[1:])), h
+    assert fb.sigma[0] == pytest.approx(sb, rel=0.2) and fr.sigma[0] == pytest.approx(sr, rel=0.2)
+    true_w = 1 - np.mean([m[3] for m in meas])
+    assert fb.w_inlier == pytest.approx(true_w, abs=0.06) and fr.w_inlier == pytest.approx(true_w, abs=0.06)
+    with pytest.raises(ValueError, match="index lists"):
+        selftune(g, init, [nb, nr], [ib])
