@@ -448,9 +448,12 @@ def _em(z, c, R, width, g, G, labels, init, tol, max_iter, accelerate=True) -> B
         return np.concatenate([np.log(np.maximum(W, 1e-300)).ravel(), np.log(sig), np.log(lam)])
 
     def Tinv(v):
-        W = np.exp(v[:4 * G].reshape(G, 4))
+        lw = v[:4 * G].reshape(G, 4)
+        W = np.exp(lw - lw.max(axis=1, keepdims=True))
         W /= W.sum(axis=1, keepdims=True)
-        return W, np.exp(v[4 * G:5 * G]), np.exp(v[5 * G:])
+        sig = np.clip(np.exp(np.clip(v[4 * G:5 * G], -700, 700)), sig_min, 1e3 * R)
+        lam = np.clip(np.exp(np.clip(v[5 * G:], -700, 700)), 1e-9 / R, 1e9 / R)
+        return W, sig, lam
 
     p0 = _init_params(z, c, R, g, G, init)
     hist: list[float] = []
