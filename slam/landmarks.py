@@ -39,6 +39,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from factors.mixture import log_mixture
+from factors.noise import GaussianUniform
 from factors.triangulate import (DegenerateGeometryError, intersect_rays, invert_range_bearing,
                                  trilaterate, wrap_angle)
 from slam.datasets.landmark_log import LandmarkLog
@@ -60,6 +61,7 @@ class LandmarkConfig:
     odometry_rate: tuple[float, float, float] = (0.05, 0.02, 0.003)  # sigma per sqrt(s) (x, y, theta)
     odometry_floor: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
     prior_sigmas: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
+    frontend: str = "lm"                # initialisation pass: growing batch "lm" or "isam2"
     chunk: int = 1000                   # keyframes per smoothing update
     chunk_iterations: int = 4           # LM iterations per batch stage
     final_iterations: int = 100
@@ -68,7 +70,10 @@ class LandmarkConfig:
     init_min_spread: float = 0.15       # smallest/largest singular value of the pose cloud (range-only)
     init_window: int = 400              # newest queued measurements used to triangulate
     em_rounds: int = 8
+    em_tol: float = 1e-2                # stop EM when no parameter changes by more (relative)
     estimate_range_scale: bool = True   # mixture-adaptive: fit z = a + b d
+    em_sigmas: bool = True              # mixture-adaptive: re-estimate the measurement sigmas
+    estimate_odometry_scale: bool = False  # mixture-adaptive: fit (k_t, k_r) of the odometry
     adapt_odometry: bool = False        # mixture-adaptive: re-estimate the odometry sigmas
     marginals: bool = True
     progress: bool = False
@@ -84,6 +89,8 @@ class LandmarkConfig:
                 raise ValueError(f"{nm}: must be > 0, got {v}")
         if not 0 < self.inlier_weight <= 1:
             raise ValueError(f"inlier_weight: must be in (0, 1], got {self.inlier_weight}")
+        if self.frontend not in ("lm", "isam2"):
+            raise ValueError(f"frontend: expected 'lm' or 'isam2', got {self.frontend!r}")
         if self.chunk < 1:
             raise ValueError(f"chunk: must be >= 1, got {self.chunk}")
         return self
@@ -98,6 +105,7 @@ class NoiseParams:
     range_offset: float = 0.0   # a in z = a + b d
     range_scale: float = 1.0    # b
     odometry_rate: np.ndarray = field(default_factory=lambda: np.array([0.05, 0.02, 0.003]))
+    odometry_scale: tuple[float, float] = (1.0, 1.0)  # (translation, rotation) calibration
 
 
 @dataclass
@@ -118,26 +126,8 @@ class LandmarkResult:
 
 
 # ----------------------------------------------------------------------------- noise models
-def _mixture_estimator(dim: int, sigmas: np.ndarray, w: float, outlier_density: float):
-    """mEstimator.Custom for p(r) = w N(r; 0, diag(sigmas^2)) + (1 - w) u in the whitened norm u.
-
-    loss(u) = -log p + log p(0) (zero at u = 0), weight(u) = inlier responsibility gamma(u), so
-    d loss / du = gamma(u) u: the IRLS weight is the E-step of EM (factors.mixture.log_mixture)."""
-    log_c_in = -0.5 * dim * np.log(2 * np.pi) - float(np.sum(np.log(sigmas)))
-    lw = np.log(np.array([w, max(1.0 - w, 1e-300)]))
-    log_out = np.log(outlier_density)
-
-    def logp(u: float) -> tuple[float, float]:
-        lp, g = log_mixture(lw, np.array([log_c_in - 0.5 * u * u, log_out]))
-        return float(lp), float(g[0])
-
-    lp0 = logp(0.0)[0]
-    return gtsam.noiseModel.mEstimator.Custom.Create(
-        lambda u: logp(u)[1], lambda u: lp0 - logp(u)[0],
-        reweight=gtsam.noiseModel.mEstimator.Base.ReweightScheme.Block, name="gaussian-uniform")
-
-
-def _measurement_noise(cfg: LandmarkConfig, p: NoiseParams, range_span: float, raw_units: bool = False):
+def _measurement_noise(cfg: LandmarkConfig, p: NoiseParams, range_span: float, raw_units: bool = False,
+                       noise: str | None = None):
     """The noise model of one measurement under ``cfg.noise`` and the current parameters
     (range sigma in corrected units sigma / b, or in the raw units of the scaled factor)."""
     b = 1.0 if raw_units else p.range_scale
@@ -151,13 +141,15 @@ def _measurement_noise(cfg: LandmarkConfig, p: NoiseParams, range_span: float, r
         sig = np.array([p.bearing_sigma, p.range_sigma / b])
         dens = 1.0 / (2 * np.pi * range_span)
     base = gtsam.noiseModel.Diagonal.Sigmas(sig)
-    if cfg.noise == "gaussian":
+    kind = cfg.noise if noise is None else noise
+    if kind == "gaussian":
         return base
-    if cfg.noise == "huber":
+    if kind == "huber":
         return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345), base)
-    if cfg.noise == "cauchy":
+    if kind == "cauchy":
         return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(1.0), base)
-    return gtsam.noiseModel.Robust.Create(_mixture_estimator(len(sig), sig, p.inlier_weight, dens), base)
+    # Gaussian + uniform outliers (H3's factors.noise): loss = -log p + const, weight = gamma_inlier
+    return GaussianUniform(sig, p.inlier_weight, dens).model()
 
 
 # ------------------------------------------------- range scale/offset factor (private to this module)
@@ -243,9 +235,14 @@ class LandmarkSLAM:
         rate = self.params.odometry_rate
         return np.maximum(rate[None, :] * np.sqrt(self.dt)[:, None], np.array(self.cfg.odometry_floor))
 
+    def odometry(self) -> np.ndarray:
+        """The odometry with the current calibration applied: (k_t dx, k_t dy, k_r dtheta)."""
+        k_t, k_r = self.params.odometry_scale
+        return self.log.odometry * np.array([k_t, k_t, k_r])
+
     def _odometry_factors(self, lo: int, hi: int, sig: np.ndarray) -> gtsam.NonlinearFactorGraph:
         g = gtsam.NonlinearFactorGraph()
-        od = self.log.odometry
+        od = self.odometry()
         for i in range(lo, hi):
             g.add(gtsam.BetweenFactorPose2(X(i), X(i + 1), gtsam.Pose2(*od[i]),
                                            gtsam.noiseModel.Diagonal.Sigmas(sig[i])))
@@ -275,12 +272,19 @@ class LandmarkSLAM:
                                      gtsam.noiseModel.Diagonal.Sigmas(np.array(self.cfg.prior_sigmas))))
         return g
 
-    def build_graph(self, n_poses: int, active: np.ndarray, scaled: bool = False) -> gtsam.NonlinearFactorGraph:
+    @property
+    def frontend_noise(self) -> str:
+        """Noise model of the initialisation pass: the redescending mixtures need a start inside
+        their basin, so the pass runs them as Cauchy (the convex-ish model their weights resemble)."""
+        return self.cfg.noise if self.cfg.noise in ("gaussian", "huber", "cauchy") else "cauchy"
+
+    def build_graph(self, n_poses: int, active: np.ndarray, scaled: bool = False,
+                    noise: str | None = None) -> gtsam.NonlinearFactorGraph:
         """Prior + odometry over the first ``n_poses`` keyframes + the active measurements
         (``scaled``: range factors with the offset/scale variable SCALE_KEY and a weak prior on it)."""
         g = self._prior()
         g.push_back(self._odometry_factors(0, n_poses - 1, self.odometry_sigmas()))
-        model = _measurement_noise(self.cfg, self.params, self.range_span, raw_units=scaled)
+        model = _measurement_noise(self.cfg, self.params, self.range_span, raw_units=scaled, noise=noise)
         g.push_back(self._measurement_factors(active, model, scaled))
         if scaled:
             g.add(gtsam.PriorFactorPoint2(SCALE_KEY, gtsam.Point2(0.0, 1.0),
@@ -332,11 +336,11 @@ class LandmarkSLAM:
         landmarks: dict[int, np.ndarray] = {}
         active: list[int] = []
         iterations = 0
-        inc = Incremental() if c.incremental else None
+        inc = Incremental() if (c.incremental or c.frontend == "isam2") else None
         if inc is not None:
             inc.update(self._prior(), values)
         sig = self.odometry_sigmas()
-        model = _measurement_noise(c, self.params, self.range_span)
+        model = _measurement_noise(c, self.params, self.range_span, noise=self.frontend_noise)
         mk = 0
         n_done = 1
         bar = None
@@ -374,7 +378,7 @@ class LandmarkSLAM:
                 iterations += 1
             else:                                                     # ... or batch LM, warm start
                 values.insert(new_values)
-                graph = self.build_graph(hi, np.asarray(active, int))
+                graph = self.build_graph(hi, np.asarray(active, int), noise=self.frontend_noise)
                 r = optimize(graph, values, "lm", max_iterations=c.chunk_iterations)
                 est, values = r.values, r.values
                 iterations += r.iterations
@@ -388,6 +392,8 @@ class LandmarkSLAM:
             bar.close()
         values = est if inc is None else inc.estimate()
         timings["initialise+smooth"] = time.perf_counter() - t_start
+        if not c.incremental:
+            inc = None  # the iSAM2 front-end only initialised: batch smoothing follows
         active_arr = np.sort(np.asarray(active, int))
         history = []
         t1 = time.perf_counter()
@@ -411,7 +417,7 @@ class LandmarkSLAM:
                 if not adaptive:
                     break
                 changed = self.em_step(values, active_arr, N, fit_scale=not scaled)
-                if changed < 1e-3:
+                if changed < c.em_tol:
                     break
             graph = self.build_graph(N, active_arr, scaled)
             if adaptive:
@@ -445,7 +451,8 @@ class LandmarkSLAM:
     def _param_dict(self) -> dict:
         p = self.params
         return {"range_sigma": p.range_sigma, "bearing_sigma": p.bearing_sigma, "w": p.inlier_weight,
-                "a": p.range_offset, "b": p.range_scale, "odometry_rate": p.odometry_rate.tolist()}
+                "a": p.range_offset, "b": p.range_scale, "odometry_rate": p.odometry_rate.tolist(),
+                "odometry_scale": list(p.odometry_scale)}
 
     def em_step(self, values: gtsam.Values, active: np.ndarray, N: int, fit_scale: bool = True) -> float:
         """One E+M step at the current estimate; returns the largest relative parameter change.
@@ -454,7 +461,8 @@ class LandmarkSLAM:
         M: w = mean gamma; sigma^2 = sum gamma e^2 / sum gamma; (a, b) = gamma-weighted LS fit of
         z = a + b d; odometry: sigma_c^2 <- sigma_c^2 * mean(whitened residual_c^2)."""
         c, p = self.cfg, self.params
-        old = np.array([p.range_sigma, p.bearing_sigma, p.inlier_weight, p.range_scale, *p.odometry_rate])
+        old = np.array([p.range_sigma, p.bearing_sigma, p.inlier_weight, p.range_scale, *p.odometry_rate,
+                        *p.odometry_scale])
         P = _poses_of(values, N)
         Lm = np.array([values.atPoint2(L(int(j))) for j in self.m_lm[active]])
         X_ = P[self.m_pose[active]]
@@ -485,17 +493,29 @@ class LandmarkSLAM:
                 ab, *_ = np.linalg.lstsq(A, self.m_r[active] * np.sqrt(g), rcond=None)
                 p.range_offset, p.range_scale = float(ab[0]), float(ab[1])
                 e_r = self.m_r[active] - (p.range_offset + p.range_scale * dist)
-            p.range_sigma = float(max(np.sqrt(np.sum(g * e_r ** 2) / g.sum()), 1e-3))
+            if c.em_sigmas:
+                p.range_sigma = float(max(np.sqrt(np.sum(g * e_r ** 2) / g.sum()), 1e-3))
             k += 1
-        if c.sensor in ("bearing", "range-bearing"):
+        if c.sensor in ("bearing", "range-bearing") and c.em_sigmas:
             p.bearing_sigma = float(max(np.sqrt(np.sum(g * E[k] ** 2) / g.sum()), 1e-4))
+        if c.estimate_odometry_scale and N > 1:
+            # least squares of the estimated relative motion on the raw odometry, per part
+            rel = _relative(P[:-1], P[1:])
+            od = self.log.odometry
+            sg = self.odometry_sigmas()
+            wt = 1.0 / sg[:, 0] ** 2
+            k_t = float(np.sum(wt * rel[:, 0] * od[:, 0]) / max(np.sum(wt * od[:, 0] ** 2), 1e-300))
+            wr = 1.0 / sg[:, 2] ** 2
+            k_r = float(np.sum(wr * rel[:, 2] * od[:, 2]) / max(np.sum(wr * od[:, 2] ** 2), 1e-300))
+            p.odometry_scale = (float(np.clip(k_t, 0.5, 2.0)), float(np.clip(k_r, 0.5, 2.0)))
         if c.adapt_odometry and N > 1:
             rel = _relative(P[:-1], P[1:])
-            err = rel - self.log.odometry
+            err = rel - self.odometry()
             err[:, 2] = wrap_angle(err[:, 2])
             w2 = np.mean((err / self.odometry_sigmas()) ** 2, axis=0)
             p.odometry_rate = p.odometry_rate * np.sqrt(np.clip(w2, 1e-4, 1e4))
-        new = np.array([p.range_sigma, p.bearing_sigma, p.inlier_weight, p.range_scale, *p.odometry_rate])
+        new = np.array([p.range_sigma, p.bearing_sigma, p.inlier_weight, p.range_scale, *p.odometry_rate,
+                        *p.odometry_scale])
         return float(np.max(np.abs(new - old) / np.maximum(np.abs(old), 1e-12)))
 
 
@@ -555,7 +575,8 @@ def suggested_config(log: LandmarkLog, **overrides) -> LandmarkConfig:
     """Per-dataset defaults (sensor noise as the data sheets / files give it); overrides win."""
     kw: dict = {}
     if log.name.startswith("mrclam"):
-        kw.update(range_sigma=0.1, bearing_sigma=0.03, odometry_rate=(0.05, 0.02, 0.05), chunk=500,
+        kw.update(range_sigma=0.1, bearing_sigma=0.03, odometry_rate=(0.01, 0.005, 0.05), chunk=20, frontend="isam2",
+                  estimate_range_scale=False,
                   init_min_obs=6, init_max_std=0.5, init_min_spread=0.2)
     elif log.name == "victoria":
         kw.update(range_sigma=log.range_sigma or 0.6, bearing_sigma=log.bearing_sigma or 0.2,
