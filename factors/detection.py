@@ -23,7 +23,9 @@ made proper on its support:
 - elevation: Gaussian truncated to [-pi/2, pi/2];
 - signature: Gaussian (optional).
 So -logpdf equals gtsam's Gaussian bearing-range factor error 0.5 (dr/s_r)^2 + 0.5 (dphi/s_phi)^2
-up to a constant wherever those normalisers are constant (tested in tests/test_landmark_factors.py).
+up to a constant wherever those normalisers are constant; Detection3D likewise matches
+factors.landmark.azimuth_elevation_range_factor_3d (both tested in tests/test_landmark_factors.py;
+gtsam's own BearingRangeFactor3D uses a Unit3 tangent-plane bearing instead of az/el).
 Wrap-image sums go through factors.mixture.log_mixture (equal weights).
 """
 from __future__ import annotations

@@ -7,6 +7,10 @@ API
 ``bearing_range_factor_2d(pose_key, point_key, bearing, range, noise, body_T_sensor=None)``
 ``range_factor_3d``, ``bearing_factor_3d`` (bearing: gtsam.Unit3 or a 3-vector direction),
 ``bearing_range_factor_3d`` — same arguments, Pose3 / Point3 / Unit3.
+``azimuth_elevation_range_factor_3d(pose_key, point_key, azimuth, elevation, range, noise,
+    body_T_sensor=None)``: the 3D reading of factors.detection.Detection3D (error
+    [wrap(az - az_m), el - el_m, r - r_m]; with Diagonal(s_az, s_el, s_r) exp(-error) is that
+    density up to a constant); a CustomFactor.
 ``beam_range_factor_2d(pose_key, point_key, beam_range, body_T_sensor=None)`` and ``..._3d``:
     the exact beam-mixture range factor (factors.noise.BeamRange), whose error is
     -log p(z | z*) + const for every z* (short readings' asymmetry included).
@@ -37,6 +41,7 @@ import numpy as np
 
 __all__ = ["as_noise_model", "range_factor_2d", "bearing_factor_2d", "bearing_range_factor_2d",
            "range_factor_3d", "bearing_factor_3d", "bearing_range_factor_3d",
+           "azimuth_elevation_range_factor_3d",
            "beam_range_factor_2d", "beam_range_factor_3d"]
 
 
@@ -193,6 +198,33 @@ def _bearing_range_3d_error(meas_b: gtsam.Unit3, meas_r: float, T):
     return f
 
 
+def _azelr_error(az_m: float, el_m: float, r_m: float, T):
+    def f(this, values, H):
+        kx, kl = this.keys()
+        S, Hc = _sensor_3d(values, kx, T)
+        l = values.atPoint3(kl)
+        Hs = np.zeros((3, 6), order="F")
+        Hl = np.zeros((3, 3), order="F")
+        q = S.transformTo(l, Hs, Hl)
+        x, y, z = float(q[0]), float(q[1]), float(q[2])
+        rho2 = x * x + y * y
+        rho = math.sqrt(rho2)
+        r2 = rho2 + z * z
+        r = math.sqrt(r2)
+        if rho < 1e-12:
+            raise ValueError("azimuth_elevation_range_factor_3d: landmark on the sensor's z axis "
+                             "(azimuth undefined)")
+        e = np.array([math.pi - (math.pi - (math.atan2(y, x) - az_m)) % (2 * math.pi),
+                      math.atan2(z, rho) - el_m, r - r_m])
+        if H is not None:
+            D = np.array([[-y / rho2, x / rho2, 0.0],
+                          [-x * z / (r2 * rho), -y * z / (r2 * rho), rho / r2],
+                          [x / r, y / r, z / r]])
+            _set_jacobians(H, _chain(D @ Hs, Hc), D @ Hl, 3, 6, 3)
+        return e
+    return f
+
+
 def _beam_error(beam_range, T, three_d: bool):
     pdim, ldim = (6, 3) if three_d else (3, 2)
 
@@ -299,6 +331,23 @@ def bearing_range_factor_3d(pose_key, point_key, bearing, range, noise,
     if T is None:
         return gtsam.BearingRangeFactor3D(kx, kl, b, z, m)
     return gtsam.CustomFactor(m, [kx, kl], _bearing_range_3d_error(b, z, T))
+
+
+def azimuth_elevation_range_factor_3d(pose_key, point_key, azimuth, elevation, range, noise,
+                                      body_T_sensor: gtsam.Pose3 | None = None):
+    """(azimuth, elevation, range) of a Point3 in the (sensor) frame of a Pose3, the measurement of
+    factors.detection.Detection3D; error [wrap(az - az_m), el - el_m, r - r_m] (CustomFactor)."""
+    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
+    az = float(azimuth)
+    el = float(elevation)
+    if not math.isfinite(az):
+        raise ValueError(f"azimuth: must be finite, got {azimuth!r}")
+    if not math.isfinite(el) or abs(el) > math.pi / 2:
+        raise ValueError(f"elevation: must be in [-pi/2, pi/2], got {elevation!r}")
+    z = _range_value("range", range)
+    m = as_noise_model(noise, 3)
+    T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose3)
+    return gtsam.CustomFactor(m, [kx, kl], _azelr_error(az, el, z, T))
 
 
 def beam_range_factor_3d(pose_key, point_key, beam_range, body_T_sensor: gtsam.Pose3 | None = None):

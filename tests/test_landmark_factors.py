@@ -447,3 +447,38 @@ def test_selftune_groups_split_bearing_and_range():
     assert fb.w_inlier == pytest.approx(true_w, abs=0.06) and fr.w_inlier == pytest.approx(true_w, abs=0.06)
     with pytest.raises(ValueError, match="index lists"):
         selftune(g, init, [nb, nr], [ib])
+
+
+# ------------------------------------------------------------------------------ 3D az/el/range
+@pytest.mark.parametrize("with_T", [False, True])
+def test_azimuth_elevation_range_factor_jacobian_and_detection3d(with_T):
+    from factors.detection import Detection3D
+    rng = np.random.default_rng(31 + with_T)
+    s_az, s_el, s_r = 0.03, 0.02, 0.1
+    det = Detection3D(s_r, s_az, s_el)
+    nm = gtsam.noiseModel.Diagonal.Sigmas(np.array([s_az, s_el, s_r]))
+    T = T3 if with_T else None
+    consts = []
+    for _ in range(15):
+        v = _values(rng, True)
+        pose, pt = v.atPose3(X(0)), v.atPoint3(L(0))
+        sensor = pose if T is None else pose.compose(T)
+        z_exp = det.expected(sensor, pt)
+        z = det.rvs(z_exp, random_state=rng)
+        f = lm.azimuth_elevation_range_factor_3d(X(0), L(0), z[1], z[2], z[0], nm, body_T_sensor=T)
+        A, _ = f.linearize(v).jacobian()
+        J = _numerical_jacobian(lambda w: f.unwhitenedError(w) / np.array([s_az, s_el, s_r]), v, True)
+        assert np.allclose(A, J, rtol=1e-5, atol=1e-6)
+        if z_exp[0] > 9 * s_r and abs(z_exp[2]) < math.pi / 2 - 9 * s_el:
+            consts.append(f.error(v) + float(det.logpdf(z, z_exp)))
+    assert len(consts) >= 10
+    expect = -(math.log(s_r) + math.log(s_az) + math.log(s_el) + 1.5 * math.log(2 * math.pi))
+    assert np.allclose(consts, expect, atol=1e-9)
+    # the azimuth residual wraps across the cut at +-pi
+    v = gtsam.Values()
+    v.insert(X(0), gtsam.Pose3())
+    v.insert(L(0), np.array([-5.0, 0.01, 0.0]))
+    f = lm.azimuth_elevation_range_factor_3d(X(0), L(0), -math.pi + 0.01, 0.0, 5.0, nm)
+    assert abs(f.unwhitenedError(v)[0]) < 0.02
+    with pytest.raises(ValueError, match="elevation"):
+        lm.azimuth_elevation_range_factor_3d(X(0), L(0), 0.0, 2.0, 5.0, nm)
