@@ -91,18 +91,21 @@ def cast_rays(grid, x, y, theta, range_max: float, *, backend: str = "numpy") ->
         raise ValueError(f"x, y, theta: shapes {x.shape}, {y.shape}, {theta.shape} do not broadcast") from None
     shape = x.shape
     res = g.resolution
-    H, W = g.occupied.shape
-    occ_flat = g.occupied.ravel()
     gx = ((x - g.origin[0]) / res).ravel()
     gy = ((y - g.origin[1]) / res).ravel()
     dx = np.cos(theta).ravel()
     dy = np.sin(theta).ravel()
     Rg = R / res
-    n = gx.size
-    out = np.full(n, Rg)
-    if n == 0:
-        return out.reshape(shape) * res
+    if gx.size == 0:
+        return np.full(shape, R)
+    cast = _cast_open3d if backend == "open3d" else _cast_numpy
+    return np.minimum(cast(g, gx, gy, dx, dy, Rg) * res, R).reshape(shape)
 
+
+def _cast_numpy(g: GridView, gx, gy, dx, dy, Rg) -> np.ndarray:
+    """First-hit distances in cells (Rg where none) for rays in grid units."""
+    H, W = g.occupied.shape
+    out = np.full(gx.size, Rg)
     # ---- clip each ray to the map box [0, W] x [0, H] (slab method); t in cells along the ray
     with np.errstate(divide="ignore", invalid="ignore"):
         inv_dx = np.where(dx != 0, 1.0 / dx, np.inf)
@@ -119,15 +122,45 @@ def cast_rays(grid, x, y, theta, range_max: float, *, backend: str = "numpy") ->
         tyl, tyh = slab(gy, dy, inv_dy, H)
     t_enter = np.maximum(np.maximum(txl, tyl), 0.0)
     t_exit = np.minimum(txh, tyh)
-    enters = t_enter < np.minimum(t_exit, Rg)
-    idx = np.flatnonzero(enters)
-    if idx.size == 0:
-        return (out * res).reshape(shape)
+    idx = np.flatnonzero(t_enter < np.minimum(t_exit, Rg))
+    if idx.size:
+        out[idx] = _traverse(g, gx[idx], gy[idx], dx[idx], dy[idx], inv_dx[idx], inv_dy[idx],
+                             t_enter[idx], np.minimum(t_exit[idx], Rg), Rg)
+    return out
 
-    args = (g, gx[idx], gy[idx], dx[idx], dy[idx], inv_dx[idx], inv_dy[idx],
-            t_enter[idx], np.minimum(t_exit[idx], Rg), Rg)
-    out[idx] = _traverse_open3d(*args) if backend == "open3d" else _traverse(*args)
-    return np.minimum(out * res, R).reshape(shape)
+
+def _cast_open3d(g: GridView, gx, gy, dx, dy, Rg) -> np.ndarray:
+    """As :func:`_cast_numpy`, with the first face found by Embree (see :func:`cast_rays`)."""
+    scene, axis, line, lo, nf, o3d = _o3d_scene(g.occupied)
+    H, W = g.occupied.shape
+    n = gx.size
+    best = np.full(n, np.inf)
+    j = np.floor(gx).astype(np.int64)
+    i = np.floor(gy).astype(np.int64)
+    inside = (i >= 0) & (i < H) & (j >= 0) & (j < W)
+    start_occ = np.zeros(n, bool)
+    start_occ[inside] = g.occupied[i[inside], j[inside]]
+    best[start_occ] = 0.0
+    rest = np.flatnonzero(~start_occ)
+    if rest.size and nf:
+        rays = np.zeros((rest.size, 6), np.float32)
+        rays[:, 0], rays[:, 1] = gx[rest], gy[rest]
+        rays[:, 3], rays[:, 4] = dx[rest], dy[rest]
+        ans = scene.cast_rays(o3d.core.Tensor(rays))
+        pid = ans["primitive_ids"].numpy().astype(np.int64)
+        got = np.isfinite(ans["t_hit"].numpy()) & (pid >= 0) & (pid < nf)
+        r, f = rest[got], pid[got]
+        vert = axis[f] == 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            te = np.where(vert, (line[f] - gx[r]) / dx[r], (line[f] - gy[r]) / dy[r])
+            other = np.where(vert, gy[r] + te * dy[r], gx[r] + te * dx[r])
+            tol = 1e-9 * (1.0 + np.abs(other))
+            ok = np.isfinite(te) & (te >= -1e-9) & (other >= lo[f] - tol) & (other <= lo[f] + 1 + tol)
+        best[r[ok]] = np.maximum(te[ok], 0.0)
+        bad = r[~ok]  # float32 put the hit just off the face (a near-corner graze): cast exactly
+        if bad.size:
+            best[bad] = _cast_numpy(g, gx[bad], gy[bad], dx[bad], dy[bad], Rg)
+    return np.minimum(best, Rg)
 
 
 _O3D_CACHE: dict = {}
@@ -178,39 +211,6 @@ def _o3d_scene(occ: np.ndarray):
             _O3D_CACHE.pop(next(iter(_O3D_CACHE)))
         _O3D_CACHE[key] = hit
     return hit
-
-
-def _traverse_open3d(g: GridView, px, py, dx, dy, ix, iy, t, texit, Rg):
-    """As :func:`_traverse`, with the first face found by Embree (see :func:`cast_rays`)."""
-    scene, axis, line, lo, nf, o3d = _o3d_scene(g.occupied)
-    H, W = g.occupied.shape
-    n = px.size
-    best = np.full(n, np.inf)
-    qx, qy = px + t * dx, py + t * dy
-    j = np.clip(np.floor(qx), 0, W - 1).astype(np.int64)
-    i = np.clip(np.floor(qy), 0, H - 1).astype(np.int64)
-    start_occ = g.occupied[i, j]
-    best[start_occ] = t[start_occ]
-    rest = np.flatnonzero(~start_occ)
-    if rest.size and nf:
-        rays = np.zeros((rest.size, 6), np.float32)
-        rays[:, 0], rays[:, 1] = qx[rest], qy[rest]
-        rays[:, 3], rays[:, 4] = dx[rest], dy[rest]
-        ans = scene.cast_rays(o3d.core.Tensor(rays))
-        pid = ans["primitive_ids"].numpy().astype(np.int64)
-        got = np.isfinite(ans["t_hit"].numpy()) & (pid >= 0) & (pid < nf)
-        r, f = rest[got], pid[got]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            te = np.where(axis[f] == 0, (line[f] - px[r]) * ix[r], (line[f] - py[r]) * iy[r])
-            other = np.where(axis[f] == 0, py[r] + te * dy[r], px[r] + te * dx[r])
-        tol = 1e-9 * (1.0 + np.abs(other))
-        ok = np.isfinite(te) & (te >= t[r] - 1e-9) & (other >= lo[f] - tol) & (other <= lo[f] + 1 + tol)
-        best[r[ok]] = te[ok]
-        bad = r[~ok]  # float32 put the hit just off the face (a near-corner graze): cast exactly
-        if bad.size:
-            best[bad] = _traverse(g, px[bad], py[bad], dx[bad], dy[bad], ix[bad], iy[bad],
-                                  t[bad].copy(), texit[bad], Rg)
-    return np.where(best < texit, best, Rg)
 
 
 _SAFE_CACHE: dict = {}
