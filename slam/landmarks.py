@@ -62,6 +62,7 @@ class LandmarkConfig:
     odometry_floor: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
     prior_sigmas: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
     frontend: str = "lm"                # initialisation pass: growing batch "lm" or "isam2"
+    frontend_noise: str | None = None   # noise of that pass (None: the chosen one; mixtures -> cauchy)
     chunk: int = 1000                   # keyframes per smoothing update
     chunk_iterations: int = 4           # LM iterations per batch stage
     final_iterations: int = 100
@@ -89,6 +90,8 @@ class LandmarkConfig:
                 raise ValueError(f"{nm}: must be > 0, got {v}")
         if not 0 < self.inlier_weight <= 1:
             raise ValueError(f"inlier_weight: must be in (0, 1], got {self.inlier_weight}")
+        if self.frontend_noise is not None and self.frontend_noise not in NOISES[:4]:
+            raise ValueError(f"frontend_noise: expected one of {NOISES[:4]}, got {self.frontend_noise!r}")
         if self.frontend not in ("lm", "isam2"):
             raise ValueError(f"frontend: expected 'lm' or 'isam2', got {self.frontend!r}")
         if self.chunk < 1:
@@ -276,6 +279,8 @@ class LandmarkSLAM:
     def frontend_noise(self) -> str:
         """Noise model of the initialisation pass: the redescending mixtures need a start inside
         their basin, so the pass runs them as Cauchy (the convex-ish model their weights resemble)."""
+        if self.cfg.frontend_noise is not None:
+            return self.cfg.frontend_noise
         return self.cfg.noise if self.cfg.noise in ("gaussian", "huber", "cauchy") else "cauchy"
 
     def build_graph(self, n_poses: int, active: np.ndarray, scaled: bool = False,
@@ -578,6 +583,10 @@ def suggested_config(log: LandmarkLog, **overrides) -> LandmarkConfig:
         kw.update(range_sigma=0.1, bearing_sigma=0.03, odometry_rate=(0.01, 0.005, 0.05), chunk=20, frontend="isam2",
                   estimate_range_scale=False,
                   init_min_obs=6, init_max_std=0.5, init_min_spread=0.2)
+    elif log.name.startswith("plaza"):
+        # ranges up to ~5 m long (7 % scale): the Gaussian-uniform front-end treats the worst as
+        # outliers until EM has fitted the scale; Cauchy lets them bend the early map
+        kw.update(frontend_noise="mixture")
     elif log.name == "victoria":
         kw.update(range_sigma=log.range_sigma or 0.6, bearing_sigma=log.bearing_sigma or 0.2,
                   odometry_rate=(1.0, 1.0, 1.0), chunk=700, estimate_range_scale=False)
