@@ -170,7 +170,7 @@ def _o3d_scene(occ: np.ndarray):
     """RaycastingScene of the faces between occupied and free cells (outside the map is free),
     as vertical quads z in [-1, 1] in grid units; with each face's axis, line and start."""
     import hashlib
-    key = (occ.shape, hashlib.blake2b(np.ascontiguousarray(occ).view(np.uint8), digest_size=16).digest())
+    key = (occ.shape, hashlib.blake2b(np.packbits(occ), digest_size=16).digest())
     hit = _O3D_CACHE.get(key)
     if hit is None:
         import open3d as o3d
@@ -223,7 +223,7 @@ def _safe_radius(occ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Returned flat with a one-cell border (value 0), together with the occupancy padded by a
     one-cell free border: index (i + 1) * (W + 2) + (j + 1). Cached per occupancy content."""
     import hashlib
-    key = (occ.shape, hashlib.blake2b(np.ascontiguousarray(occ).view(np.uint8), digest_size=16).digest())
+    key = (occ.shape, hashlib.blake2b(np.packbits(occ), digest_size=16).digest())
     hit = _SAFE_CACHE.get(key)
     if hit is None:
         from scipy.ndimage import distance_transform_edt
@@ -265,9 +265,10 @@ def _traverse(g: GridView, px, py, dx, dy, ix, iy, t, texit, Rg, K: int = 2, jum
     sy_all = np.sign(dy).astype(np.int64)
     tdx_all = np.where(dx != 0, np.abs(ix), 0.0)  # (no crossings at all: tMax = inf)
     tdy_all = np.where(dy != 0, np.abs(iy), 0.0)
-    n0 = max(n, 1)
+    n0 = max(n, 20000)
     while live.size:
-        # the tail of long grazing rays gets longer blocks (same work per round, fewer rounds)
+        # few live rays (a small batch, or the tail of long grazing rays) get longer blocks:
+        # about the same work per round, far fewer rounds
         Kr = int(min(128, K * max(1.0, np.sqrt(n0 / live.size))))
         kk = np.arange(Kr)
         tl = t[live]
