@@ -6,8 +6,9 @@ y in [oy + i res, oy + (i+1) res), where (ox, oy) = ``origin`` is the lower-left
 (0, 0) and ``res`` = ``resolution`` (m / cell).
 
 - :func:`cast_rays` — exact grid traversal (Amanatides & Woo 1987, "A fast voxel traversal
-  algorithm"), vectorised in numpy over all rays at once and over blocks of grid-line
-  crossings per ray (see the comment in the code). The range is the distance to the boundary where the ray enters the first
+  algorithm"), vectorised in numpy over all rays at once, with safe jumps over empty space
+  (a distance-transform bound) and blocks of grid-line crossings near obstacles (see
+  ``_traverse``). The range is the distance to the boundary where the ray enters the first
   occupied cell; a ray starting inside an occupied cell has range 0; rays that leave the map or
   pass ``range_max`` return ``range_max``. Rays starting outside the map are clipped to it first.
   ``backend="open3d"``: the same ranges with the first face found by open3d's Embree ray
@@ -168,7 +169,7 @@ _O3D_CACHE: dict = {}
 
 def _o3d_scene(occ: np.ndarray):
     """RaycastingScene of the faces between occupied and free cells (outside the map is free),
-    as vertical quads z in [-1, 1] in grid units; with each face's axis, line and start."""
+    one vertical triangle per face in grid units; with each face's axis, line and start."""
     import hashlib
     key = (occ.shape, hashlib.blake2b(np.packbits(occ), digest_size=16).digest())
     hit = _O3D_CACHE.get(key)
