@@ -300,10 +300,13 @@ def main(argv=None) -> int:
     t_lm_mix = time_linearize(lm_m, init0)
     g_split, _, _ = build_split_graph(poses, odos, meas0, noise.GaussianUniform(SIGMA_B, W_FIXED, 1 / (2 * math.pi)),
                                       noise.GaussianUniform(SIGMA_R, W_FIXED, range_outlier_density(meas0)))
+    g_split_gauss, _, _ = build_split_graph(poses, odos, meas0, gtsam.noiseModel.Isotropic.Sigma(1, SIGMA_B),
+                                            gtsam.noiseModel.Isotropic.Sigma(1, SIGMA_R))
     t_split = time_linearize(g_split, init0)
     it_gauss = time_lm_iteration(g_gauss, init0)
     it_mix = time_lm_iteration(g_mix, init0)
     it_split = time_lm_iteration(g_split, init0)
+    it_split_gauss = time_lm_iteration(g_split_gauss, init0)
 
     trap = time_custom_factor_optimisers(poses, odos, meas0, init0) if a.custom_factor_timing else None
 
@@ -328,12 +331,15 @@ def main(argv=None) -> int:
                     "sigma_range": SIGMA_R, "sigma_bearing": SIGMA_B, "z_max": Z_MAX},
         # wall time per LM iteration on the whole problem, ours / gtsam Gaussian (what a user pays):
         # "ours" = split bearing + range mixtures (10000 factors), "joint" = one 2-D mixture
-        "time_ratio_vs_builtin": {"ours": it_split / it_gauss, "ours-joint": it_mix / it_gauss},
+        "time_ratio_vs_builtin": {"ours": it_split / it_gauss, "ours-joint": it_mix / it_gauss,
+                                  # the split structure itself with Gaussian noise (10000 factors)
+                                  "gtsam-gaussian-split": it_split_gauss / it_gauss},
         # one graph.linearize + graph.error, whole graph and the 5000 landmark factors alone
         "time_ratio_linearize_error": {"ours": t_split / t_gauss, "ours-joint": t_mix / t_gauss},
         "time_ratio_landmark_factors_only": t_lm_mix / t_lm_gauss,
         "seconds": {"lm_iteration gtsam-gaussian": it_gauss, "lm_iteration ours-joint": it_mix,
                     "lm_iteration ours": it_split, "linearize+error ours": t_split,
+                    "lm_iteration gtsam-gaussian-split": it_split_gauss,
                     "linearize+error gtsam-gaussian": t_gauss, "linearize+error ours-mixture": t_mix,
                     "landmark-only gtsam-gaussian": t_lm_gauss, "landmark-only ours-mixture": t_lm_mix},
         "custom_factor_lm": trap,
@@ -346,7 +352,8 @@ def main(argv=None) -> int:
         return 0
     print(f"problem: {N_POSES} poses, {N_LM} landmarks, {N_MEAS} range-bearing readings, seed {a.seed}")
     print(f"one LM iteration: gtsam Gaussian {it_gauss * 1e3:.1f} ms, ours {it_split * 1e3:.1f} ms "
-          f"({it_split / it_gauss:.2f}x), ours-joint {it_mix * 1e3:.1f} ms ({it_mix / it_gauss:.2f}x)")
+          f"({it_split / it_gauss:.2f}x), ours-joint {it_mix * 1e3:.1f} ms ({it_mix / it_gauss:.2f}x); "
+          f"gtsam Gaussian as bearing + range factors {it_split_gauss * 1e3:.1f} ms ({it_split_gauss / it_gauss:.2f}x)")
     print(f"one linearize+error: gtsam Gaussian {t_gauss * 1e3:.2f} ms, ours {t_split * 1e3:.2f} ms "
           f"({t_split / t_gauss:.2f}x), ours-joint {t_mix * 1e3:.2f} ms ({t_mix / t_gauss:.2f}x); "
           f"the 5000 landmark factors alone, joint vs Gaussian: {t_lm_mix / t_lm_gauss:.2f}x")

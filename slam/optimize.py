@@ -183,9 +183,9 @@ def _gtsam_loop(graph, initial, m, max_iterations, rel_tol, abs_tol, verbose, ba
 class _Damping:
     """Cached LM damping graphs: one prior factor sqrt(lambda) I on every variable."""
 
-    def __init__(self, values: gtsam.Values):
+    def __init__(self, values: gtsam.Values, keys):
         zero = values.zeroVectors()
-        self.dims = [(k, zero.at(k).shape[0]) for k in values.keys()]
+        self.dims = [(k, zero.at(k).shape[0]) for k in keys]
         self.cache: dict[float, gtsam.GaussianFactorGraph] = {}
 
     def graph(self, lam: float) -> gtsam.GaussianFactorGraph:
@@ -207,7 +207,7 @@ def _python_loop(graph, initial, m, max_iterations, rel_tol, abs_tol, verbose, b
     hist = [err0]
     cur = err0
     ordering = graph.orderingCOLAMD()
-    damping = _Damping(values) if m == "lm" else None
+    damping = _Damping(values, sorted(set(graph.keyVector()))) if m == "lm" else None
     lam = LAMBDA_INITIAL
     delta_tr = DELTA_INITIAL
     converged = cur <= 0.0

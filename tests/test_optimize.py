@@ -170,3 +170,16 @@ def test_bad_inputs():
         inc.update(None, v2)
     with pytest.raises(ValueError, match="relinearize_threshold"):
         Incremental(relinearize_threshold=-1)
+
+
+@pytest.mark.parametrize("python_loop", [False, True])
+@pytest.mark.parametrize("method", ["lm", "gn", "dogleg"])
+def test_extra_values_not_in_graph_are_kept(method, python_loop):
+    g = gtsam.NonlinearFactorGraph()
+    g.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(1, 2, 0.3), PRIOR))
+    v = gtsam.Values()
+    v.insert(X(0), gtsam.Pose2())
+    v.insert(X(5), gtsam.Pose2(4, 4, 0))
+    r = optimize(g, v, method, python_loop=python_loop)
+    assert r.converged and r.final_error < 1e-12
+    assert r.values.atPose2(X(5)).equals(gtsam.Pose2(4, 4, 0), 1e-12)
