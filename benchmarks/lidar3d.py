@@ -108,7 +108,7 @@ def loop_benchmark(seed: int, crop_floor: float | None, fast: bool) -> tuple[lis
     s = result.seconds
     label = ("no crop" if crop_floor is None else f"floor cropped at z < {crop_floor} m") + \
         (", kiss-icp voxel 1.5 m (`--fast`)" if fast else ", kiss-icp default (voxel 1.0 m)")
-    lines = [f"| {label} | {n} | {pts:.0f} | {len(result.keyframes)} | {len(result.loops)} | "
+    lines = [f"| {seed} | {label} | {n} | {pts:.0f} | {len(result.keyframes)} | {len(result.loops)} | "
              f"{ate_kiss:.3f} | {ate_ours:.3f} | {ate_ours / ate_kiss:.2f} | "
              f"{n / s['kiss_icp']:.1f} | {n / t_pipe:.1f} | {t_sim:.1f} |"]
     return lines, {"frames": n, "points": pts, "ate_ours": ate_ours, "ate_kiss": ate_kiss,
@@ -128,15 +128,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--write", action="store_true", help="write the section into BENCHMARKS.md")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", default="0,1,2", help="simulation seeds of the default-config loop")
     ap.add_argument("--no-crop-variant", action="store_true", help="skip the floor-cropped loop")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
     pair_lines, pair = pair_benchmark(args.repeats)
     loop_rows, loops = [], []
-    variants = [(None, False), (None, True)] + ([] if args.no_crop_variant else [(-1.5, False)])
-    for crop, fast in variants:
-        rows, r = loop_benchmark(args.seed, crop, fast)
+    seeds = [int(x) for x in args.seeds.split(",")]
+    variants = [(seeds[0], None, False), (seeds[0], None, True)] + \
+        ([] if args.no_crop_variant else [(seeds[0], -1.5, False)]) + [(s, None, False) for s in seeds[1:]]
+    for seed, crop, fast in variants:
+        rows, r = loop_benchmark(seed, crop, fast)
         loop_rows += rows
         loops.append(r)
     first, fast = loops[0], loops[1]
@@ -144,8 +146,9 @@ def main(argv=None) -> int:
     targets = [
         f"- pair within 2 cm and 0.1 deg of relative.txt: {ours_pair[0] * 100:.2f} cm, "
         f"{ours_pair[1]:.3f} deg -> {'met' if ours_pair[0] < 0.02 and ours_pair[1] < 0.1 else 'MISSED'}",
-        f"- simulated loop ATE <= 0.5 x kiss-icp: {first['ate_ours']:.3f} / {first['ate_kiss']:.3f} = "
-        f"{first['ate_ours'] / first['ate_kiss']:.2f} -> {'met' if first['ate_ours'] <= 0.5 * first['ate_kiss'] else 'MISSED'}",
+        f"- simulated loop ATE <= 0.5 x kiss-icp (seed {seeds[0]}): {first['ate_ours']:.3f} / {first['ate_kiss']:.3f} = "
+        f"{first['ate_ours'] / first['ate_kiss']:.2f} -> {'met' if first['ate_ours'] <= 0.5 * first['ate_kiss'] else 'MISSED'}"
+        f"; all rows: {'met' if all(r['ate_ours'] <= 0.5 * r['ate_kiss'] for r in loops) else 'MISSED in some'}",
         f"- >= 10 frames/s end to end ({first['points']:.0f}-point frames): {first['fps_pipeline']:.1f} "
         f"frames/s with kiss-icp's default config -> {'met' if first['fps_pipeline'] >= 10 else 'MISSED'} "
         f"(kiss-icp alone inside the pipeline: {first['fps_kiss']:.1f} frames/s); "
@@ -158,15 +161,15 @@ def main(argv=None) -> int:
         f"({platform.machine()}, {platform.python_version()}, 2 shared cores; total "
         f"{time.perf_counter() - t_start:.0f} s)", "",
         *pair_lines, "",
-        f"Simulated street-block loop (seed {args.seed}, HDL-32-like 32 x 1024 rays, ring jitter "
+        f"Simulated street-block loop (HDL-32-like 32 x 1024 rays, ring jitter "
         "0.6 deg, 1 cm range noise, 1 m per frame, one loop + 12 m overlap). ATE = position RMSE "
         "after SE(3) alignment, every frame; fps = frames / wall time of the pipeline "
         "(simulation excluded):", "",
-        "| variant | frames | pts/frame | keyframes | loops | ATE kiss-icp [m] | ATE ours [m] | ours / kiss | "
+        "| seed | variant | frames | pts/frame | keyframes | loops | ATE kiss-icp [m] | ATE ours [m] | ours / kiss | "
         "kiss-icp fps | pipeline fps | sim [s] |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
         *loop_rows, "",
-        "Pipeline seconds by stage (first variant): " + ", ".join(f"{k} {v:.1f}" for k, v in first["seconds"].items()),
+        "Pipeline seconds by stage (first row): " + ", ".join(f"{k} {v:.1f}" for k, v in first["seconds"].items()),
         "", "Targets:", *targets,
     ])
     print(text)

@@ -111,3 +111,14 @@ def test_cli_frames_folder(short_sequence, tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["frames"] == 6 and out["keyframes"] >= 2
     assert (tmp_path / "out" / "lidar3d_map.ply").exists()
+
+
+def test_simulated_loop_smoothing_beats_kiss_icp():
+    """A whole loop (16k-point frames to keep the test short): loop closures found and accepted,
+    smoothed ATE <= 0.5 x kiss-icp's."""
+    seq = simulate_sequence(seed=1, n_azimuth=512, progress=False)
+    res = lidar3d.run_pipeline(seq.frames, progress=False)
+    assert len(res.loops) >= 3
+    assert all(lc.gamma >= 0.5 and lc.result.inlier_fraction >= 0.6 for lc in res.loops)
+    ours, kiss = lidar3d.ate_rmse(res.poses, seq.poses), lidar3d.ate_rmse(res.odometry, seq.poses)
+    assert ours <= 0.5 * kiss, (ours, kiss)
