@@ -415,7 +415,7 @@ def _em(z, c, R, width, g, G, labels, init, tol, max_iter, accelerate=True) -> B
         bidx = np.flatnonzero(_boundary_mask(c, float(new_sig.max()), R))
         c_b, e_b = c[bidx], e_hit[bidx]
         g_b = None if g is None else g[bidx]
-        for _ in range(2 if bidx.size else 0):
+        for _ in range(1 if bidx.size else 0):  # one step per EM iteration (generalised EM)
             a, b, Z = _gaussian_trunc_terms(c_b, _gather(new_sig, g_b), R)
             corr = np.where(Z > 0, (a * _phi(a) - b * _phi(b)) / np.where(Z > 0, Z, 1.0), 0.0)
             den = Sh + _gsum(e_b * corr, g_b, G)
