@@ -93,7 +93,7 @@ def _component_logs(z: np.ndarray, c: np.ndarray, sigma, lam, R: float, width: f
     return out
 
 
-def _gaussian_trunc_terms(c: np.ndarray, sigma, R: float) -> tuple[np.ndarray, np.ndarray]:
+def _gaussian_trunc_terms(c: np.ndarray, sigma, R: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """a, b = -c/sigma, (R-c)/sigma and Z = Phi(b) - Phi(a) (computed in log space)."""
     a = -c / sigma
     b = (R - c) / sigma
