@@ -72,9 +72,15 @@ def as_grid(grid, resolution=None, origin=None) -> GridView:
 
 
 # --------------------------------------------------------------------------------------------
-def cast_rays(grid, x, y, theta, range_max: float, *, backend: str = "numpy") -> np.ndarray:
+def cast_rays(grid, x, y, theta, range_max: float, *, backend: str = "numpy",
+              return_incidence: bool = False):
     """Expected range along each ray from (x, y) in direction theta (broadcast), clipped at
     ``range_max``: vectorised Amanatides-Woo traversal (see module docstring).
+
+    ``return_incidence=True`` returns (ranges, incidence): the angle in [0, pi/2] between the ray
+    and the normal of the (axis-aligned) cell face it hit; NaN for no hit within range_max or a
+    start inside an occupied cell. (Learn one beam model per incidence bin: ``BeamMixture.fit(...,
+    groups=np.digitize(incidence, bins))``.)
 
     ``backend="open3d"`` finds the first wall face with open3d's RaycastingScene (Embree, C++)
     on the occupied cells' boundary faces and recomputes the distance to that face exactly in
@@ -98,13 +104,21 @@ def cast_rays(grid, x, y, theta, range_max: float, *, backend: str = "numpy") ->
     dy = np.sin(theta).ravel()
     Rg = R / res
     if gx.size == 0:
-        return np.full(shape, R)
+        return (np.full(shape, R), np.full(shape, np.nan)) if return_incidence else np.full(shape, R)
     cast = _cast_open3d if backend == "open3d" else _cast_numpy
-    return np.minimum(cast(g, gx, gy, dx, dy, Rg) * res, R).reshape(shape)
+    dist, face = cast(g, gx, gy, dx, dy, Rg)
+    z = np.minimum(dist * res, R).reshape(shape)
+    if not return_incidence:
+        return z
+    # angle between the ray and the normal of the cell face it hit (x-normal for face 0)
+    cos_inc = np.where(face == 0, np.abs(dx), np.abs(dy))
+    inc = np.where((face >= 0) & (dist < Rg), np.arccos(np.clip(cos_inc, 0.0, 1.0)), np.nan)
+    return z, inc.reshape(shape)
 
 
-def _cast_numpy(g: GridView, gx, gy, dx, dy, Rg) -> np.ndarray:
-    """First-hit distances in cells (Rg where none) for rays in grid units."""
+def _cast_numpy(g: GridView, gx, gy, dx, dy, Rg) -> tuple[np.ndarray, np.ndarray]:
+    """First-hit distances in cells (Rg where none) for rays in grid units, and the face hit
+    (see :func:`_traverse`)."""
     H, W = g.occupied.shape
     out = np.full(gx.size, Rg)
     # ---- clip each ray to the map box [0, W] x [0, H] (slab method); t in cells along the ray
@@ -124,18 +138,22 @@ def _cast_numpy(g: GridView, gx, gy, dx, dy, Rg) -> np.ndarray:
     t_enter = np.maximum(np.maximum(txl, tyl), 0.0)
     t_exit = np.minimum(txh, tyh)
     idx = np.flatnonzero(t_enter < np.minimum(t_exit, Rg))
+    face = np.full(gx.size, -1, np.int8)
     if idx.size:
-        out[idx] = _traverse(g, gx[idx], gy[idx], dx[idx], dy[idx], inv_dx[idx], inv_dy[idx],
-                             t_enter[idx], np.minimum(t_exit[idx], Rg), Rg)
-    return out
+        te = t_enter[idx]
+        entry = np.where(te > 0, np.where(txl[idx] >= tyl[idx], 0, 1), -1).astype(np.int8)
+        out[idx], face[idx] = _traverse(g, gx[idx], gy[idx], dx[idx], dy[idx], inv_dx[idx],
+                                        inv_dy[idx], te, np.minimum(t_exit[idx], Rg), Rg, entry)
+    return out, face
 
 
-def _cast_open3d(g: GridView, gx, gy, dx, dy, Rg) -> np.ndarray:
+def _cast_open3d(g: GridView, gx, gy, dx, dy, Rg) -> tuple[np.ndarray, np.ndarray]:
     """As :func:`_cast_numpy`, with the first face found by Embree (see :func:`cast_rays`)."""
     scene, axis, line, lo, nf, o3d = _o3d_scene(g.occupied)
     H, W = g.occupied.shape
     n = gx.size
     best = np.full(n, np.inf)
+    face = np.full(n, -1, np.int8)
     j = np.floor(gx).astype(np.int64)
     i = np.floor(gy).astype(np.int64)
     inside = (i >= 0) & (i < H) & (j >= 0) & (j < W)
@@ -158,10 +176,11 @@ def _cast_open3d(g: GridView, gx, gy, dx, dy, Rg) -> np.ndarray:
             tol = 1e-9 * (1.0 + np.abs(other))
             ok = np.isfinite(te) & (te >= -1e-9) & (other >= lo[f] - tol) & (other <= lo[f] + 1 + tol)
         best[r[ok]] = np.maximum(te[ok], 0.0)
+        face[r[ok]] = axis[f[ok]]
         bad = r[~ok]  # float32 put the hit just off the face (a near-corner graze): cast exactly
         if bad.size:
-            best[bad] = _cast_numpy(g, gx[bad], gy[bad], dx[bad], dy[bad], Rg)
-    return np.minimum(best, Rg)
+            best[bad], face[bad] = _cast_numpy(g, gx[bad], gy[bad], dx[bad], dy[bad], Rg)
+    return np.minimum(best, Rg), face
 
 
 _O3D_CACHE: dict = {}
@@ -243,8 +262,8 @@ def _safe_radius(occ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return hit
 
 
-def _traverse(g: GridView, px, py, dx, dy, ix, iy, t, texit, Rg, K: int = 2, jump: float = 1.5,
-              jumps: int = 64):
+def _traverse(g: GridView, px, py, dx, dy, ix, iy, t, texit, Rg, entry_face=None, K: int = 2,
+              jump: float = 1.5, jumps: int = 64) -> tuple[np.ndarray, np.ndarray]:
     """Exact first-hit distance (in cells) for rays already clipped to the map (t = entry).
 
     Empty space is skipped by safe jumps (the distance bound of :func:`_safe_radius`: no
@@ -254,13 +273,20 @@ def _traverse(g: GridView, px, py, dx, dy, ix, iy, t, texit, Rg, K: int = 2, jum
     horizontal one, and the cell entered at a crossing is known in closed form, so the K
     crossings of all such rays are tested at once. Repeat until every ray hit or left.
     (Indices use the padded grids of :func:`_safe_radius`: points on the map's edge, up to
-    rounding, index the border instead of needing bound checks.)"""
+    rounding, index the border instead of needing bound checks.)
+    Returns (distance, face): face 0 = entered through a vertical cell face (x = const), 1 =
+    horizontal, -1 = no hit or started inside an occupied cell (``entry_face`` gives the face of
+    rays that enter the map from outside)."""
     H, W = g.occupied.shape
     safe, occ = _safe_radius(g.occupied)
     S = W + 2
     px1, py1 = px + 1.0, py + 1.0  # padded cell coordinates: floor(p + 1) = padded index
     n = px.size
     best = np.full(n, np.inf)
+    face = np.full(n, -1, np.int8)
+    # face of the grid line the current point t lies on (a DDA block stops on the next
+    # untested crossing; the cell entered there is tested as the next round's start cell)
+    pend = np.full(n, -1, np.int8) if entry_face is None else np.asarray(entry_face, np.int8).copy()
     live = np.arange(n)
     sx_all = np.sign(dx).astype(np.int64)
     sy_all = np.sign(dy).astype(np.int64)
@@ -281,6 +307,7 @@ def _traverse(g: GridView, px, py, dx, dy, ix, iy, t, texit, Rg, K: int = 2, jum
         far = s >= jump
         f = live[far]
         if f.size:
+            pend[f] = -1  # every far ray jumps (into free space, off any grid line it was on)
             tf = np.minimum(tl[far] + s[far], texit[f])
             pxf, pyf, dxf, dyf, tef = px1[f], py1[f], dx[f], dy[f], texit[f]
             # skip empty space: keep jumping while the bound allows (rays that got near an
@@ -306,6 +333,8 @@ def _traverse(g: GridView, px, py, dx, dy, ix, iy, t, texit, Rg, K: int = 2, jum
             qx, qy, j, i, tm = qx[near], qy[near], j[near], i[near], tl[near]
             hit0 = occ[i * S + j]
             best[m[hit0]] = tm[hit0]
+            if hit0.any():
+                face[m[hit0]] = pend[m[hit0]]
             sx, sy, tdx, tdy = sx_all[m], sy_all[m], tdx_all[m], tdy_all[m]
             with np.errstate(invalid="ignore"):
                 tmx = np.where(sx != 0, tm + (j + (sx > 0) - qx) * ix[m], np.inf)
@@ -327,14 +356,19 @@ def _traverse(g: GridView, px, py, dx, dy, ix, iy, t, texit, Rg, K: int = 2, jum
             hy = oky & occ[np.where(oky, flat, 0)]
             bx = np.where(hx.any(axis=1), tx[np.arange(m.size), hx.argmax(axis=1)], np.inf)
             by = np.where(hy.any(axis=1), ty[np.arange(m.size), hy.argmax(axis=1)], np.inf)
-            best[m] = np.minimum(best[m], np.minimum(bx, by))
+            cand = np.minimum(bx, by)
+            upd = cand < best[m]
+            best[m[upd]] = cand[upd]
+            face[m[upd]] = np.where(bx[upd] <= by[upd], 0, 1)
             # everything before the next untested crossing is now known
-            t[m] = np.minimum(tmx + Kr * tdx, tmy + Kr * tdy)
+            nx, ny = tmx + Kr * tdx, tmy + Kr * tdy
+            t[m] = np.minimum(nx, ny)
+            pend[m] = np.where(nx <= ny, 0, 1)
         # a hit is final once every crossing before it has been tested (the two axes advance
         # at different rates, so a hit on one may lie beyond the other's tested crossings)
         done = (best[live] <= t[live]) | (t[live] >= texit[live])
         live = live[~done]
-    return np.minimum(best, Rg)
+    return np.minimum(best, Rg), face
 
 
 def _beam_origins(poses: np.ndarray, angles: np.ndarray, sensor_offset):
@@ -351,18 +385,20 @@ def _beam_origins(poses: np.ndarray, angles: np.ndarray, sensor_offset):
 
 
 def expected_ranges(grid, poses, angles, range_max: float, *, sensor_offset=None,
-                    backend: str = "numpy") -> np.ndarray:
+                    backend: str = "numpy", return_incidence: bool = False):
     """Expected ranges (N, B) for poses (N, 3) of (x, y, theta) and beam angles (B,) relative to
-    the sensor, optionally mounted at ``sensor_offset`` = (x, y, theta) in the body frame."""
+    the sensor, optionally mounted at ``sensor_offset`` = (x, y, theta) in the body frame
+    (and the incidence angles, see :func:`cast_rays`)."""
     x, y, th = _beam_origins(poses, angles, sensor_offset)
-    return cast_rays(grid, x, y, th, range_max, backend=backend)
+    return cast_rays(grid, x, y, th, range_max, backend=backend, return_incidence=return_incidence)
 
 
 def raycast(occupied, resolution, origin, poses, angles, range_max: float, *,
-            sensor_offset=None, backend: str = "numpy") -> np.ndarray:
+            sensor_offset=None, backend: str = "numpy", return_incidence: bool = False):
     """``expected_ranges`` with the grid given as (occupied, resolution, origin)."""
     return expected_ranges(as_grid(occupied, resolution, origin), poses, angles, range_max,
-                           sensor_offset=sensor_offset, backend=backend)
+                           sensor_offset=sensor_offset, backend=backend,
+                           return_incidence=return_incidence)
 
 
 # --------------------------------------------------------------------------------------------

@@ -55,6 +55,32 @@ def test_known_geometry():
         np.testing.assert_array_equal(cast_rays(empty, [1.0, -3.0], 1.0, [0.3, 0.0], 2.0, backend=backend), 2.0)
 
 
+def test_incidence_angles():
+    occ = np.zeros((10, 10), bool)
+    occ[:, 7] = True   # vertical wall at x = 0.7
+    occ[9, :] = True   # horizontal wall at y = 0.9
+    grid = (occ, 0.1, (0.0, 0.0))
+    th = np.array([0.0, np.pi / 6, np.pi / 2, 2.0, np.pi])
+    z, inc = cast_rays(grid, 0.25, 0.55, th, 5.0, return_incidence=True)
+    # hits the vertical wall head-on and at 30 deg; the horizontal one head-on and at 2 - pi/2
+    np.testing.assert_allclose(inc[:4], [0.0, np.pi / 6, 0.0, 2.0 - np.pi / 2], atol=1e-12)
+    assert np.isnan(inc[4]) and z[4] == 5.0  # leaves the map: no face, no incidence
+    z0, inc0 = cast_rays(grid, 0.75, 0.55, 0.0, 5.0, return_incidence=True)
+    assert z0 == 0.0 and np.isnan(inc0)       # starts inside the wall
+    zo, inco = cast_rays(grid, -1.0, 0.55, 0.3, 5.0, return_incidence=True)  # from outside
+    assert np.isfinite(inco) and zo > 0
+    # the numpy and open3d backends agree on which face each ray hits
+    g = random_map(6)
+    rng = np.random.default_rng(9)
+    x, y, t = rng.uniform(-1.0, 4.0, 3000), rng.uniform(0.8, 4.0, 3000), rng.uniform(-np.pi, np.pi, 3000)
+    za, ia = cast_rays(g, x, y, t, 3.0, return_incidence=True)
+    zb, ib = cast_rays(g, x, y, t, 3.0, return_incidence=True, backend="open3d")
+    np.testing.assert_allclose(za, zb, atol=1e-9)
+    np.testing.assert_array_equal(np.isnan(ia), np.isnan(ib))
+    np.testing.assert_allclose(ia[~np.isnan(ia)], ib[~np.isnan(ib)], atol=1e-12)
+    assert np.isfinite(ia).mean() > 0.5 and np.nanmax(ia) <= np.pi / 2
+
+
 def test_raycast_poses_angles_and_offset():
     grid = random_map(7)
     rng = np.random.default_rng(3)
