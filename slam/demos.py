@@ -29,7 +29,8 @@ def _simple_room(res: float = 0.05):
 def beam_em(out: Path, seed: int = 0, n_beams: int = 361) -> dict:
     """Simulate a laser in a room with known mixture parameters (ray casting on the room's
     occupancy grid, readings drawn from the beam mixture), fit them back by EM (Thrun et al.
-    table 6.2), print true vs fitted, and write ``out/beam_fit.png``."""
+    table 6.2), print true vs fitted, and write ``out/beam_fit.png``; then learn one parameter
+    set per incidence-angle group from readings whose hit noise depends on the incidence."""
     from slam.commands.fit import format_table, plot_beam_fit
 
     true = DEMO_TRUTH
@@ -82,4 +83,36 @@ def beam_em(out: Path, seed: int = 0, n_beams: int = 361) -> dict:
     png = plot_beam_fit(Path(out) / "beam_fit.png", zf, cf, fit, true=true,
                         title=f"Beam model: EM on {zf.size} simulated readings")
     print(f"wrote {png}")
-    return {"true": true, "fit": fit, "result": res, "png": png}
+
+    # one parameter set per incidence angle (the lectures' suggestion): a sensor whose hit noise
+    # grows with the angle between beam and wall normal, learned with groups=
+    _, inc = expected_ranges(grid, poses, angles, R, return_incidence=True)
+    inc = inc.ravel()
+    edges = np.deg2rad([0.0, 30.0, 60.0, 90.0])
+    names = ["0-30 deg", "30-60 deg", "60-90 deg", "no wall"]
+    gid = np.where(np.isnan(inc), 3, np.clip(np.digitize(np.nan_to_num(inc), edges) - 1, 0, 2))
+    sigmas = [0.03, 0.06, 0.12, true.sigma_hit]
+    truths = [BeamMixture(true.z_hit, true.z_short, true.z_max, true.z_rand, sigma_hit=sg,
+                          lambda_short=true.lambda_short, range_max=R, max_width=true.max_width)
+              for sg in sigmas]
+    rng = np.random.default_rng(seed + 1)
+    zg = np.empty_like(cf)
+    for k, m in enumerate(truths):
+        sel = gid == k
+        zg[sel] = m.rvs(cf[sel], random_state=rng)
+    labels = np.array(names)[gid]
+    t0 = time.perf_counter()
+    gres = BeamMixture.fit(zg, cf, R, groups=labels, max_width=true.max_width)
+    t_g = time.perf_counter() - t0
+    rows = []
+    for k, name in enumerate(names):
+        m = gres.model.get(name)
+        if m is None:
+            continue
+        rows.append((name, [int((gid == k).sum()), sigmas[k], m.sigma_hit, m.z_hit, m.z_short,
+                            m.z_max, m.z_rand, m.lambda_short]))
+    print(f"incidence-dependent noise, one EM fit per incidence group ({t_g:.2f} s, "
+          f"{gres.n_iter} E-steps):")
+    print(format_table(rows, ["group", "readings", "true sigma", "fitted sigma", "z_hit",
+                              "z_short", "z_max", "z_rand", "lambda_short"]))
+    return {"true": true, "fit": fit, "result": res, "png": png, "groups": gres}
