@@ -10,6 +10,7 @@ frames/s end to end.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import re
 import statistics
@@ -98,9 +99,9 @@ def loop_benchmark(seed: int, crop_floor: float | None, fast: bool) -> tuple[lis
     seq = simulate_sequence(seed=seed, crop_floor=crop_floor)
     t_sim = time.perf_counter() - t0
     cfg = lidar3d.LidarConfig(kiss_voxel_size=1.5 if fast else None)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     result = lidar3d.run_pipeline(seq.frames, cfg)
-    t_pipe = time.perf_counter() - t0
+    t_pipe, c_pipe = time.perf_counter() - t0, time.process_time() - c0
     ate_ours = lidar3d.ate_rmse(result.poses, seq.poses)
     ate_kiss = lidar3d.ate_rmse(result.odometry, seq.poses)
     n = len(seq.frames)
@@ -110,7 +111,8 @@ def loop_benchmark(seed: int, crop_floor: float | None, fast: bool) -> tuple[lis
         (", kiss-icp voxel 1.5 m (`--fast`)" if fast else ", kiss-icp default (voxel 1.0 m)")
     lines = [f"| {seed} | {label} | {n} | {pts:.0f} | {len(result.keyframes)} | {len(result.loops)} | "
              f"{ate_kiss:.3f} | {ate_ours:.3f} | {ate_ours / ate_kiss:.2f} | "
-             f"{n / s['kiss_icp']:.1f} | {n / t_pipe:.1f} | {t_sim:.1f} |"]
+             f"{n / s['kiss_icp']:.1f} | {n / t_pipe:.1f} | {1000 * c_pipe / n:.0f} | {t_sim:.1f} | "
+             f"{os.getloadavg()[0]:.1f} |"]
     return lines, {"frames": n, "points": pts, "ate_ours": ate_ours, "ate_kiss": ate_kiss,
                    "fps_kiss": n / s["kiss_icp"], "fps_pipeline": n / t_pipe, "seconds": s}
 
@@ -132,6 +134,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-crop-variant", action="store_true", help="skip the floor-cropped loop")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
+    load0 = os.getloadavg()[0]
     pair_lines, pair = pair_benchmark(args.repeats)
     loop_rows, loops = [], []
     seeds = [int(x) for x in args.seeds.split(",")]
@@ -158,16 +161,18 @@ def main(argv=None) -> int:
     ]
     text = "\n".join([
         "Command: `.venv/bin/python benchmarks/lidar3d.py --write` "
-        f"({platform.machine()}, {platform.python_version()}, 2 shared cores; total "
-        f"{time.perf_counter() - t_start:.0f} s)", "",
+        f"({platform.machine()}, {platform.python_version()}, 2 cores shared with the other engineers' "
+        f"runs: 1-min load average {load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end; total "
+        f"{time.perf_counter() - t_start:.0f} s). Wall-clock rates scale with that load (fps and "
+        "time columns); CPU ms/frame counts all threads of this process.", "",
         *pair_lines, "",
         f"Simulated street-block loop (HDL-32-like 32 x 1024 rays, ring jitter "
         "0.6 deg, 1 cm range noise, 1 m per frame, one loop + 12 m overlap). ATE = position RMSE "
         "after SE(3) alignment, every frame; fps = frames / wall time of the pipeline "
-        "(simulation excluded):", "",
+        "(simulation excluded); load avg = 1-min load average after the row:", "",
         "| seed | variant | frames | pts/frame | keyframes | loops | ATE kiss-icp [m] | ATE ours [m] | ours / kiss | "
-        "kiss-icp fps | pipeline fps | sim [s] |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "kiss-icp fps | pipeline fps | pipeline CPU ms/frame | sim [s] | load avg |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         *loop_rows, "",
         "Pipeline seconds by stage (first row): " + ", ".join(f"{k} {v:.1f}" for k, v in first["seconds"].items()),
         "", "Targets:", *targets,

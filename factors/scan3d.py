@@ -77,6 +77,12 @@ def whiten(model: EndPointModel3D, r: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return e, de, log_p, gamma
 
 
+def _check_jacobian(J: np.ndarray, n: int) -> None:
+    """A CustomFactor Jacobian of the wrong shape segfaults or builds a wrong system (DESIGN.md)."""
+    if J.shape != (n, 6) or not np.isfinite(J).all():
+        raise RuntimeError(f"internal: Jacobian of shape {J.shape} (expected ({n}, 6)) or non-finite")
+
+
 class _FactorBase:
     def __init__(self, field: DistanceField, points: np.ndarray, sigma: float, w_hit: float):
         self.points = _points("points", points)
@@ -117,7 +123,7 @@ class ScanToMapFactor3D(_FactorBase):
         e, de, _, _ = whiten(self.model, r)
         if H is not None:
             J = de[:, None] * pose_jacobian(self.points, R, g)
-            assert J.shape == (len(self.points), 6)
+            _check_jacobian(J, len(self.points))
             H[0] = J
         return e
 
@@ -146,7 +152,8 @@ class ScanToScanFactor3D(_FactorBase):
         if H is not None:
             Ja = np.hstack([np.cross(g, q), -g]) * de[:, None]
             Jb = de[:, None] * pose_jacobian(self.points, Rab, g)
-            assert Ja.shape == Jb.shape == (len(self.points), 6)
+            _check_jacobian(Ja, len(self.points))
+            _check_jacobian(Jb, len(self.points))
             H[0] = Ja
             H[1] = Jb
         return e
