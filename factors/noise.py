@@ -539,3 +539,96 @@ class BeamRange:
             self._model = gtsam.noiseModel.Robust.Create(
                 est, gtsam.noiseModel.Isotropic.Sigma(1, self.sigma))
         return self._model
+
+
+# ------------------------------------------------------------------------------------------
+# range-bearing reading: hit / short / rand mixture on the joint residual (beam-model components)
+# ------------------------------------------------------------------------------------------
+class BearingRangeMixture:
+    """p(z_b, z_r | x) of one range-bearing landmark reading, the beam model's components
+    (Thrun et al. eq. 6.12) carried over to a detection (table 6.4):
+
+        hit    w_hit   N(r_b; 0, s_b^2) N(r_r; 0, s_r^2)          the detection of table 6.4
+        short  w_short N(r_b; 0, s_b^2) 1/z*  on z <= z*           an occluder on the line of sight
+        rand   w_rand  1/(2 pi) 1/z_max                            a spurious detection
+
+    with r_b = wrap(b* - b) (bearing), r_r = z* - z (range), z* = the predicted range. The density
+    depends on the sign of r_r (short only for z <= z*) and on each dimension separately, so no
+    norm-based Robust loss can carry it; it is used through EM (slam.selftune.em_bearing_range),
+    whose E-step is ``responsibilities`` (factors.mixture.log_mixture) and whose x-step is gtsam's
+    own BearingRangeFactor2D with per-reading sigmas s_b / sqrt(g_hit + g_short), s_r / sqrt(g_hit).
+    """
+
+    def __init__(self, sigma_bearing: float, sigma_range: float, w_hit: float, w_short: float,
+                 w_rand: float, range_max: float):
+        from factors.validate import mixture_weights
+        self.sigma_bearing = positive_scalar("sigma_bearing", sigma_bearing)
+        self.sigma_range = positive_scalar("sigma_range", sigma_range)
+        self.weights = mixture_weights(("w_hit", "w_short", "w_rand"), [w_hit, w_short, w_rand])
+        self.range_max = positive_scalar("range_max", range_max)
+
+    def __repr__(self) -> str:
+        w = self.weights
+        return (f"BearingRangeMixture(sigma_bearing={self.sigma_bearing:.6g}, sigma_range={self.sigma_range:.6g}, "
+                f"w_hit={w[0]:.4f}, w_short={w[1]:.4f}, w_rand={w[2]:.4f}, range_max={self.range_max:g})")
+
+    def _check(self, r_bearing, r_range, z):
+        rb = as_finite("r_bearing", np.atleast_1d(r_bearing))
+        rr = as_finite("r_range", np.atleast_1d(r_range))
+        zz = as_finite("z", np.atleast_1d(z), nonnegative=True)
+        try:
+            shape = np.broadcast_shapes(rb.shape, rr.shape, zz.shape)
+        except ValueError:
+            raise ValueError(f"r_bearing, r_range, z: shapes {rb.shape}, {rr.shape}, {zz.shape} do not broadcast") from None
+        return np.broadcast_to(rb, shape), np.broadcast_to(rr, shape), np.broadcast_to(zz, shape)
+
+    def log_components(self, r_bearing, r_range, z) -> np.ndarray:
+        """(3, n) log densities of hit, short, rand for residuals (r_b, r_r) of readings z."""
+        rb, rr, zz = self._check(r_bearing, r_range, z)
+        sb, sr = self.sigma_bearing, self.sigma_range
+        lb = -0.5 * (rb / sb) ** 2 - math.log(sb) - 0.5 * _LOG_2PI
+        lr = -0.5 * (rr / sr) ** 2 - math.log(sr) - 0.5 * _LOG_2PI
+        zs = zz + rr  # predicted range z*
+        with np.errstate(divide="ignore", invalid="ignore"):
+            short = np.where((rr >= 0) & (zs > 0), lb - np.log(np.where(zs > 0, zs, 1.0)), -np.inf)
+        rand = np.full(rb.shape, -math.log(2 * math.pi) - math.log(self.range_max))
+        return np.stack([lb + lr, short, rand])
+
+    def logpdf(self, r_bearing, r_range, z) -> np.ndarray:
+        with np.errstate(divide="ignore"):
+            return log_mixture(np.log(self.weights), self.log_components(r_bearing, r_range, z))[0]
+
+    def responsibilities(self, r_bearing, r_range, z) -> np.ndarray:
+        """(3, n) posterior probabilities of hit, short, rand (the E-step; the IRLS weights)."""
+        with np.errstate(divide="ignore"):
+            return log_mixture(np.log(self.weights), self.log_components(r_bearing, r_range, z))[1]
+
+    def irls_sigmas(self, r_bearing, r_range, z, floor: float = 1e-9) -> np.ndarray:
+        """(n, 2) per-reading (bearing, range) sigmas of the x-step: s_b / sqrt(g_hit + g_short),
+        s_r / sqrt(g_hit)."""
+        g = self.responsibilities(r_bearing, r_range, z)
+        return np.stack([self.sigma_bearing / np.sqrt(np.maximum(g[0] + g[1], floor)),
+                         self.sigma_range / np.sqrt(np.maximum(g[0], floor))], axis=1)
+
+    def fit(self, r_bearing, r_range, z, *, max_iter: int = 100, tol: float = 1e-8) -> "BearingRangeMixture":
+        """EM for (weights, sigma_bearing, sigma_range) at fixed residuals; closed-form M-step:
+        w_k = mean g_k, s_b^2 = sum (g_hit + g_short) r_b^2 / sum (g_hit + g_short),
+        s_r^2 = sum g_hit r_r^2 / sum g_hit."""
+        rb, rr, zz = self._check(r_bearing, r_range, z)
+        m = self
+        n = rb.size
+        hist = []
+        for _ in range(int(max_iter)):
+            with np.errstate(divide="ignore"):
+                lp, g = log_mixture(np.log(m.weights), m.log_components(rb, rr, zz))
+            hist.append(float(lp.sum()))
+            if len(hist) > 1 and abs(hist[-1] - hist[-2]) <= tol * n:
+                break
+            w = np.clip(g.sum(axis=1) / n, 1e-6, None)
+            w = w / w.sum()
+            gb = g[0] + g[1]
+            sb = math.sqrt(max(float(gb @ rb ** 2) / max(float(gb.sum()), 1e-300), 1e-24))
+            sr = math.sqrt(max(float(g[0] @ rr ** 2) / max(float(g[0].sum()), 1e-300), 1e-24))
+            m = BearingRangeMixture(sb, sr, *w, self.range_max)
+        m.loglik_history = hist
+        return m

@@ -14,6 +14,9 @@ API
     ``noise``: a factors.noise model with ``.fit(residuals)`` (GaussianUniform, ScaleMixture,
     MaxMixture).
 ``SelfTuneResult(values, noise, rounds, loglik_history, noise_history, results, converged)``.
+``em_bearing_range(base_graph, initial, readings, mixture, fit=True, ...) -> SelfTuneResult``:
+    MAP under the joint hit / short / rand mixture of range-bearing readings
+    (factors.noise.BearingRangeMixture) by EM, x-steps in gtsam's own BearingRangeFactor2D.
 ``demo(out_dir)``: the ``sensor-slam demo`` section (simulated landmark SLAM, 30 % outliers).
 
 The loop (the libRSF idea of Pfeifer et al. 2021 for GTSAM):
@@ -184,6 +187,87 @@ def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
         bar.close()
     return SelfTuneResult(best[1], best[2] if multi else best[2][0], rounds, hist, noise_hist,
                           results, converged)
+
+
+# ------------------------------------------------------------------------------------------
+# EM with the joint hit / short / rand mixture of range-bearing readings
+# ------------------------------------------------------------------------------------------
+def em_bearing_range(base_graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, readings,
+                     mixture, *, fit: bool = True, max_rounds: int = 30, tol: float = 1e-5,
+                     method: str = "lm", body_T_sensor=None, verbose: bool = False,
+                     em_steps: int = 1, **optimize_kwargs) -> SelfTuneResult:
+    """MAP estimate under factors.noise.BearingRangeMixture by EM.
+
+    ``base_graph``: the other factors (priors, odometry); ``readings``: (pose_key, point_key,
+    bearing, range) tuples. Each round: E-step responsibilities g = mixture.responsibilities
+    (log_mixture) at the current estimate; M-step of the mixture parameters (``fit``); x-step:
+    base_graph + gtsam's own BearingRangeFactor2D per reading with Diagonal sigmas
+    (s_b / sqrt(g_hit + g_short), s_r / sqrt(g_hit)) — the expected complete-data negative
+    log-likelihood, all in C++ factors — solved by slam.optimize from the current estimate.
+    ``em_steps`` M-steps of the mixture per round (1 = plain EM, which lets the sigmas shrink
+    together with the estimate: a continuation from a broad start). Stops when the mixture
+    log-likelihood (+ base factors' -error) improves by < ``tol`` per reading; returns the best
+    round. (The short component's 1/z* normaliser is evaluated in the
+    E-step and the likelihood, and held fixed in the x-step.)"""
+    from factors import landmark as lmf
+
+    if int(max_rounds) < 1:
+        raise ValueError(f"max_rounds: must be >= 1, got {max_rounds}")
+    rd = list(readings)
+    if not rd:
+        raise ValueError("readings: empty")
+    keys_x = [int(r[0]) for r in rd]
+    keys_l = [int(r[1]) for r in rd]
+    bear = np.array([float(r[2]) for r in rd])
+    rng_ = np.array([float(r[3]) for r in rd])
+    unit = gtsam.noiseModel.Unit.Create(2)
+    probes = [lmf.bearing_range_factor_2d(kx, kl, b, z, unit, body_T_sensor=body_T_sensor)
+              for kx, kl, b, z in zip(keys_x, keys_l, bear, rng_)]
+
+    def resid(values):
+        r = np.array([f.unwhitenedError(values) for f in probes])
+        return r[:, 0], r[:, 1]
+
+    def loglik(values, mix, rb, rr):
+        return float(np.sum(mix.logpdf(rb, rr, rng_))) - float(base_graph.error(values))
+
+    def x_step(values, mix, rb, rr):
+        sig = mix.irls_sigmas(rb, rr, rng_)
+        g = gtsam.NonlinearFactorGraph(base_graph)
+        for kx, kl, b, z, s in zip(keys_x, keys_l, bear, rng_, sig):
+            g.add(lmf.bearing_range_factor_2d(kx, kl, b, z, gtsam.noiseModel.Diagonal.Sigmas(s),
+                                              body_T_sensor=body_T_sensor))
+        return optimize(g, values, method, **optimize_kwargs)
+
+    values = gtsam.Values(initial)
+    mix = mixture
+    rb, rr = resid(values)
+    hist = [loglik(values, mix, rb, rr)]
+    noise_hist = [mix]
+    results: list[OptimizeResult] = []
+    best = (hist[0], values, mix)
+    converged = False
+    rounds = 0
+    n = len(rd)
+    for _ in range(int(max_rounds)):
+        rounds += 1
+        if fit:
+            mix = mix.fit(rb, rr, rng_, max_iter=em_steps)
+        res = x_step(values, mix, rb, rr)
+        values = res.values
+        rb, rr = resid(values)
+        ll = loglik(values, mix, rb, rr)
+        hist.append(ll)
+        noise_hist.append(mix)
+        results.append(res)
+        if verbose:
+            print(f"  em round {rounds}: loglik {ll:.9g} {mix!r}", file=sys.stderr)
+        if ll > best[0]:
+            best = (ll, values, mix)
+        if abs(ll - hist[-2]) < tol * n:
+            converged = True
+            break
+    return SelfTuneResult(best[1], best[2], rounds, hist, noise_hist, results, converged)
 
 
 # ------------------------------------------------------------------------------------------

@@ -482,3 +482,71 @@ def test_azimuth_elevation_range_factor_jacobian_and_detection3d(with_T):
     assert abs(f.unwhitenedError(v)[0]) < 0.02
     with pytest.raises(ValueError, match="elevation"):
         lm.azimuth_elevation_range_factor_3d(X(0), L(0), 0.0, 2.0, 5.0, nm)
+
+
+@pytest.mark.parametrize("kind", ["max", "scale"])
+def test_max_and_scale_mixtures_in_graph(slam2d, kind):
+    poses, meas, odos, odo, init, _, g_gauss, ate_clean = slam2d
+    sig = [0.03, 0.1]
+    if kind == "max":
+        nm = noise.MaxMixture(sig, [1.0, 100.0], [0.8, 0.2])
+    else:
+        nm = noise.ScaleMixture(sig, [1.0, 100.0], [0.75, 0.2], outlier_density=1 / (2 * math.pi * 25))
+    g = _graph(poses, meas, odos, odo, nm)
+    ate_gauss = _ate(optimize(g_gauss, init, "lm").values, poses)
+    ates = []
+    for method in ("lm", "gn", "dogleg"):
+        r = optimize(g, init, method)
+        assert r.converged
+        ates.append(_ate(r.values, poses))
+    assert np.ptp(ates) < 1e-4  # the three optimisers find the same optimum
+    # the max-mixture's broad Gaussian keeps a little pull from far outliers (measured 0.107 m
+    # vs 0.065 clean here); the sum-mixture with a uniform floor does not
+    assert ates[0] < (1.3 if kind == "scale" else 2.0) * ate_clean
+    assert ates[0] < 0.1 * ate_gauss
+
+
+def test_em_bearing_range_with_short_and_random_outliers():
+    from slam.selftune import em_bearing_range
+    poses, lms, meas, odos, odo, init, (sb, sr, zmax) = _slam_2d(outlier_rate=0.0, seed=7, n_poses=40)
+    rng = np.random.default_rng(8)
+    det = Detection2D(sr, sb)
+    bad = []
+    for k, (i, j, z, _) in enumerate(meas):
+        if rng.random() < 0.3:
+            if rng.random() < 0.5:  # short: an occluder in front, the bearing is still right
+                meas[k] = (i, j, np.array([rng.uniform(0, det.expected(poses[i], lms[j])[0]), z[1]]), True)
+            else:
+                meas[k] = (i, j, np.array([rng.uniform(0, zmax), rng.uniform(-math.pi, math.pi)]), True)
+    base = _graph(poses, [], odos, odo, None)
+    readings = [(X(i), L(j), z[1], z[0]) for i, j, z, _ in meas]
+    start = noise.BearingRangeMixture(10 * sb, 10 * sr, 0.5, 0.25, 0.25, zmax)
+    st = em_bearing_range(base, init, readings, start, max_rounds=40)
+    assert st.converged
+    assert st.loglik_history[-1] > st.loglik_history[0]
+    clean = _graph(poses, [m for m in meas if not m[3]], odos, odo,
+                   gtsam.noiseModel.Diagonal.Sigmas(np.array([sb, sr])))
+    ate_clean = _ate(optimize(clean, init, "lm").values, poses)
+    ate_gauss = _ate(optimize(_graph(poses, meas, odos, odo, gtsam.noiseModel.Diagonal.Sigmas(
+        np.array([sb, sr]))), init, "lm").values, poses)
+    # measured here: 0.119 m vs 0.071 m with the outliers removed and 0.068 m for the norm-based
+    # GaussianUniform; the MAP of this model has a higher likelihood than the truth (checked
+    # below) - on one small problem ATE differences of this size are estimator variance
+    assert _ate(st.values, poses) < 2.0 * ate_clean
+    assert _ate(st.values, poses) < 0.2 * ate_gauss
+    frac_bad = np.mean([m[3] for m in meas])
+    assert st.noise.weights[0] == pytest.approx(1 - frac_bad, abs=0.06)
+    assert st.results[-1].backend == "gtsam"  # x-steps: gtsam's own factors, C++ optimiser
+    # the estimate is a maximum of the fitted model's likelihood: better than the truth's
+    truth = gtsam.Values()
+    for i, p in enumerate(poses):
+        truth.insert(X(i), p)
+    for j in range(len(lms)):
+        truth.insert(L(j), lms[j])
+    probes = [lm.bearing_range_factor_2d(a, b, c, d, gtsam.noiseModel.Unit.Create(2)) for a, b, c, d in readings]
+    zr = np.array([d for *_, d in readings])
+
+    def loglik(v):
+        r = np.array([f.unwhitenedError(v) for f in probes])
+        return float(np.sum(st.noise.logpdf(r[:, 0], r[:, 1], zr))) - base.error(v)
+    assert loglik(st.values) > loglik(truth)

@@ -304,3 +304,61 @@ def test_bad_parameters():
         noise.GaussianUniform([0.1, 0.2], 0.9, 0.1).fit(np.zeros((5, 3)))
     with pytest.raises(ValueError, match="residuals"):
         noise.GaussianUniform(0.1, 0.9, 0.1).fit([np.nan, 1.0])
+
+
+# ------------------------------------------------------------------------------ range-bearing mixture
+BRM = noise.BearingRangeMixture(0.05, 0.2, w_hit=0.6, w_short=0.25, w_rand=0.15, range_max=15.0)
+
+
+def test_bearing_range_mixture_integrates_to_one():
+    """As a density of the reading (b, z) given the prediction (b*, z*): over (-pi, pi] x [0, z_max]."""
+    zs = 6.0
+    b = np.linspace(-math.pi, math.pi, 1201)
+    # the range integral split at z* (the short component's support ends there)
+    z1 = np.linspace(0.0, zs, 1201)
+    z2 = np.linspace(zs, 15.0, 1201)
+    tot = 0.0
+    for z in (z1, z2):
+        B_, Z = np.meshgrid(b, z, indexing="ij")
+        p = np.exp(BRM.logpdf(B_.ravel(), (zs - Z).ravel(), Z.ravel())).reshape(B_.shape)
+        tot += integrate.simpson(integrate.simpson(p, x=z, axis=1), x=b)
+    # missing: the hit Gaussian's mass outside [0, z_max] (negligible) -> 1
+    assert tot == pytest.approx(1.0, abs=2e-4)
+
+
+def test_bearing_range_mixture_asymmetry_and_responsibilities():
+    rb = np.zeros(2)
+    rr = np.array([1.0, -1.0])          # z* - z: +1 = reading 1 m short, -1 = 1 m long
+    z = np.array([5.0, 7.0])
+    g = BRM.responsibilities(rb, rr, z)
+    assert np.allclose(g.sum(axis=0), 1.0)
+    assert g[1, 0] > 0.9 and g[1, 1] == 0.0   # short only when the reading is shorter than predicted
+    lc = BRM.log_components(rb, rr, z)
+    lp, gg = log_mixture(np.log(BRM.weights), lc)
+    assert np.allclose(gg, g) and np.allclose(lp, BRM.logpdf(rb, rr, z))
+    s = BRM.irls_sigmas(rb, rr, z)
+    assert s[0, 0] == pytest.approx(0.05 / math.sqrt(g[0, 0] + g[1, 0]))
+    assert s[0, 1] == pytest.approx(0.2 / math.sqrt(g[0, 0]))
+
+
+def test_bearing_range_mixture_em_recovers_parameters():
+    rng = np.random.default_rng(3)
+    n = 100_000
+    zs = rng.uniform(2, 14, n)                               # predicted ranges z*
+    k = rng.choice(3, n, p=BRM.weights)
+    b = rng.normal(0, 0.05, n)
+    z = zs + rng.normal(0, 0.2, n)
+    z = np.where(k == 1, rng.uniform(0, zs), z)
+    b = np.where(k == 2, rng.uniform(-math.pi, math.pi, n), b)
+    z = np.where(k == 2, rng.uniform(0, 15.0, n), z)
+    start = noise.BearingRangeMixture(0.5, 1.0, 0.4, 0.3, 0.3, 15.0)
+    fit = start.fit(b, zs - z, z, max_iter=500)
+    assert np.allclose(fit.weights, BRM.weights, atol=0.01)
+    assert fit.sigma_bearing == pytest.approx(0.05, rel=0.03)
+    assert fit.sigma_range == pytest.approx(0.2, rel=0.03)
+    with pytest.raises(ValueError, match="sum to 1"):
+        noise.BearingRangeMixture(0.05, 0.2, 0.6, 0.6, 0.1, 15.0)
+    with pytest.raises(ValueError, match="sigma_range"):
+        noise.BearingRangeMixture(0.05, -0.2, 0.6, 0.3, 0.1, 15.0)
+    with pytest.raises(ValueError, match="r_range"):
+        BRM.logpdf(0.0, np.nan, 3.0)
