@@ -58,6 +58,9 @@ class LaserConfig:
     alpha: float = 0.1                # tempering of the beam product for the covariances
     local_keyframes: int = 12         # local map = last N keyframes
     local_radius: float = 12.0        # ... cropped to this radius around the robot (m)
+    recover_below: float = 0.5        # inlier fraction below which a correlative search re-matches
+    recover_window_xy: float = 0.3    # (m, half width)
+    recover_window_th: float = 0.4    # (rad, half width)
     # loop closing
     loop_radius: float = 4.0          # candidates within this distance of the current estimate
     loop_min_gap: int = 30            # ... and at least this many keyframes older
@@ -74,6 +77,8 @@ class LaserConfig:
     loop_outlier_density: float = 1e-3
     min_sigma_xy: float = 0.01        # floors of edge standard deviations (m, rad)
     min_sigma_th: float = 0.005
+    loop_min_sigma_xy: float = 0.01
+    loop_min_sigma_th: float = 0.005
     optimise_every: int = 20          # re-optimise at most every k keyframes (and at the end)
     final_iterations: int = 100
     map_resolution: float = 0.05
@@ -173,6 +178,15 @@ def odometry_at_scans(scans: list[LaserScan], odom_times: np.ndarray | None = No
         raise ValueError(f"odometry: must be 'flaser' or 'odom', got {mode!r}")
     if odom_times is None or odom_poses is None or len(odom_times) < 2:
         raise ValueError("odometry='odom' needs at least two ODOM lines in the log")
+    odom_times = np.asarray(odom_times, dtype=float)
+    odom_poses = np.asarray(odom_poses, dtype=float).reshape(-1, 3)
+    # keep the strictly increasing time series only: corrected logs also hold ODOM lines stamped 0
+    # (GMapping's corrected poses written back), which are not odometry
+    prev = np.maximum.accumulate(np.r_[-np.inf, odom_times[:-1]])
+    keep = odom_times > prev
+    odom_times, odom_poses = odom_times[keep], odom_poses[keep]
+    if len(odom_times) < 2:
+        raise ValueError("odometry='odom' needs at least two time-ordered ODOM lines in the log")
     t = np.array([s.time for s in scans])
     th = np.unwrap(odom_poses[:, 2])
     out = np.stack([np.interp(t, odom_times, odom_poses[:, 0]), np.interp(t, odom_times, odom_poses[:, 1]),
@@ -199,10 +213,11 @@ class LaserSLAM:
         self._closure_cov: list[np.ndarray] = []
         self._n_optimised_closures = 0
         self.local: ScanToMap | None = None
+        self._local_grid: ScoreGrid | None = None
         self._submaps: dict[int, tuple] = {}
         self.opt_iterations = 0
         self.stats = {"match_s": 0.0, "local_map_s": 0.0, "loop_s": 0.0, "optimise_s": 0.0,
-                      "loop_tries": 0, "optimise_calls": 0}
+                      "loop_tries": 0, "optimise_calls": 0, "recoveries": 0}
 
     # ------------------------------------------------------------------ steps
     def points(self, scan: LaserScan, dense: bool = False) -> np.ndarray:
@@ -215,8 +230,26 @@ class LaserSLAM:
         t0 = time.perf_counter()
         core = ScanToMap(self.local.field, pts, self.res_fine)
         m = refine(core, guess, iterations=15)
+        if m.inlier_fraction < self.cfg.recover_below:
+            m = self._recover(core, pts, guess, m)
         self.stats["match_s"] += time.perf_counter() - t0
         return m.pose, m.covariance
+
+    def _recover(self, core: ScanToMap, pts: np.ndarray, guess: np.ndarray, m):
+        """Poor match from the odometry guess (fast turn, slip): correlative search around it."""
+        c = self.cfg
+        self.stats["recoveries"] += 1
+        if self._local_grid is None:
+            pad = int(np.ceil(c.recover_window_xy / c.resolution)) + 2
+            self._local_grid = ScoreGrid(self.local.field, self.res_coarse.model, pad=pad)
+        cands, _ = correlative_search(self._local_grid, pts[:: max(1, pts.shape[0] // 60)], guess,
+                                      window_xy=c.recover_window_xy, window_th=c.recover_window_th,
+                                      step_th=0.01, step_cells=2, top=3)
+        for cand in cands:
+            m2 = refine(core, cand, iterations=20)
+            if m2.nll < m.nll:
+                m = m2
+        return m
 
     def rebuild_local_map(self, around: np.ndarray) -> None:
         t0 = time.perf_counter()
@@ -228,11 +261,15 @@ class LaserSLAM:
             pts = pts[near]
         f = DistanceField.from_points(pts, c.resolution, margin=c.max_dist, max_dist=c.max_dist)
         self.local = ScanToMap(f, np.zeros((1, 2)), self.res_fine)
+        self._local_grid = None
         self.stats["local_map_s"] += time.perf_counter() - t0
 
-    def _edge_noise(self, cov: np.ndarray) -> gtsam.noiseModel.Base:
+    def _edge_noise(self, cov: np.ndarray, loop: bool = False) -> gtsam.noiseModel.Base:
+        """Gaussian noise of an edge: the match covariance plus a floor (unmodelled errors:
+        beam correlation, submap inconsistency) — larger for loop closures."""
         c = self.cfg
-        cov = 0.5 * (cov + cov.T) + np.diag([c.min_sigma_xy ** 2, c.min_sigma_xy ** 2, c.min_sigma_th ** 2])
+        sxy, sth = (c.loop_min_sigma_xy, c.loop_min_sigma_th) if loop else (c.min_sigma_xy, c.min_sigma_th)
+        cov = 0.5 * (cov + cov.T) + np.diag([sxy ** 2, sxy ** 2, sth ** 2])
         return gtsam.noiseModel.Gaussian.Covariance(cov)
 
     def add_keyframe(self, scan_index: int, pose: np.ndarray, dense_pts: np.ndarray, cov: np.ndarray | None) -> int:
@@ -310,7 +347,7 @@ class LaserSLAM:
         c = self.cfg
         g = gtsam.NonlinearFactorGraph(self.graph)
         for lc, cov in zip(self.closures, self._closure_cov):
-            base = self._edge_noise(cov)
+            base = self._edge_noise(cov, loop=True)
             g.add(gtsam.BetweenFactorPose2(X(lc.kf_from), X(lc.kf_to), _pose2(lc.relative),
                                            mixture_noise(base, c.loop_w_inlier, c.loop_outlier_density, scale)))
         return g
@@ -319,7 +356,7 @@ class LaserSLAM:
         """Whitened residual norms of closures[first:] at the current estimate."""
         out = []
         for lc, cov in zip(self.closures[first:], self._closure_cov[first:]):
-            f = gtsam.BetweenFactorPose2(X(lc.kf_from), X(lc.kf_to), _pose2(lc.relative), self._edge_noise(cov))
+            f = gtsam.BetweenFactorPose2(X(lc.kf_from), X(lc.kf_to), _pose2(lc.relative), self._edge_noise(cov, loop=True))
             out.append(np.sqrt(2.0 * f.error(self.values)))
         return np.array(out)
 
@@ -346,7 +383,7 @@ class LaserSLAM:
     def _update_closure_weights(self) -> None:
         c = self.cfg
         for lc, cov in zip(self.closures, self._closure_cov):
-            base = self._edge_noise(cov)
+            base = self._edge_noise(cov, loop=True)
             f = gtsam.BetweenFactorPose2(X(lc.kf_from), X(lc.kf_to), _pose2(lc.relative), base)
             r = float(np.sqrt(2.0 * f.error(self.values)))
             lc.weight = float(gaussian_uniform(np.array([r]), 1.0, c.loop_w_inlier, c.loop_outlier_density)[1][0])
