@@ -54,7 +54,7 @@ for name, p in [("true", true_rel), ("initial", guess), ("recovered", est)]:
 err = true_rel.between(est)
 print(f"error: translation {100 * np.hypot(err.x(), err.y()):.2f} cm, "
       f"rotation {abs(np.degrees(err.theta())):.3f} deg; "
-      f"NLL {graph.error(initial):.1f} -> {graph.error(result):.1f}")
+      f"graph error {graph.error(initial):.1f} -> {graph.error(result):.1f}")
 
 if args.plot:
     import matplotlib
