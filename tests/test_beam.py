@@ -87,7 +87,7 @@ def test_rvs_matches_cdf_ks(c):
     # cdf is the integral of pdf
     if c > 0:
         assert m.cdf(6.0, c) == pytest.approx(_integrate(lambda v: m.pdf(v, c) * (v <= 6.0), 10.0, c, 0.2)
-                                              + 0.0, abs=1e-5)
+                                              , abs=1e-5)
 
 
 def test_rvs_broadcast_shapes_and_seed():
