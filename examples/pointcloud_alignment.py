@@ -12,6 +12,7 @@ the one-call form of the same likelihood, is shown for comparison.
 """
 import argparse
 import time
+from pathlib import Path
 
 import gtsam
 import numpy as np
@@ -25,6 +26,8 @@ from slam.datasets.pointclouds import read_matrix4, read_pcd
 parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 parser.add_argument("--data", default=str(data_root() / "lidar3d_hdl32_pair"))
 args = parser.parse_args()
+if not Path(args.data, "relative.txt").is_file():
+    parser.error(f"--data {args.data}: no relative.txt there (set $GTSAM_SENSOR_MODELS_DATA or pass --data)")
 
 target = read_pcd(f"{args.data}/251370668.pcd")
 source = read_pcd(f"{args.data}/251371071.pcd")
