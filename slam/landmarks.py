@@ -60,6 +60,7 @@ class LandmarkConfig:
     inlier_weight: float = 0.95         # mixture: prior weight of the Gaussian component
     odometry_rate: tuple[float, float, float] = (0.05, 0.02, 0.003)  # sigma per sqrt(s) (x, y, theta)
     odometry_floor: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
+    odometry_noise: str = "gaussian"    # gaussian | huber | cauchy (heavy-tailed odometry, e.g. commands)
     prior_sigmas: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
     frontend: str = "lm"                # initialisation pass: growing batch "lm" or "isam2"
     frontend_noise: str | None = None   # noise of that pass (None: the chosen one; mixtures -> cauchy)
@@ -74,7 +75,8 @@ class LandmarkConfig:
     em_tol: float = 1e-2                # stop EM when no parameter changes by more (relative)
     estimate_range_scale: bool = True   # mixture-adaptive: fit z = a + b d
     em_sigmas: bool = True              # mixture-adaptive: re-estimate the measurement sigmas
-    estimate_odometry_scale: bool = False  # mixture-adaptive: fit (k_t, k_r) of the odometry
+    calibrate_odometry: bool = False    # batch: odometry scale (k_t, k_r) as a variable of the graph
+    command_delays: tuple[float, ...] = ()  # velocity-command logs: profile the execution delay (s)
     adapt_odometry: bool = False        # mixture-adaptive: re-estimate the odometry sigmas
     marginals: bool = True
     progress: bool = False
@@ -90,6 +92,8 @@ class LandmarkConfig:
                 raise ValueError(f"{nm}: must be > 0, got {v}")
         if not 0 < self.inlier_weight <= 1:
             raise ValueError(f"inlier_weight: must be in (0, 1], got {self.inlier_weight}")
+        if self.odometry_noise not in ("gaussian", "huber", "cauchy"):
+            raise ValueError(f"odometry_noise: expected gaussian, huber or cauchy, got {self.odometry_noise!r}")
         if self.frontend_noise is not None and self.frontend_noise not in NOISES[:4]:
             raise ValueError(f"frontend_noise: expected one of {NOISES[:4]}, got {self.frontend_noise!r}")
         if self.frontend not in ("lm", "isam2"):
@@ -109,6 +113,7 @@ class NoiseParams:
     range_scale: float = 1.0    # b
     odometry_rate: np.ndarray = field(default_factory=lambda: np.array([0.05, 0.02, 0.003]))
     odometry_scale: tuple[float, float] = (1.0, 1.0)  # (translation, rotation) calibration
+    command_delay: float | None = None  # profiled execution delay of velocity commands (s)
 
 
 @dataclass
@@ -202,6 +207,36 @@ def scaled_range_factor(pose_key: int, point_key: int, z: float, model, bearing:
     return gtsam.CustomFactor(model, [pose_key, point_key, scale_key], err)
 
 
+ODO_KEY = gtsam.symbol("k", 0)  # Point2 (k_t, k_r): true motion = (k_t dx, k_t dy, k_r dtheta)
+
+
+def calibrated_odometry_factor(key1: int, key2: int, odo, model, cal_key: int = ODO_KEY) -> gtsam.CustomFactor:
+    """Odometry with unknown scales: e = (R1^T (t2 - t1) - k_t (dx, dy), wrap(th2 - th1 - k_r dth)).
+
+    To first order this is BetweenFactorPose2's error; Jacobians in gtsam's Pose2 tangent:
+    de/dX1 = [[-1, 0, q_y], [0, -1, -q_x], [0, 0, -1]], de/dX2 = [[R(th2 - th1), 0], [0, 1]],
+    de/dK = [[-dx, 0], [-dy, 0], [0, -dth]], with q = R1^T (t2 - t1)."""
+    dx, dy, dth = (float(v) for v in odo)
+    HK = np.array([[-dx, 0.0], [-dy, 0.0], [0.0, -dth]])
+
+    def err(this: gtsam.CustomFactor, v: gtsam.Values, H):
+        p1 = v.atPose2(this.keys()[0])
+        p2 = v.atPose2(this.keys()[1])
+        k = v.atPoint2(this.keys()[2])
+        c1, s1 = np.cos(p1.theta()), np.sin(p1.theta())
+        gx, gy = p2.x() - p1.x(), p2.y() - p1.y()
+        qx, qy = c1 * gx + s1 * gy, -s1 * gx + c1 * gy
+        d = p2.theta() - p1.theta()
+        if H is not None:
+            c, s_ = np.cos(d), np.sin(d)
+            H[0] = np.array([[-1.0, 0.0, qy], [0.0, -1.0, -qx], [0.0, 0.0, -1.0]])
+            H[1] = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+            H[2] = HK
+        return np.array([qx - k[0] * dx, qy - k[0] * dy, float(wrap_angle(d - k[1] * dth))])
+
+    return gtsam.CustomFactor(model, [key1, key2, cal_key], err)
+
+
 # ----------------------------------------------------------------------------- the problem
 class LandmarkSLAM:
     """Builds and solves the landmark-SLAM graph of a LandmarkLog (see the module docstring)."""
@@ -227,6 +262,7 @@ class LandmarkSLAM:
         self.range_span = float(np.nanmax(self.m_r)) * 1.2 if need_r else 1.0
         self.params = NoiseParams(c.range_sigma, c.bearing_sigma, c.inlier_weight,
                                   odometry_rate=np.array(c.odometry_rate, dtype=float))
+        self.raw_odometry = log.odometry.copy()  # replaced when a command delay is profiled
         dt = np.diff(log.times)
         self.dt = np.maximum(dt, 1e-3) if len(dt) else dt
 
@@ -241,14 +277,22 @@ class LandmarkSLAM:
     def odometry(self) -> np.ndarray:
         """The odometry with the current calibration applied: (k_t dx, k_t dy, k_r dtheta)."""
         k_t, k_r = self.params.odometry_scale
-        return self.log.odometry * np.array([k_t, k_t, k_r])
+        return self.raw_odometry * np.array([k_t, k_t, k_r])
 
-    def _odometry_factors(self, lo: int, hi: int, sig: np.ndarray) -> gtsam.NonlinearFactorGraph:
+    def _odometry_factors(self, lo: int, hi: int, sig: np.ndarray, calibrated: bool = False
+                          ) -> gtsam.NonlinearFactorGraph:
         g = gtsam.NonlinearFactorGraph()
-        od = self.odometry()
+        od = self.raw_odometry if calibrated else self.odometry()
+        robust = {"huber": lambda: gtsam.noiseModel.mEstimator.Huber.Create(1.345),
+                  "cauchy": lambda: gtsam.noiseModel.mEstimator.Cauchy.Create(1.0)}.get(self.cfg.odometry_noise)
         for i in range(lo, hi):
-            g.add(gtsam.BetweenFactorPose2(X(i), X(i + 1), gtsam.Pose2(*od[i]),
-                                           gtsam.noiseModel.Diagonal.Sigmas(sig[i])))
+            m = gtsam.noiseModel.Diagonal.Sigmas(sig[i])
+            if robust is not None:
+                m = gtsam.noiseModel.Robust.Create(robust(), m)
+            if calibrated:
+                g.add(calibrated_odometry_factor(X(i), X(i + 1), od[i], m))
+            else:
+                g.add(gtsam.BetweenFactorPose2(X(i), X(i + 1), gtsam.Pose2(*od[i]), m))
         return g
 
     def _measurement_factors(self, idx: np.ndarray, model, scaled: bool = False) -> gtsam.NonlinearFactorGraph:
@@ -284,11 +328,14 @@ class LandmarkSLAM:
         return self.cfg.noise if self.cfg.noise in ("gaussian", "huber", "cauchy") else "cauchy"
 
     def build_graph(self, n_poses: int, active: np.ndarray, scaled: bool = False,
-                    noise: str | None = None) -> gtsam.NonlinearFactorGraph:
+                    noise: str | None = None, calibrated: bool = False) -> gtsam.NonlinearFactorGraph:
         """Prior + odometry over the first ``n_poses`` keyframes + the active measurements
         (``scaled``: range factors with the offset/scale variable SCALE_KEY and a weak prior on it)."""
         g = self._prior()
-        g.push_back(self._odometry_factors(0, n_poses - 1, self.odometry_sigmas()))
+        g.push_back(self._odometry_factors(0, n_poses - 1, self.odometry_sigmas(), calibrated))
+        if calibrated:
+            g.add(gtsam.PriorFactorPoint2(ODO_KEY, gtsam.Point2(1.0, 1.0),
+                                          gtsam.noiseModel.Diagonal.Sigmas(np.array([0.5, 0.5]))))
         model = _measurement_noise(self.cfg, self.params, self.range_span, raw_units=scaled, noise=noise)
         g.push_back(self._measurement_factors(active, model, scaled))
         if scaled:
@@ -405,15 +452,23 @@ class LandmarkSLAM:
         if inc is None:                                               # 4. final smoothing (+ EM)
             adaptive = c.noise == "mixture-adaptive"
             scaled = adaptive and c.estimate_range_scale and c.sensor != "bearing"
+            cal = c.calibrate_odometry
             if scaled:
                 values.insert(SCALE_KEY, gtsam.Point2(self.params.range_offset, self.params.range_scale))
+            if cal:
+                values.insert(ODO_KEY, gtsam.Point2(*self.params.odometry_scale))
+            if c.command_delays and "commands" in log.extra:          # profile the command delay
+                values, its = self._profile_command_delay(values, active_arr, N, scaled, cal)
+                iterations += its
             rounds = c.em_rounds if adaptive else 1
             for rnd in range(rounds):
-                graph = self.build_graph(N, active_arr, scaled)
+                graph = self.build_graph(N, active_arr, scaled, calibrated=cal)
                 r = optimize(graph, values, "lm", max_iterations=c.final_iterations)
                 values = r.values
                 iterations += r.iterations
                 final_error = r.final_error
+                if cal:
+                    self.params.odometry_scale = tuple(float(v) for v in values.atPoint2(ODO_KEY))
                 if scaled:
                     ab = values.atPoint2(SCALE_KEY)
                     self.params.range_offset, self.params.range_scale = float(ab[0]), float(ab[1])
@@ -424,11 +479,13 @@ class LandmarkSLAM:
                 changed = self.em_step(values, active_arr, N, fit_scale=not scaled)
                 if changed < c.em_tol:
                     break
-            graph = self.build_graph(N, active_arr, scaled)
+            graph = self.build_graph(N, active_arr, scaled, calibrated=cal)
             if adaptive:
                 r = optimize(graph, values, "lm", max_iterations=c.final_iterations)
                 values, final_error = r.values, r.final_error
                 iterations += r.iterations
+                if cal:
+                    self.params.odometry_scale = tuple(float(v) for v in values.atPoint2(ODO_KEY))
                 if scaled:
                     ab = values.atPoint2(SCALE_KEY)
                     self.params.range_offset, self.params.range_scale = float(ab[0]), float(ab[1])
@@ -452,12 +509,29 @@ class LandmarkSLAM:
             seconds=time.perf_counter() - t_start, timings=timings, factors=graph.size(),
             uninitialised=sorted(queues), history=history)
 
+    def _profile_command_delay(self, values, active, N, scaled, cal):
+        """Maximum likelihood over the execution delay of velocity commands: re-integrate the
+        commands with each delay, re-solve warm, keep the delay of the lowest graph error."""
+        from slam.datasets.mrclam import command_odometry
+        best = None
+        its = 0
+        for d in self.cfg.command_delays:
+            self.raw_odometry = command_odometry(self.log, float(d))
+            graph = self.build_graph(N, active, scaled, calibrated=cal)
+            r = optimize(graph, values, "lm", max_iterations=self.cfg.final_iterations)
+            its += r.iterations
+            if best is None or r.final_error < best[0]:
+                best = (r.final_error, float(d), r.values)
+        self.params.command_delay = best[1]
+        self.raw_odometry = command_odometry(self.log, best[1])
+        return best[2], its
+
     # -- EM on the noise parameters -------------------------------------------------------
     def _param_dict(self) -> dict:
         p = self.params
         return {"range_sigma": p.range_sigma, "bearing_sigma": p.bearing_sigma, "w": p.inlier_weight,
                 "a": p.range_offset, "b": p.range_scale, "odometry_rate": p.odometry_rate.tolist(),
-                "odometry_scale": list(p.odometry_scale)}
+                "odometry_scale": list(p.odometry_scale), "command_delay": p.command_delay}
 
     def em_step(self, values: gtsam.Values, active: np.ndarray, N: int, fit_scale: bool = True) -> float:
         """One E+M step at the current estimate; returns the largest relative parameter change.
@@ -503,16 +577,6 @@ class LandmarkSLAM:
             k += 1
         if c.sensor in ("bearing", "range-bearing") and c.em_sigmas:
             p.bearing_sigma = float(max(np.sqrt(np.sum(g * E[k] ** 2) / g.sum()), 1e-4))
-        if c.estimate_odometry_scale and N > 1:
-            # least squares of the estimated relative motion on the raw odometry, per part
-            rel = _relative(P[:-1], P[1:])
-            od = self.log.odometry
-            sg = self.odometry_sigmas()
-            wt = 1.0 / sg[:, 0] ** 2
-            k_t = float(np.sum(wt * rel[:, 0] * od[:, 0]) / max(np.sum(wt * od[:, 0] ** 2), 1e-300))
-            wr = 1.0 / sg[:, 2] ** 2
-            k_r = float(np.sum(wr * rel[:, 2] * od[:, 2]) / max(np.sum(wr * od[:, 2] ** 2), 1e-300))
-            p.odometry_scale = (float(np.clip(k_t, 0.5, 2.0)), float(np.clip(k_r, 0.5, 2.0)))
         if c.adapt_odometry and N > 1:
             rel = _relative(P[:-1], P[1:])
             err = rel - self.odometry()
@@ -580,8 +644,8 @@ def suggested_config(log: LandmarkLog, **overrides) -> LandmarkConfig:
     """Per-dataset defaults (sensor noise as the data sheets / files give it); overrides win."""
     kw: dict = {}
     if log.name.startswith("mrclam"):
-        kw.update(range_sigma=0.1, bearing_sigma=0.03, odometry_rate=(0.01, 0.005, 0.05), chunk=20, frontend="isam2",
-                  estimate_range_scale=False,
+        kw.update(range_sigma=0.1, bearing_sigma=0.03, odometry_rate=(0.01, 0.005, 0.03), chunk=20, frontend="isam2",
+                  estimate_range_scale=False, calibrate_odometry=True, command_delays=(0.0, 0.1, 0.2, 0.3),
                   init_min_obs=6, init_max_std=0.5, init_min_spread=0.2)
     elif log.name.startswith("plaza"):
         # ranges up to ~5 m long (7 % scale): the Gaussian-uniform front-end treats the worst as
@@ -589,7 +653,8 @@ def suggested_config(log: LandmarkLog, **overrides) -> LandmarkConfig:
         kw.update(frontend_noise="mixture")
     elif log.name == "victoria":
         kw.update(range_sigma=log.range_sigma or 0.6, bearing_sigma=log.bearing_sigma or 0.2,
-                  odometry_rate=(1.0, 1.0, 1.0), chunk=700, estimate_range_scale=False)
+                  odometry_rate=(1.0, 1.0, 1.0), estimate_range_scale=False,
+                  chunk=100 if overrides.get("incremental") else 300)
     kw.update({k: v for k, v in overrides.items() if v is not None})
     return LandmarkConfig(**kw)
 

@@ -143,3 +143,88 @@ def test_plaza2_range_only_meets_targets():
     assert ev["landmark_mean_error_aligned_m"] <= 0.3
     assert ev["ate_rmse_m"] < ev["dead_reckoning_ate_rmse_m"]
     assert abs(res.noise.range_scale - 1.07) < 0.01  # README: ranges read ~7 % long
+
+
+def _numeric_jacobian(f, v, keys_dims, eps=1e-6):
+    import gtsam
+    base = f.unwhitenedError(v)
+    cols = []
+    for key, dim in keys_dims:
+        for k in range(dim):
+            dv = gtsam.VectorValues()
+            for kk, dd in keys_dims:
+                z = np.zeros(dd)
+                if kk == key:
+                    z[k] = eps
+                dv.insert(kk, z)
+            cols.append((f.unwhitenedError(v.retract(dv)) - base) / eps)
+    return np.array(cols).T
+
+
+@pytest.mark.parametrize("seed", range(5))
+@pytest.mark.parametrize("with_bearing", [False, True])
+def test_scaled_range_factor_jacobians_and_error(seed, with_bearing):
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+    from slam.landmarks import SCALE_KEY, scaled_range_factor
+    r = np.random.default_rng(seed)
+    v = gtsam.Values()
+    v.insert(X(0), gtsam.Pose2(*r.uniform(-5, 5, 2), r.uniform(-np.pi, np.pi)))
+    v.insert(L(0), gtsam.Point2(*r.uniform(-5, 5, 2)))
+    a, b = r.uniform(-0.2, 0.2), r.uniform(0.9, 1.1)
+    v.insert(SCALE_KEY, gtsam.Point2(a, b))
+    z, beta = r.uniform(1, 8), r.uniform(-1, 1)
+    dim = 2 if with_bearing else 1
+    f = scaled_range_factor(X(0), L(0), z, gtsam.noiseModel.Unit.Create(dim), beta if with_bearing else None)
+    A, _ = f.linearize(v).jacobian()
+    assert np.allclose(A, _numeric_jacobian(f, v, [(X(0), 3), (L(0), 2), (SCALE_KEY, 2)]), atol=1e-5)
+    # residual = a + b * (gtsam's range) - z, bearing as gtsam's BearingRangeFactor2D
+    ref = gtsam.BearingRangeFactor2D(X(0), L(0), gtsam.Rot2(beta), (z - a) / b, gtsam.noiseModel.Unit.Create(2))
+    e_ref = ref.unwhitenedError(v)
+    e = f.unwhitenedError(v)
+    assert np.isclose(e[-1], b * e_ref[1])
+    if with_bearing:
+        assert np.isclose(e[0], e_ref[0])
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_calibrated_odometry_factor_jacobians(seed):
+    import gtsam
+    from gtsam.symbol_shorthand import X
+    from slam.landmarks import ODO_KEY, calibrated_odometry_factor
+    r = np.random.default_rng(seed)
+    v = gtsam.Values()
+    p1 = gtsam.Pose2(*r.uniform(-5, 5, 2), r.uniform(-np.pi, np.pi))
+    odo = np.array([r.uniform(0, 0.5), r.uniform(-0.05, 0.05), r.uniform(-0.3, 0.3)])
+    v.insert(X(0), p1)
+    v.insert(X(1), p1.compose(gtsam.Pose2(*(odo + r.normal(0, 0.02, 3)))))
+    v.insert(ODO_KEY, gtsam.Point2(*r.uniform(0.8, 1.2, 2)))
+    f = calibrated_odometry_factor(X(0), X(1), odo, gtsam.noiseModel.Unit.Create(3))
+    A, _ = f.linearize(v).jacobian()
+    assert np.allclose(A, _numeric_jacobian(f, v, [(X(0), 3), (X(1), 3), (ODO_KEY, 2)]), atol=1e-5)
+    # with unit scales and an exact odometry the residual vanishes, like BetweenFactorPose2's
+    w = gtsam.Values()
+    w.insert(X(0), p1)
+    w.insert(X(1), p1.compose(gtsam.Pose2(*odo)))
+    w.insert(ODO_KEY, gtsam.Point2(1.0, 1.0))
+    assert np.allclose(f.unwhitenedError(w), 0.0, atol=1e-12)
+
+
+def test_mrclam_robot1_range_bearing_meets_target(shared_data):
+    """Real data: MR.CLAM 7 robot 1 range-bearing, aligned path <= 0.10 m (commands calibrated by
+    maximum likelihood in the graph: scales as variables, execution delay profiled)."""
+    from slam.datasets.mrclam import load_mrclam
+    log = load_mrclam(shared_data("utias_mrclam", "MRCLAM_Dataset7"), robot=1)
+    res = run_landmark_slam(log, suggested_config(log, sensor="range-bearing", noise="cauchy", marginals=False))
+    ev = evaluate(log, res)
+    assert ev["ate_rmse_aligned_m"] <= 0.10 and ev["landmark_mean_error_aligned_m"] < 0.1
+    assert ev["ate_rmse_m"] < ev["dead_reckoning_ate_rmse_m"]
+
+
+def test_victoria_batch_reaches_gtsam_optimum_error():
+    """Victoria Park (gtsam wheel or shared copy): the batch result scored on gtsam's own graph of
+    the file is <= 2400 (gtsam's LM from load2D's start stops at ~1e5). Timing: benchmarks."""
+    from slam.datasets.victoria import gtsam_graph_error, load_victoria
+    log = load_victoria()
+    res = run_landmark_slam(log, suggested_config(log, sensor="range-bearing", noise="gaussian", marginals=False))
+    assert gtsam_graph_error(log, res.poses, res.landmarks) <= 2400

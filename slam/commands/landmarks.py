@@ -17,7 +17,8 @@ def register(sub) -> None:
     p.add_argument("--sensor", choices=("range", "bearing", "range-bearing"), default=None,
                    help="measurements to use (default: range for Plaza, range-bearing otherwise)")
     p.add_argument("--noise", choices=("gaussian", "huber", "cauchy", "mixture", "mixture-adaptive"),
-                   default="mixture-adaptive")
+                   default=None, help="measurement noise model (default: mixture-adaptive for Plaza, "
+                                      "cauchy for MR.CLAM, gaussian for Victoria Park)")
     p.add_argument("--incremental", action="store_true", help="iSAM2 over the log instead of batch smoothing")
     p.add_argument("--json", action="store_true", help="print one JSON object with the results")
     p.add_argument("--plot", type=Path, default=None, help="PNG: estimate, ground truth, landmarks with covariance ellipses")
@@ -33,6 +34,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--robot: must be >= 1, got {args.robot}")
     log = load_dataset(args.dataset, robot=args.robot)
     sensor = args.sensor or ("range" if log.name.startswith("plaza") else "range-bearing")
+    if args.noise is None:
+        args.noise = ("mixture-adaptive" if log.name.startswith("plaza") else
+                      "cauchy" if log.name.startswith("mrclam") else "gaussian")
     cfg = suggested_config(log, sensor=sensor, noise=args.noise, incremental=args.incremental,
                            progress=args.progress)
     res = run_landmark_slam(log, cfg)

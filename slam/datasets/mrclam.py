@@ -67,8 +67,13 @@ def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.column_stack([c * dx + s * dy, -s * dx + c * dy, dth])
 
 
-def load_mrclam(folder: str | Path | None = None, robot: int = 1, max_gap: float = 0.5) -> LandmarkLog:
-    """Read one robot of an MR.CLAM dataset folder into a LandmarkLog (range + bearing)."""
+def load_mrclam(folder: str | Path | None = None, robot: int = 1, max_gap: float = 0.5,
+                command_delay: float = 0.0, command_scale: tuple[float, float] = (1.0, 1.0)) -> LandmarkLog:
+    """Read one robot of an MR.CLAM dataset folder into a LandmarkLog (range + bearing).
+
+    ``command_delay`` (s): the robot executes a velocity command this long after its timestamp;
+    ``command_scale`` (k_v, k_omega): executed = k * commanded. Both default to the raw file;
+    ``calibrate_commands`` estimates them from a smoothed trajectory (no ground truth)."""
     folder = Path(folder) if folder is not None else default_folder()
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: MR.CLAM folder not found")
@@ -105,7 +110,8 @@ def load_mrclam(folder: str | Path | None = None, robot: int = 1, max_gap: float
     th_u = np.unwrap(gt[:, 3])
     start = np.array([np.interp(t0, gt[:, 0], gt[:, 1]), np.interp(t0, gt[:, 0], gt[:, 2]),
                       (np.interp(t0, gt[:, 0], th_u) + np.pi) % (2 * np.pi) - np.pi])
-    path = integrate_unicycle(odo[:, 0], odo[:, 1], odo[:, 2], times, start)
+    path = integrate_unicycle(odo[:, 0] + command_delay, command_scale[0] * odo[:, 1],
+                              command_scale[1] * odo[:, 2], times, start)
     deltas = _relative(path[:-1], path[1:])
     kf = np.searchsorted(times, m[:, 0])
     return LandmarkLog(
@@ -113,7 +119,41 @@ def load_mrclam(folder: str | Path | None = None, robot: int = 1, max_gap: float
         times=times, odometry=deltas, start=start, meas_pose=kf,
         meas_landmark=subj[keep].astype(int), meas_range=m[:, 2].copy(), meas_bearing=m[:, 3].copy(),
         gt_times=gt[:, 0].copy(), gt_poses=gt[:, 1:4].copy(), gt_landmarks=gt_l,
-        extra={"source": str(folder), "robot": robot, "odometry_rows": len(odo), "gt_rows": len(gt),
+        extra={"source": str(folder), "robot": robot, "commands": odo, "command_delay": command_delay,
+               "command_scale": tuple(command_scale), "max_gap": max_gap, "odometry_rows": len(odo), "gt_rows": len(gt),
                "measurement_rows": len(meas), "landmark_rows": int(is_lm.sum()),
                "robot_measurements": np.column_stack([meas[is_robot, 0], subj[is_robot], meas[is_robot, 2:4]]),
                "unknown_barcode_rows": int(unknown.sum()), "outside_time_rows": int((is_lm & ~inside).sum())})
+
+
+def calibrate_commands(log: LandmarkLog, times: np.ndarray, poses: np.ndarray,
+                       delays: np.ndarray = np.arange(-0.1, 0.61, 0.025), window: float = 2.0
+                       ) -> tuple[float, float, float]:
+    """(delay, k_v, k_omega) that make the integrated commands best match the relative motions of
+    a smoothed trajectory (times, poses): a profile over the delay, least squares for the scales
+    (x: k_v, theta: k_omega). Uses only the estimate, never the ground truth."""
+    odo = log.extra["commands"]
+    # motions over ~window seconds: short steps of a smoothed path mostly echo its own odometry
+    j = np.minimum(np.searchsorted(times, times + window), len(times) - 1)
+    keep = j > np.arange(len(times))
+    i, j = np.flatnonzero(keep), j[keep]
+    rel = _relative(poses[i], poses[j])
+    best = None
+    for d in delays:
+        P = integrate_unicycle(odo[:, 0] + d, odo[:, 1], odo[:, 2], times)
+        o = _relative(P[i], P[j])
+        kv = float(np.sum(rel[:, 0] * o[:, 0]) / max(np.sum(o[:, 0] ** 2), 1e-300))
+        kw = float(np.sum(rel[:, 2] * o[:, 2]) / max(np.sum(o[:, 2] ** 2), 1e-300))
+        cost = float(np.sum((rel[:, 2] - kw * o[:, 2]) ** 2))
+        if best is None or cost < best[0]:
+            best = (cost, float(d), kv, kw)
+    return best[1], best[2], best[3]
+
+
+def command_odometry(log: LandmarkLog, delay: float) -> np.ndarray:
+    """Odometry (N-1, 3) between the log's keyframes from its velocity commands executed ``delay``
+    seconds after their timestamps (the log's command_scale applied)."""
+    odo = log.extra["commands"]
+    kv, kw = log.extra["command_scale"]
+    path = integrate_unicycle(odo[:, 0] + delay, kv * odo[:, 1], kw * odo[:, 2], log.times, log.start)
+    return _relative(path[:-1], path[1:])
