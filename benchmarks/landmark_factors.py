@@ -2,22 +2,30 @@
 
 1000 poses, 100 landmarks, 5000 range-bearing readings (Thrun et al. table 6.4 noise), odometry.
 Outliers at 0 / 10 / 30 / 50 %: half "short" (range uniform in [0, z], bearing as measured),
-half random (range uniform in [0, z_max], bearing uniform). Methods, all on gtsam's own
-BearingRangeFactor2D through slam.optimize (LM), same initial estimate (dead reckoning; each
-landmark at the median of its readings projected from the dead-reckoned poses):
-    gaussian, huber, cauchy, dcs (gtsam mEstimators), gnc (gtsam.GncLMOptimizer, TLS, odometry
-    as known inliers), and ours:
-    ours-fixed       each reading as BearingFactor2D + RangeFactor2D, each with a 1-D
-                     factors.noise.GaussianUniform (nominal sigma, w_inlier = 0.9 at every rate;
-                     bearing outliers uniform on the circle, range outliers at the beam model's
-                     short + rand level 0.5 / median(z) + 0.5 / z_max);
-    ours-selftuned   the same, slam.selftune with one group per dimension, EM started from a broad
-                     mixture (10 x the nominal sigmas, w_inlier = 0.5);
-    ours-joint-*     one 2-D GaussianUniform on the BearingRangeFactor2D (fixed / self-tuned).
+half random (range uniform in [0, z_max], bearing uniform). Same initial estimate for all
+(dead reckoning; each landmark at the median of its readings projected from those poses):
+    gaussian, huber, cauchy, dcs   gtsam mEstimators on BearingRangeFactor2D, LM
+    gnc                            gtsam.GncLMOptimizer (TLS), odometry as known inliers
+    ours-fixed / ours-selftuned    factors.noise.BearingRangeMixture (hit / short / rand on the
+                                   joint reading, short only for z <= z*) by EM
+                                   (slam.selftune.em_bearing_range; x-steps on gtsam's own
+                                   BearingRangeFactor2D): fixed = nominal sigmas, weights
+                                   0.8/0.1/0.1; selftuned = EM also of sigmas and weights from a
+                                   broad start (10 x sigmas, 0.5/0.25/0.25); both graduated:
+                                   x-step sigmas x max(1, 30 * 0.5^round)
+    ours-robust-*                  factors.noise.GaussianUniform (2-D) as the Robust noise model
+                                   of BearingRangeFactor2D (error == -log p), LM; fixed =
+                                   nominal sigmas, w_inlier 0.9; selftuned = slam.selftune from
+                                   10 x sigmas, w_inlier 0.5
+    ours-split-*                   BearingFactor2D + RangeFactor2D, a 1-D GaussianUniform each
+                                   (range outliers at 0.5 / median(z) + 0.5 / z_max)
 Reports pose ATE (RMSE of positions after SE(2) alignment) and landmark RMSE (same alignment),
-and the time of one linearize + error of the graph with our mixture vs gtsam's Gaussian.
+per-LM-iteration and per-linearize times vs gtsam's Gaussian, and the CustomFactor copy trap
+(gtsam LM vs slam.optimize on 5000 CustomFactors). ``--seeds N`` instead prints mean ATE over
+seeds 0..N-1 for gnc, cauchy and ours at 30 / 50 %.
 
     python benchmarks/landmark_factors.py [--json] [--seed 0] [--rates 0,0.1,0.3,0.5]
+    python benchmarks/landmark_factors.py --seeds 5
 """
 from __future__ import annotations
 
@@ -35,7 +43,7 @@ from factors import noise
 from factors.detection import Detection2D
 from slam.evaluate import align_se2, apply_se2
 from slam.optimize import optimize
-from slam.selftune import selftune
+from slam.selftune import em_bearing_range, selftune
 
 X = gtsam.symbol_shorthand.X
 L = gtsam.symbol_shorthand.L
@@ -46,8 +54,11 @@ Z_VIS, Z_MAX = 15.0, 20.0
 ODO_SIGMA = np.array([0.03, 0.03, 0.005])
 W_FIXED = 0.9
 SELFTUNE_SCALE = 10.0
-METHODS = ("gaussian", "huber", "cauchy", "dcs", "gnc", "ours-joint-fixed", "ours-joint-selftuned",
-           "ours-fixed", "ours-selftuned")
+EM_ANNEAL = 30.0   # graduated sigmas x max(1, 30 * 0.5^round) in the EM x-steps
+METHODS = ("gaussian", "huber", "cauchy", "dcs", "gnc",
+           "ours-fixed", "ours-selftuned",                    # EM, joint hit/short/rand mixture
+           "ours-robust-fixed", "ours-robust-selftuned",      # Robust, 2-D Gaussian-uniform
+           "ours-split-fixed", "ours-split-selftuned")        # Robust, 1-D per dimension
 
 
 def simulate(seed: int):
@@ -222,8 +233,22 @@ def run_method(name, poses, odos, meas, init):
         values = opt.optimize()
         info = {"iterations": None}
     elif name in ("ours-fixed", "ours-selftuned"):
-        ub, ur = 1.0 / (2 * math.pi), range_outlier_density(meas)
+        base, _ = build_graph(poses, odos, [], None)
+        readings = [(X(i), L(j), z[1], z[0]) for i, j, z in meas]
         if name == "ours-fixed":
+            mix = noise.BearingRangeMixture(SIGMA_B, SIGMA_R, 0.8, 0.1, 0.1, Z_MAX)
+        else:
+            mix = noise.BearingRangeMixture(SIGMA_B * SELFTUNE_SCALE, SIGMA_R * SELFTUNE_SCALE,
+                                            0.5, 0.25, 0.25, Z_MAX)
+        st = em_bearing_range(base, init, readings, mix, fit=(name == "ours-selftuned"), max_rounds=60,
+                              anneal=EM_ANNEAL)
+        values = st.values
+        info = {"iterations": sum(x.iterations for x in st.results), "rounds": st.rounds,
+                "weights": st.noise.weights.tolist(),
+                "sigma": [st.noise.sigma_bearing, st.noise.sigma_range]}
+    elif name in ("ours-split-fixed", "ours-split-selftuned"):
+        ub, ur = 1.0 / (2 * math.pi), range_outlier_density(meas)
+        if name == "ours-split-fixed":
             g, ib, ir = build_split_graph(poses, odos, meas, noise.GaussianUniform(SIGMA_B, W_FIXED, ub),
                                           noise.GaussianUniform(SIGMA_R, W_FIXED, ur))
             r = optimize(g, init, "lm")
@@ -238,10 +263,10 @@ def run_method(name, poses, odos, meas, init):
             info = {"iterations": sum(x.iterations for x in st.results), "rounds": st.rounds,
                     "w_inlier": [m.w_inlier for m in st.noise],
                     "sigma": [float(m.sigma[0]) for m in st.noise]}
-    elif name.startswith("ours-joint"):
+    elif name.startswith("ours-robust"):
         fixed = noise.GaussianUniform(sig, W_FIXED, u)
         g, idx = build_graph(poses, odos, meas, fixed)
-        if name == "ours-joint-fixed":
+        if name == "ours-robust-fixed":
             r = optimize(g, init, "lm")
             values = r.values
             info = {"iterations": r.iterations}
@@ -263,12 +288,59 @@ def run_method(name, poses, odos, meas, init):
     return values, info
 
 
+SEED_METHODS = ("cauchy", "gnc", "ours-selftuned", "ours-robust-selftuned", "ours-split-selftuned")
+
+
+def seeds_summary(n: int, rates, as_json: bool) -> int:
+    """Mean (and worst) ATE and landmark RMSE over seeds 0..n-1: one seed is one noise draw."""
+    from tqdm import tqdm
+    res = {m: {f"{r:g}": [] for r in rates} for m in SEED_METHODS}
+    ref = []
+    jobs = [(s, r) for s in range(n) for r in rates]
+    for seed in tqdm(range(n), desc="seeds", file=sys.stderr):
+        poses, lms, readings, odos = simulate(seed)
+        meas0, _ = corrupt(readings, 0.0, seed)
+        v0, _ = run_method("gaussian", poses, odos, meas0, initial_values(poses, odos, meas0))
+        ref.append(errors(v0, poses, lms, sorted({j for _, j, _ in meas0}))[0])
+        for rate in rates:
+            meas, _ = corrupt(readings, rate, seed)
+            init = initial_values(poses, odos, meas)
+            keys = sorted({j for _, j, _ in meas})
+            for m in SEED_METHODS:
+                v, _ = run_method(m, poses, odos, meas, init)
+                res[m][f"{rate:g}"].append(errors(v, poses, lms, keys))
+    del jobs
+    summary = {m: {k: {"ate_mean": float(np.mean([e[0] for e in v])), "ate_max": float(np.max([e[0] for e in v])),
+                       "lm_rmse_mean": float(np.mean([e[1] for e in v]))} for k, v in d.items()}
+               for m, d in res.items()}
+    wins = {m: {k: int(sum(a[0] < b[0] for a, b in zip(res[m][k], res["gnc"][k]))) for k in res[m]}
+            for m in SEED_METHODS if m != "gnc"}
+    out = {"seeds": n, "gaussian_0_outliers_ate_mean": float(np.mean(ref)), "summary": summary,
+           "ate_wins_vs_gnc": wins}
+    if as_json:
+        print(json.dumps(out))
+        return 0
+    print(f"{n} seeds; gtsam Gaussian without outliers: mean ATE {np.mean(ref):.4f} m")
+    print("| method | " + " | ".join(f"ATE mean {float(k) * 100:g}% | ATE max {float(k) * 100:g}% | LM RMSE mean {float(k) * 100:g}%"
+                                      for k in summary[SEED_METHODS[0]]) + " | ATE wins vs gnc |")
+    print("|" + "---|" * (2 + 3 * len(rates)))
+    for m in SEED_METHODS:
+        cells = []
+        for k, d in summary[m].items():
+            cells += [f"{d['ate_mean']:.4f}", f"{d['ate_max']:.4f}", f"{d['lm_rmse_mean']:.4f}"]
+        w = "" if m == "gnc" else ", ".join(f"{int(wins[m][k])}/{n}" for k in wins[m])
+        print(f"| {m} | " + " | ".join(cells) + f" | {w} |")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--rates", default="0,0.1,0.3,0.5")
     ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--seeds", type=int, default=0,
+                    help="mean ATE / landmark RMSE over seeds 0..N-1 (gnc, cauchy, ours) instead")
     ap.add_argument("--no-custom-factor-timing", dest="custom_factor_timing", action="store_false",
                     help="skip the CustomFactor Values-copy-trap timing (gtsam LM vs slam.optimize)")
     a = ap.parse_args(argv)
@@ -279,6 +351,8 @@ def main(argv=None) -> int:
             raise SystemExit(f"--methods: unknown method {m!r} (choose from {', '.join(METHODS)})")
     from tqdm import tqdm
 
+    if a.seeds:
+        return seeds_summary(int(a.seeds), rates=[r for r in rates if r > 0] or [0.3, 0.5], as_json=a.json)
     poses, lms, readings, odos = simulate(a.seed)
     assert len(readings) == N_MEAS
 
@@ -329,19 +403,19 @@ def main(argv=None) -> int:
     out = {
         "problem": {"poses": N_POSES, "landmarks": N_LM, "measurements": N_MEAS, "seed": a.seed,
                     "sigma_range": SIGMA_R, "sigma_bearing": SIGMA_B, "z_max": Z_MAX},
-        # wall time per LM iteration on the whole problem, ours / gtsam Gaussian (what a user pays):
-        # "ours" = split bearing + range mixtures (10000 factors), "joint" = one 2-D mixture
-        "time_ratio_vs_builtin": {"ours": it_split / it_gauss, "ours-joint": it_mix / it_gauss,
+        # wall time per LM iteration on the whole problem / gtsam Gaussian (what a user pays);
+        # ours (EM) runs its x-steps on exactly that Gaussian graph (per-reading sigmas): 1.0
+        "time_ratio_vs_builtin": {"ours": 1.0, "ours-split": it_split / it_gauss, "ours-robust": it_mix / it_gauss,
                                   # the split structure itself with Gaussian noise (10000 factors)
                                   "gtsam-gaussian-split": it_split_gauss / it_gauss},
         # one graph.linearize + graph.error, whole graph and the 5000 landmark factors alone
-        "time_ratio_linearize_error": {"ours": t_split / t_gauss, "ours-joint": t_mix / t_gauss},
+        "time_ratio_linearize_error": {"ours-split": t_split / t_gauss, "ours-robust": t_mix / t_gauss},
         "time_ratio_landmark_factors_only": t_lm_mix / t_lm_gauss,
-        "seconds": {"lm_iteration gtsam-gaussian": it_gauss, "lm_iteration ours-joint": it_mix,
-                    "lm_iteration ours": it_split, "linearize+error ours": t_split,
+        "seconds": {"lm_iteration gtsam-gaussian": it_gauss, "lm_iteration ours-robust": it_mix,
+                    "lm_iteration ours-split": it_split, "linearize+error ours-split": t_split,
                     "lm_iteration gtsam-gaussian-split": it_split_gauss,
-                    "linearize+error gtsam-gaussian": t_gauss, "linearize+error ours-mixture": t_mix,
-                    "landmark-only gtsam-gaussian": t_lm_gauss, "landmark-only ours-mixture": t_lm_mix},
+                    "linearize+error gtsam-gaussian": t_gauss, "linearize+error ours-robust": t_mix,
+                    "landmark-only gtsam-gaussian": t_lm_gauss, "landmark-only ours-robust": t_lm_mix},
         "custom_factor_lm": trap,
         "ate_m": ate_tab,
         "landmark_rmse_m": lm_tab,
@@ -351,12 +425,13 @@ def main(argv=None) -> int:
         print(json.dumps(out))
         return 0
     print(f"problem: {N_POSES} poses, {N_LM} landmarks, {N_MEAS} range-bearing readings, seed {a.seed}")
-    print(f"one LM iteration: gtsam Gaussian {it_gauss * 1e3:.1f} ms, ours {it_split * 1e3:.1f} ms "
-          f"({it_split / it_gauss:.2f}x), ours-joint {it_mix * 1e3:.1f} ms ({it_mix / it_gauss:.2f}x); "
-          f"gtsam Gaussian as bearing + range factors {it_split_gauss * 1e3:.1f} ms ({it_split_gauss / it_gauss:.2f}x)")
-    print(f"one linearize+error: gtsam Gaussian {t_gauss * 1e3:.2f} ms, ours {t_split * 1e3:.2f} ms "
-          f"({t_split / t_gauss:.2f}x), ours-joint {t_mix * 1e3:.2f} ms ({t_mix / t_gauss:.2f}x); "
-          f"the 5000 landmark factors alone, joint vs Gaussian: {t_lm_mix / t_lm_gauss:.2f}x")
+    print(f"one LM iteration: gtsam Gaussian {it_gauss * 1e3:.1f} ms; ours-robust {it_mix * 1e3:.1f} ms "
+          f"({it_mix / it_gauss:.2f}x); ours-split {it_split * 1e3:.1f} ms ({it_split / it_gauss:.2f}x), "
+          f"the split structure with Gaussian noise {it_split_gauss * 1e3:.1f} ms ({it_split_gauss / it_gauss:.2f}x); "
+          f"ours (EM) x-steps are gtsam Gaussian factors (1.00x) + an E-step per round")
+    print(f"one linearize+error: gtsam Gaussian {t_gauss * 1e3:.2f} ms, ours-robust {t_mix * 1e3:.2f} ms "
+          f"({t_mix / t_gauss:.2f}x), ours-split {t_split * 1e3:.2f} ms ({t_split / t_gauss:.2f}x); "
+          f"the 5000 landmark factors alone, robust vs Gaussian: {t_lm_mix / t_lm_gauss:.2f}x")
     if trap is not None:
         print(f"5000 CustomFactors, one LM iteration: gtsam LevenbergMarquardtOptimizer "
               f"{trap['gtsam_lm_s_per_iteration']:.2f} s, slam.optimize Python loop "

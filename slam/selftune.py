@@ -195,7 +195,8 @@ def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
 def em_bearing_range(base_graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, readings,
                      mixture, *, fit: bool = True, max_rounds: int = 30, tol: float = 1e-5,
                      method: str = "lm", body_T_sensor=None, verbose: bool = False,
-                     em_steps: int = 1, **optimize_kwargs) -> SelfTuneResult:
+                     em_steps: int = 1, anneal: float = 1.0, anneal_rate: float = 0.5,
+                     **optimize_kwargs) -> SelfTuneResult:
     """MAP estimate under factors.noise.BearingRangeMixture by EM.
 
     ``base_graph``: the other factors (priors, odometry); ``readings``: (pose_key, point_key,
@@ -207,7 +208,9 @@ def em_bearing_range(base_graph: gtsam.NonlinearFactorGraph, initial: gtsam.Valu
     ``em_steps`` M-steps of the mixture per round (1 = plain EM, which lets the sigmas shrink
     together with the estimate: a continuation from a broad start). Stops when the mixture
     log-likelihood (+ base factors' -error) improves by < ``tol`` per reading; returns the best
-    round. (The short component's 1/z* normaliser is evaluated in the
+    round. ``anneal`` > 1: graduated continuation (as in GNC): round k uses the sigmas multiplied
+    by max(1, anneal * anneal_rate^k), so early rounds see a wide inlier basin; convergence is
+    only declared once the factor has reached 1. (The short component's 1/z* normaliser is evaluated in the
     E-step and the likelihood, and held fixed in the x-step.)"""
     from factors import landmark as lmf
 
@@ -249,11 +252,24 @@ def em_bearing_range(base_graph: gtsam.NonlinearFactorGraph, initial: gtsam.Valu
     converged = False
     rounds = 0
     n = len(rd)
-    for _ in range(int(max_rounds)):
+    if not math.isfinite(anneal) or anneal < 1:
+        raise ValueError(f"anneal: must be >= 1, got {anneal}")
+    if not 0 < anneal_rate < 1:
+        raise ValueError(f"anneal_rate: must be in (0, 1), got {anneal_rate}")
+    from factors.noise import BearingRangeMixture
+
+    def widened(m, k):
+        f = max(1.0, anneal * anneal_rate ** k)
+        if f == 1.0:
+            return m, 1.0
+        return BearingRangeMixture(m.sigma_bearing * f, m.sigma_range * f, *m.weights, m.range_max), f
+
+    for k in range(int(max_rounds)):
         rounds += 1
         if fit:
             mix = mix.fit(rb, rr, rng_, max_iter=em_steps)
-        res = x_step(values, mix, rb, rr)
+        wide, factor = widened(mix, k)
+        res = x_step(values, wide, rb, rr)
         values = res.values
         rb, rr = resid(values)
         ll = loglik(values, mix, rb, rr)
@@ -264,7 +280,7 @@ def em_bearing_range(base_graph: gtsam.NonlinearFactorGraph, initial: gtsam.Valu
             print(f"  em round {rounds}: loglik {ll:.9g} {mix!r}", file=sys.stderr)
         if ll > best[0]:
             best = (ll, values, mix)
-        if abs(ll - hist[-2]) < tol * n:
+        if factor == 1.0 and abs(ll - hist[-2]) < tol * n:
             converged = True
             break
     return SelfTuneResult(best[1], best[2], rounds, hist, noise_hist, results, converged)

@@ -550,3 +550,11 @@ def test_em_bearing_range_with_short_and_random_outliers():
         r = np.array([f.unwhitenedError(v) for f in probes])
         return float(np.sum(st.noise.logpdf(r[:, 0], r[:, 1], zr))) - base.error(v)
     assert loglik(st.values) > loglik(truth)
+    # graduated continuation: converges only after the widening has reached 1
+    sta = em_bearing_range(base, init, readings, start, max_rounds=40, anneal=30.0)
+    assert sta.converged and sta.rounds >= 6  # 30 * 0.5^k > 1 for k < 5
+    assert _ate(sta.values, poses) < 0.2 * ate_gauss
+    with pytest.raises(ValueError, match="anneal"):
+        em_bearing_range(base, init, readings, start, anneal=0.5)
+    with pytest.raises(ValueError, match="readings"):
+        em_bearing_range(base, init, [], start)
