@@ -376,30 +376,29 @@ def demo(out_dir, seed: int = 0, n_poses: int = 300, outlier_rate: float = 0.3) 
         a, le, est = errors(r.values)
         rows.append((f"gtsam {name}", a, le, time.perf_counter() - t0))
         ests[name] = est
-    # ours: bearing and range factors, one mixture each, EM from a broad start
-    ur = 0.5 / float(np.median([z[0] for _, _, z in meas])) + 0.5 / zmax
-    nb = nz.GaussianUniform(10 * sb, 0.5, 1 / (2 * math.pi))
-    nr = nz.GaussianUniform(10 * sr, 0.5, ur)
-    g = base()
-    ib, ir = [], []
-    for i, j, z in meas:
-        ib.append(g.size())
-        g.add(lmf.bearing_factor_2d(X(i), L(j), z[1], nb))
-        ir.append(g.size())
-        g.add(lmf.range_factor_2d(X(i), L(j), z[0], nr))
+    # ours: the joint hit / short / rand mixture by EM, self-tuned from a broad start
+    readings = [(X(i), L(j), z[1], z[0]) for i, j, z in meas]
+    start = nz.BearingRangeMixture(10 * sb, 10 * sr, 0.5, 0.25, 0.25, zmax)
     t0 = time.perf_counter()
-    st = selftune(g, init, [nb, nr], [ib, ir], max_rounds=15)
+    st = em_bearing_range(base(), init, readings, start, max_rounds=60, anneal=30.0)
     a, le, est = errors(st.values)
-    rows.append(("ours self-tuned mixture", a, le, time.perf_counter() - t0))
+    rows.append(("ours: EM hit/short/rand", a, le, time.perf_counter() - t0))
     ests["ours"] = est
-    fb, fr = st.noise
+    fm = st.noise
     print(f"{n_poses} poses, {len(lms)} landmarks, {len(meas)} range-bearing readings, "
           f"{outlier_rate:.0%} outliers (half short, half random)")
     print(f"{'method':26s} {'ATE m':>8s} {'landmarks m':>12s} {'time s':>7s}")
     for name, a, le, sec in rows:
         print(f"{name:26s} {a:8.3f} {le:12.3f} {sec:7.2f}")
-    print(f"self-tuned in {st.rounds} EM rounds: bearing sigma {fb.sigma[0]:.4f} rad (true {sb}), "
-          f"w {fb.w_inlier:.3f}; range sigma {fr.sigma[0]:.4f} m (true {sr}), w {fr.w_inlier:.3f}")
+    print(f"self-tuned in {st.rounds} EM rounds: sigma_bearing {fm.sigma_bearing:.4f} rad (true {sb}), "
+          f"sigma_range {fm.sigma_range:.4f} m (true {sr}), weights hit/short/rand "
+          f"{fm.weights[0]:.3f}/{fm.weights[1]:.3f}/{fm.weights[2]:.3f} "
+          f"(simulated {1 - outlier_rate:.2f}/{outlier_rate / 2:.2f}/{outlier_rate / 2:.2f})")
+    unit = gtsam.noiseModel.Unit.Create(2)
+    resid = np.array([lmf.bearing_range_factor_2d(kx, kl, b, z, unit).unwhitenedError(st.values)
+                      for kx, kl, b, z in readings])
+    zr = np.array([r[3] for r in readings])
+    cls = np.argmax(fm.responsibilities(resid[:, 0], resid[:, 1], zr), axis=0)
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -411,12 +410,12 @@ def demo(out_dir, seed: int = 0, n_poses: int = 300, outlier_rate: float = 0.3) 
     ax[0].set_aspect("equal")
     ax[0].legend(fontsize=8)
     ax[0].set_title(f"trajectories (raw estimates), {outlier_rate:.0%} outliers")
-    res = np.array([np.atleast_1d(g.at(i).unwhitenedError(st.values))[0] for i in ir])
-    rr = np.linspace(-1.0, 1.0, 400)
-    ax[1].hist(res[np.abs(res) < 1.0], bins=120, density=True, color="0.7")
-    frac = np.mean(np.abs(res) < 1.0)
-    ax[1].plot(rr, fr.pdf(rr) / frac, "g-", label="fitted mixture (in-window)")
-    ax[1].set_title("range residuals h(x) - z at the solution")
+    bins = np.linspace(-1.0, 12.0, 131)
+    ax[1].hist([resid[cls == k, 1] for k in range(3)], bins=bins, stacked=True,
+               color=["tab:green", "tab:orange", "tab:red"], label=["hit", "short", "rand"])
+    ax[1].set_yscale("log")
+    ax[1].set_xlabel("z* - z  (m): predicted minus measured range")
+    ax[1].set_title("range residuals at the solution, by most responsible component")
     ax[1].legend(fontsize=8)
     fig.tight_layout()
     png = out / "landmark_mixture.png"
