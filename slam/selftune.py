@@ -291,8 +291,8 @@ def em_bearing_range(base_graph: gtsam.NonlinearFactorGraph, initial: gtsam.Valu
 # ------------------------------------------------------------------------------------------
 def demo(out_dir, seed: int = 0, n_poses: int = 300, outlier_rate: float = 0.3) -> dict:
     """Simulated range-bearing SLAM with 30 % outliers (half short, half random): gtsam's
-    Gaussian / Huber / Cauchy vs our self-tuned mixtures; table + PNG (trajectories, range
-    residuals with the fitted density)."""
+    Gaussian / Huber / Cauchy vs ours (em_bearing_range, self-tuned); table + PNG (trajectories,
+    range residuals by most responsible component)."""
     import time
     from pathlib import Path
 
