@@ -20,6 +20,10 @@ API
     ``.whiten(z_exp)`` -> (e, de/dz_exp): the exact square-root form used by
         factors.landmark.beam_range_factor_2d/3d.
 ``robust_model(kind, sigma, k=None)``: gtsam's own Huber / Cauchy / DCS / ... for comparisons.
+``BearingRangeMixture(sigma_bearing, sigma_range, w_hit, w_short, w_rand, range_max)``: the
+    joint hit / short / rand density of a range-bearing reading (short: good bearing, range
+    uniform on [0, z*]); ``logpdf / responsibilities / irls_sigmas(r_b, r_r, z)``, ``fit``; not
+    norm-based, so it is solved by EM (slam.selftune.em_bearing_range) on gtsam's own factors.
 
 Mechanism and its exactness
 ---------------------------
