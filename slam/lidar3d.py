@@ -34,9 +34,9 @@ X = gtsam.symbol_shorthand.X
 
 @dataclass
 class LidarConfig:
-    keyframe_distance: float = 2.0      # m of odometry travel between keyframes
+    keyframe_distance: float = 3.0      # m of odometry travel between keyframes
     keyframe_angle_deg: float = 10.0    # or this much rotation
-    source_voxel: float = 0.8           # frame points aligned to the keyframe field
+    source_voxel: float = 1.0           # frame points aligned to the keyframe field
     field_voxel: float = 0.2            # keyframe points that make its likelihood field
     max_dist: float = 1.0               # field clamp (uniform part of the mixture)
     sigmas: tuple[float, ...] = (0.15, 0.03)              # kiss-icp-initialised tracking
