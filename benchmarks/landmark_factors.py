@@ -381,6 +381,16 @@ def main(argv=None) -> int:
     it_mix = time_lm_iteration(g_mix, init0)
     it_split = time_lm_iteration(g_split, init0)
     it_split_gauss = time_lm_iteration(g_split_gauss, init0)
+    # ours (EM): an x-step graph = the same BearingRangeFactor2D with per-reading Diagonal sigmas
+    em_mix = noise.BearingRangeMixture(SIGMA_B, SIGMA_R, 0.8, 0.1, 0.1, Z_MAX)
+    unit = gtsam.noiseModel.Unit.Create(2)
+    rr = np.array([lm.bearing_range_factor_2d(X(i), L(j), z[1], z[0], unit).unwhitenedError(init0)
+                   for i, j, z in meas0])
+    em_sig = em_mix.irls_sigmas(rr[:, 0], rr[:, 1], np.array([z[0] for _, _, z in meas0]))
+    g_em, _ = build_graph(poses, odos, [], None)
+    for (i, j, z), sg in zip(meas0, em_sig):
+        g_em.add(lm.bearing_range_factor_2d(X(i), L(j), z[1], z[0], gtsam.noiseModel.Diagonal.Sigmas(sg)))
+    it_em = time_lm_iteration(g_em, init0)
 
     trap = time_custom_factor_optimisers(poses, odos, meas0, init0) if a.custom_factor_timing else None
 
@@ -400,12 +410,16 @@ def main(argv=None) -> int:
         info["outlier_fraction"] = float(flags.mean())
         info_tab[m][key] = info
 
+    solve_ratio = {m: {k: info_tab[m][k]["seconds"] / info_tab["gaussian"][k]["seconds"] for k in info_tab[m]}
+                   for m in methods} if "gaussian" in methods else None
     out = {
+        "solve_time_ratio_vs_gaussian_lm": solve_ratio,
         "problem": {"poses": N_POSES, "landmarks": N_LM, "measurements": N_MEAS, "seed": a.seed,
                     "sigma_range": SIGMA_R, "sigma_bearing": SIGMA_B, "z_max": Z_MAX},
         # wall time per LM iteration on the whole problem / gtsam Gaussian (what a user pays);
-        # ours (EM) runs its x-steps on exactly that Gaussian graph (per-reading sigmas): 1.0
-        "time_ratio_vs_builtin": {"ours": 1.0, "ours-split": it_split / it_gauss, "ours-robust": it_mix / it_gauss,
+        # ours (EM): its x-step graph (the same factors, per-reading Diagonal sigmas)
+        "time_ratio_vs_builtin": {"ours": it_em / it_gauss, "ours-split": it_split / it_gauss,
+                                  "ours-robust": it_mix / it_gauss,
                                   # the split structure itself with Gaussian noise (10000 factors)
                                   "gtsam-gaussian-split": it_split_gauss / it_gauss},
         # one graph.linearize + graph.error, whole graph and the 5000 landmark factors alone
@@ -413,6 +427,7 @@ def main(argv=None) -> int:
         "time_ratio_landmark_factors_only": t_lm_mix / t_lm_gauss,
         "seconds": {"lm_iteration gtsam-gaussian": it_gauss, "lm_iteration ours-robust": it_mix,
                     "lm_iteration ours-split": it_split, "linearize+error ours-split": t_split,
+                    "lm_iteration ours (EM x-step)": it_em,
                     "lm_iteration gtsam-gaussian-split": it_split_gauss,
                     "linearize+error gtsam-gaussian": t_gauss, "linearize+error ours-robust": t_mix,
                     "landmark-only gtsam-gaussian": t_lm_gauss, "landmark-only ours-robust": t_lm_mix},
@@ -428,7 +443,7 @@ def main(argv=None) -> int:
     print(f"one LM iteration: gtsam Gaussian {it_gauss * 1e3:.1f} ms; ours-robust {it_mix * 1e3:.1f} ms "
           f"({it_mix / it_gauss:.2f}x); ours-split {it_split * 1e3:.1f} ms ({it_split / it_gauss:.2f}x), "
           f"the split structure with Gaussian noise {it_split_gauss * 1e3:.1f} ms ({it_split_gauss / it_gauss:.2f}x); "
-          f"ours (EM) x-steps are gtsam Gaussian factors (1.00x) + an E-step per round")
+          f"ours (EM) x-step {it_em * 1e3:.1f} ms ({it_em / it_gauss:.2f}x) + an E-step per round")
     print(f"one linearize+error: gtsam Gaussian {t_gauss * 1e3:.2f} ms, ours-robust {t_mix * 1e3:.2f} ms "
           f"({t_mix / t_gauss:.2f}x), ours-split {t_split * 1e3:.2f} ms ({t_split / t_gauss:.2f}x); "
           f"the 5000 landmark factors alone, robust vs Gaussian: {t_lm_mix / t_lm_gauss:.2f}x")
