@@ -183,3 +183,12 @@ def test_extra_values_not_in_graph_are_kept(method, python_loop):
     r = optimize(g, v, method, python_loop=python_loop)
     assert r.converged and r.final_error < 1e-12
     assert r.values.atPose2(X(5)).equals(gtsam.Pose2(4, 4, 0), 1e-12)
+
+
+@pytest.mark.parametrize("python_loop", [False, True])
+def test_progress_and_verbose_report_to_stderr(capsys, python_loop):
+    g, v, _, _ = _problem(n_poses=8, n_lm=3, seed=2)
+    r = optimize(g, v, "lm", progress=True, verbose=True, python_loop=python_loop)
+    err = capsys.readouterr().err
+    assert "iter 1: error" in err and ("converged" in err)
+    assert str(r).startswith("lm (")
