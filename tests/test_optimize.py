@@ -102,6 +102,9 @@ def test_custom_factor_graph_uses_python_loop_and_matches_builtin():
         assert rc.backend == "python" and rc.converged
         assert _max_diff(rc.values, rb.values) < 1e-5
         assert rc.final_error == pytest.approx(rb.final_error, rel=1e-5, abs=1e-9)
+    ri = optimize(gc, vc, "isam2", rel_tol=1e-10, abs_tol=1e-12)  # gtsam.ISAM2 (no Python-loop form)
+    assert ri.backend == "gtsam" and ri.converged
+    assert _max_diff(ri.values, rb.values) < 1e-5
     # LM iterates like gtsam's LM (same damping schedule)
     rc = optimize(gc, vc, "lm", rel_tol=1e-10, abs_tol=1e-12)
     assert abs(rc.iterations - rb.iterations) <= 2
