@@ -69,12 +69,10 @@ def _max_diff(a: gtsam.Values, b: gtsam.Values) -> float:
     return float(np.max(np.abs(a.localCoordinates(b).vector())))
 
 
-@pytest.mark.parametrize("method", ["lm", "gn", "dogleg", "isam2"])
-@pytest.mark.parametrize("python_loop", [False, True])
+@pytest.mark.parametrize("method,python_loop", [(m, False) for m in ("lm", "gn", "dogleg", "isam2")]
+                         + [(m, True) for m in ("lm", "gn", "dogleg")])  # iSAM2 has no Python-loop form
 def test_methods_reach_reference(reference, method, python_loop):
     g, v, est = reference
-    if python_loop and method == "isam2":
-        pytest.skip("iSAM2 has no Python-loop form")
     r = optimize(g, v, method, max_iterations=200, rel_tol=1e-10, abs_tol=1e-12,
                  python_loop=python_loop)
     assert isinstance(r, OptimizeResult)
