@@ -94,9 +94,9 @@ def pair_benchmark(repeats: int) -> tuple[list[str], dict]:
     return lines, res
 
 
-def loop_benchmark(seed: int, crop_floor: float | None, fast: bool) -> tuple[list[str], dict]:
+def loop_benchmark(seed: int, crop_floor: float | None, fast: bool, jitter: float = 0.6) -> tuple[list[str], dict]:
     t0 = time.perf_counter()
-    seq = simulate_sequence(seed=seed, crop_floor=crop_floor)
+    seq = simulate_sequence(seed=seed, crop_floor=crop_floor, ring_jitter_deg=jitter)
     t_sim = time.perf_counter() - t0
     cfg = lidar3d.LidarConfig(kiss_voxel_size=1.5 if fast else None)
     t0, c0 = time.perf_counter(), time.process_time()
@@ -108,7 +108,8 @@ def loop_benchmark(seed: int, crop_floor: float | None, fast: bool) -> tuple[lis
     pts = float(np.mean([len(f) for f in seq.frames]))
     s = result.seconds
     label = ("no crop" if crop_floor is None else f"floor cropped at z < {crop_floor} m") + \
-        (", kiss-icp voxel 1.5 m (`--fast`)" if fast else ", kiss-icp default (voxel 1.0 m)")
+        (", kiss-icp voxel 1.5 m (`--fast`)" if fast else ", kiss-icp default (voxel 1.0 m)") + \
+        ("" if jitter == 0.6 else f", ring jitter {jitter} deg")
     lines = [f"| {seed} | {label} | {n} | {pts:.0f} | {len(result.keyframes)} | {len(result.loops)} | "
              f"{ate_kiss:.3f} | {ate_ours:.3f} | {ate_ours / ate_kiss:.2f} | "
              f"{n / s['kiss_icp']:.1f} | {n / t_pipe:.1f} | {1000 * c_pipe / n:.0f} | {t_sim:.1f} | "
@@ -131,17 +132,19 @@ def main(argv=None) -> int:
     ap.add_argument("--write", action="store_true", help="write the section into BENCHMARKS.md")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seeds", default="0,1,2", help="simulation seeds of the default-config loop")
-    ap.add_argument("--no-crop-variant", action="store_true", help="skip the floor-cropped loop")
+    ap.add_argument("--no-crop-variant", action="store_true",
+                    help="skip the floor-cropped and the regular-ring (no jitter) loops")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
     load0 = os.getloadavg()[0]
     pair_lines, pair = pair_benchmark(args.repeats)
     loop_rows, loops = [], []
     seeds = [int(x) for x in args.seeds.split(",")]
-    variants = [(seeds[0], None, False), (seeds[0], None, True)] + \
-        ([] if args.no_crop_variant else [(seeds[0], -1.5, False)]) + [(s, None, False) for s in seeds[1:]]
-    for seed, crop, fast in variants:
-        rows, r = loop_benchmark(seed, crop, fast)
+    variants = [(seeds[0], None, False, 0.6), (seeds[0], None, True, 0.6)] + \
+        ([] if args.no_crop_variant else [(seeds[0], -1.5, False, 0.6), (seeds[0], None, False, 0.0)]) + \
+        [(s, None, False, 0.6) for s in seeds[1:]]
+    for seed, crop, fast, jitter in variants:
+        rows, r = loop_benchmark(seed, crop, fast, jitter)
         loop_rows += rows
         loops.append(r)
     first, fast = loops[0], loops[1]
@@ -152,12 +155,13 @@ def main(argv=None) -> int:
         f"- simulated loop ATE <= 0.5 x kiss-icp (seed {seeds[0]}): {first['ate_ours']:.3f} / {first['ate_kiss']:.3f} = "
         f"{first['ate_ours'] / first['ate_kiss']:.2f} -> {'met' if first['ate_ours'] <= 0.5 * first['ate_kiss'] else 'MISSED'}"
         f"; all rows: {'met' if all(r['ate_ours'] <= 0.5 * r['ate_kiss'] for r in loops) else 'MISSED in some'}",
-        f"- >= 10 frames/s end to end ({first['points']:.0f}-point frames): {first['fps_pipeline']:.1f} "
-        f"frames/s with kiss-icp's default config -> {'met' if first['fps_pipeline'] >= 10 else 'MISSED'} "
-        f"(kiss-icp alone inside the pipeline: {first['fps_kiss']:.1f} frames/s); "
-        f"{fast['fps_pipeline']:.1f} frames/s with the `--fast` front end -> "
-        f"{'met' if fast['fps_pipeline'] >= 10 else 'MISSED'} (its ATE {fast['ate_ours']:.3f} m = "
-        f"{fast['ate_ours'] / first['ate_kiss']:.2f} x default kiss-icp's)",
+        f"- >= 10 frames/s end to end (~{first['points']:.0f}-point frames): seed {seeds[0]}, kiss-icp's "
+        f"default config: {first['fps_pipeline']:.1f} frames/s -> {'met' if first['fps_pipeline'] >= 10 else 'MISSED'} "
+        f"(kiss-icp alone inside the pipeline: {first['fps_kiss']:.1f} frames/s); `--fast` front end: "
+        f"{fast['fps_pipeline']:.1f} frames/s -> {'met' if fast['fps_pipeline'] >= 10 else 'MISSED'} (its ATE "
+        f"{fast['ate_ours']:.3f} m = {fast['ate_ours'] / first['ate_kiss']:.2f} x default kiss-icp's); all rows: "
+        f"{sum(r['fps_pipeline'] >= 10 for r in loops)} of {len(loops)} at >= 10 frames/s "
+        f"(min {min(r['fps_pipeline'] for r in loops):.1f}, max {max(r['fps_pipeline'] for r in loops):.1f})",
     ]
     text = "\n".join([
         "Command: `.venv/bin/python benchmarks/lidar3d.py --write` "
