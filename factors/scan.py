@@ -360,12 +360,13 @@ class ScoreGrid:
         self.flat = self.table.ravel()
 
 
-def correlative_search(grid: ScoreGrid, points: np.ndarray, center, *, window_xy: float, window_th: float,
-                       step_th: float, step_cells: int = 1, top: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Exhaustive search over a (theta, x, y) lattice around ``center`` scoring sum_k log p(d_k).
+def lattice_scores(grid: ScoreGrid, points: np.ndarray, center, *, window_xy: float, window_th: float,
+                   step_th: float, step_cells: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """sum_k log p(d_k) of ``points`` at every pose of a (theta, y, x) lattice around ``center``.
 
-    x, y steps are ``step_cells`` grid cells (integer shifts of one gather per theta, fully
-    vectorised over offsets and beams). Returns (poses (top, 3), scores (top,)), best first.
+    x, y offsets are ``step_cells`` grid cells in the grid frame (integer shifts: one gather per
+    theta, vectorised over offsets and beams); theta rotates about the center's origin.
+    Returns (thetas (T,), dx (M,), dy (M,), scores (T, M)).
     """
     pts = np.asarray(points, dtype=float)
     cx, cy, cth = _pose_tuple(center)
@@ -374,31 +375,59 @@ def correlative_search(grid: ScoreGrid, points: np.ndarray, center, *, window_xy
     ncell = int(np.floor(window_xy / (grid.res * step_cells)))
     offs = step_cells * np.arange(-ncell, ncell + 1)
     oy, ox = np.meshgrid(offs, offs, indexing="ij")
-    off_flat = (oy * grid.w + ox).ravel()                      # (m,)
-    best_scores = []
-    best_idx = []
+    off_flat = (oy * grid.w + ox).ravel()                      # (M,)
     inv = 1.0 / grid.res
+    lim = ncell * step_cells
+    out = np.empty((ths.size, off_flat.size))
     for ti, th in enumerate(ths):
         c, s = np.cos(th), np.sin(th)
         wx = c * pts[:, 0] - s * pts[:, 1] + cx
         wy = s * pts[:, 0] + c * pts[:, 1] + cy
         j = np.floor((wx - grid.origin[0]) * inv).astype(np.intp)
         i = np.floor((wy - grid.origin[1]) * inv).astype(np.intp)
-        # keep shifted lookups inside the table: clip base cells (edge cells hold the floor score)
-        lim = ncell * step_cells
+        # keep shifted lookups inside the table (the padding holds the floor score)
         j = np.clip(j, lim, grid.w - 1 - lim)
         i = np.clip(i, lim, grid.h - 1 - lim)
         base = i * grid.w + j                                   # (n,)
-        sc = grid.flat[base[None, :] + off_flat[:, None]].sum(axis=1)   # (m,)
-        k = np.argpartition(-sc, min(top, sc.size) - 1)[:top]
-        best_scores.append(sc[k])
-        best_idx.append(np.stack([np.full(k.size, ti), k], axis=1))
-    scores = np.concatenate(best_scores)
-    idx = np.concatenate(best_idx)
-    order = np.argsort(-scores)[:top]
-    out = []
-    for o in order:
-        ti, k = idx[o]
-        dy, dx = oy.ravel()[k], ox.ravel()[k]
-        out.append([cx + dx * grid.res, cy + dy * grid.res, ths[ti]])
-    return np.array(out).reshape(-1, 3), scores[order]
+        out[ti] = grid.flat[base[None, :] + off_flat[:, None]].sum(axis=1)
+    return ths, ox.ravel() * grid.res, oy.ravel() * grid.res, out
+
+
+def correlative_search(grid: ScoreGrid, points: np.ndarray, center, *, window_xy: float, window_th: float,
+                       step_th: float, step_cells: int = 1, top: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Exhaustive search over a (theta, x, y) lattice around ``center`` scoring sum_k log p(d_k)
+    (see :func:`lattice_scores`). Returns (poses (top, 3), scores (top,)), best first."""
+    cx, cy, _ = _pose_tuple(center)
+    ths, dx, dy, sc = lattice_scores(grid, points, center, window_xy=window_xy, window_th=window_th,
+                                     step_th=step_th, step_cells=step_cells)
+    flat = sc.ravel()
+    top = min(top, flat.size)
+    k = np.argpartition(-flat, top - 1)[:top]
+    k = k[np.argsort(-flat[k])]
+    ti, mi = np.unravel_index(k, sc.shape)
+    poses = np.stack([cx + dx[mi], cy + dy[mi], ths[ti]], axis=1)
+    return poses, flat[k]
+
+
+def lattice_covariance(grid: ScoreGrid, points: np.ndarray, pose, *, window_xy: float, window_th: float,
+                       step_th: float, step_cells: int = 1, alpha: float = 1.0) -> np.ndarray:
+    """Covariance of the pose posterior over a lattice around ``pose`` (Olson 2009, correlative
+    scan matching): weights w_i ∝ exp(alpha * (score_i - max)), Σ = Σ_i w_i (x_i - μ)(x_i - μ)^T.
+
+    Returned in the Pose2 body tangent (v_x, v_y, omega) of ``pose``. A flat ridge of the score
+    (a corridor) shows up as a large variance along it: the test for ambiguous matches.
+    """
+    x, y, th0 = _pose_tuple(pose)
+    ths, dx, dy, sc = lattice_scores(grid, points, pose, window_xy=window_xy, window_th=window_th,
+                                     step_th=step_th, step_cells=step_cells)
+    w = np.exp(alpha * (sc - sc.max()))
+    w /= w.sum()
+    wt = w.sum(axis=1)                                         # (T,)
+    wm = w.sum(axis=0)                                         # (M,)
+    mx, my, mt = wm @ dx, wm @ dy, wt @ (ths - th0)
+    X = np.stack([np.broadcast_to(dx - mx, sc.shape), np.broadcast_to(dy - my, sc.shape),
+                  np.broadcast_to((ths - th0 - mt)[:, None], sc.shape)], axis=-1).reshape(-1, 3)
+    cov = (X * w.reshape(-1, 1)).T @ X
+    c, s = np.cos(th0), np.sin(th0)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return R.T @ cov @ R

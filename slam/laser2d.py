@@ -37,8 +37,8 @@ import numpy as np
 
 from factors.fields import DistanceField
 from factors.mixture import gaussian_uniform
-from factors.scan import (EndPointResidual, ScanToMap, ScoreGrid, correlative_search, refine,
-                          scan_points)
+from factors.scan import (EndPointResidual, ScanToMap, ScoreGrid, correlative_search, lattice_covariance,
+                          refine, scan_points)
 from slam.datasets.carmen import LaserScan
 from slam.optimize import optimize
 
@@ -73,6 +73,10 @@ class LaserConfig:
     loop_coarse_res: float = 0.08     # coarse score grid cell (m)
     loop_coarse_sigma: float = 0.12
     loop_min_inliers: float = 0.75    # accept a closure if mean inlier responsibility >= this
+    loop_max_sigma: float = 0.08      # reject a closure whose lattice posterior std (m) exceeds this
+    loop_cov_window_xy: float = 0.4   # lattice around the match for that covariance (m, rad)
+    loop_cov_window_th: float = 0.1
+    loop_cov: str = "hessian"         # closure covariance: "hessian" (inverse GN Hessian) or "lattice"
     loop_w_inlier: float = 0.8        # mixture weight of the closure's inlier component
     loop_outlier_density: float = 1e-3
     min_sigma_xy: float = 0.01        # floors of edge standard deviations (m, rad)
@@ -217,7 +221,7 @@ class LaserSLAM:
         self._submaps: dict[int, tuple] = {}
         self.opt_iterations = 0
         self.stats = {"match_s": 0.0, "local_map_s": 0.0, "loop_s": 0.0, "optimise_s": 0.0,
-                      "loop_tries": 0, "optimise_calls": 0, "recoveries": 0}
+                      "loop_tries": 0, "optimise_calls": 0, "recoveries": 0, "loop_ambiguous": 0}
 
     # ------------------------------------------------------------------ steps
     def points(self, scan: LaserScan, dense: bool = False) -> np.ndarray:
@@ -337,8 +341,15 @@ class LaserSLAM:
                     best = m
             if best is None or best.inlier_fraction < c.loop_min_inliers:
                 continue
+            # ambiguity test + covariance from the score surface around the match (Olson 2009)
+            cov = lattice_covariance(grid, coarse_pts, best.pose, window_xy=c.loop_cov_window_xy,
+                                     window_th=c.loop_cov_window_th, step_th=0.5 * c.loop_step_th)
+            sig = float(np.sqrt(np.linalg.eigvalsh(cov[:2, :2]).max()))
+            if sig > c.loop_max_sigma:
+                self.stats["loop_ambiguous"] += 1
+                continue
             self.closures.append(LoopClosure(j, k, best.pose, best.inlier_fraction))
-            self._closure_cov.append(best.covariance)
+            self._closure_cov.append(cov if c.loop_cov == "lattice" else best.covariance)
             added += 1
         self.stats["loop_s"] += time.perf_counter() - t0
         return added

@@ -179,3 +179,26 @@ def test_bad_inputs_raise_named_errors(room):
         scan_points(r, ang, max_range=80.0, subsample=0)
     with pytest.raises(ValueError, match="z_hit"):
         EndPointResidual.make(z_hit=1.2)
+
+
+def test_lattice_covariance_sees_corridor_ambiguity():
+    """Two long parallel walls (a corridor along x): the score surface is a ridge along x, so the
+    lattice posterior std along x is much larger than across (y)."""
+    from factors.scan import lattice_covariance
+    x = np.linspace(-10, 10, 2000)
+    walls = np.r_[np.c_[x, np.full_like(x, 1.0)], np.c_[x, np.full_like(x, -1.0)]]
+    field = DistanceField.from_points(walls, 0.05, max_dist=0.5)
+    res = EndPointResidual.make(sigma=0.1, max_dist=0.5)
+    grid = ScoreGrid(field, res.model, pad=20)
+    ang = np.linspace(-np.pi / 2, np.pi / 2, 91)
+    # beams of a robot at the origin heading along x hitting the walls (ranges to y = +-1)
+    r = np.where(np.abs(np.sin(ang)) > 0.15, 1.0 / np.maximum(np.abs(np.sin(ang)), 1e-9), 81.83)
+    pts = scan_points(r, ang, max_range=80.0)
+    cov = lattice_covariance(grid, pts, (0.0, 0.0, 0.0), window_xy=0.4, window_th=0.1, step_th=0.01)
+    assert cov.shape == (3, 3) and np.allclose(cov, cov.T)
+    assert np.sqrt(cov[0, 0]) > 0.15 > 0.03 > np.sqrt(cov[1, 1])
+    # rotated robot (heading 90 deg in a corridor along y): the ridge is along the body x again
+    cov_r = lattice_covariance(ScoreGrid(DistanceField.from_points(walls[:, ::-1], 0.05, max_dist=0.5),
+                                         res.model, pad=20), pts, (0.0, 0.0, np.pi / 2),
+                               window_xy=0.4, window_th=0.1, step_th=0.01)
+    assert np.sqrt(cov_r[0, 0]) > 0.15 > 0.03 > np.sqrt(cov_r[1, 1])
