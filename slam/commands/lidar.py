@@ -52,6 +52,13 @@ def _pair(args: argparse.Namespace) -> dict:
             "converged": res.converged, "T_target_source": np.round(res.matrix, 9).tolist()}
 
 
+def _write_poses(path: Path, poses) -> Path:
+    """Smoothed T_world_sensor per frame, KITTI odometry format (12 numbers: rows of [R | t])."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(path, np.array([p.matrix()[:3].ravel() for p in poses]), fmt="%.9f")
+    return path
+
+
 def _config(args: argparse.Namespace):
     from slam.lidar3d import LidarConfig
 
@@ -131,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
         out = {"frames": len(frames), "keyframes": len(result.keyframes),
                "loop_closures": len(result.loops), "seconds": time.perf_counter() - t0,
                "map": str(result.map_path)}
+    out["poses"] = str(_write_poses(args.out / "lidar3d_poses.txt", result.poses))
     out["frames_per_second"] = out["frames"] / out["seconds"]
     if args.json:
         print(json.dumps(out))
