@@ -98,7 +98,7 @@ def loop_benchmark(seed: int, crop_floor: float | None, fast: bool, jitter: floa
     t0 = time.perf_counter()
     seq = simulate_sequence(seed=seed, crop_floor=crop_floor, ring_jitter_deg=jitter)
     t_sim = time.perf_counter() - t0
-    cfg = lidar3d.LidarConfig(kiss_voxel_size=1.5 if fast else None)
+    cfg = lidar3d.LidarConfig(kiss_voxel_size=1.5, refine_voxel=None) if fast else lidar3d.LidarConfig()
     t0, c0 = time.perf_counter(), time.process_time()
     result = lidar3d.run_pipeline(seq.frames, cfg)
     t_pipe, c_pipe = time.perf_counter() - t0, time.process_time() - c0
@@ -108,7 +108,7 @@ def loop_benchmark(seed: int, crop_floor: float | None, fast: bool, jitter: floa
     pts = float(np.mean([len(f) for f in seq.frames]))
     s = result.seconds
     label = ("no crop" if crop_floor is None else f"floor cropped at z < {crop_floor} m") + \
-        (", kiss-icp voxel 1.5 m (`--fast`)" if fast else ", kiss-icp default (voxel 1.0 m)") + \
+        (", `--fast`: kiss-icp voxel 1.5 m, no keyframe refinement" if fast else ", kiss-icp default (voxel 1.0 m)") + \
         ("" if jitter == 0.6 else f", ring jitter {jitter} deg")
     lines = [f"| {seed} | {label} | {n} | {pts:.0f} | {len(result.keyframes)} | {len(result.loops)} | "
              f"{ate_kiss:.3f} | {ate_ours:.3f} | {ate_ours / ate_kiss:.2f} | "

@@ -40,6 +40,8 @@ class LidarConfig:
     field_voxel: float = 0.2            # keyframe points that make its likelihood field
     max_dist: float = 1.0               # field clamp (uniform part of the mixture)
     sigmas: tuple[float, ...] = (0.15, 0.03)              # kiss-icp-initialised tracking
+    refine_voxel: float | None = 0.3    # re-align each new keyframe with these denser points (None: off)
+    refine_sigmas: tuple[float, ...] = (0.05, 0.02, 0.01)
     loop_sigmas: tuple[float, ...] = (0.5, 0.2, 0.1, 0.05, 0.03)  # loop closures: wider basin
     w_hit: float = 0.9
     loop_radius: float = 10.0           # candidate if odometry positions are this close
@@ -298,6 +300,9 @@ def run_pipeline(frames: Sequence[np.ndarray], cfg: LidarConfig | None = None, o
             continue
         res = track(frame, keyframes[-1], pose, cfg)              # refine against the keyframe field
         if is_keyframe(res.pose, cfg):
+            if cfg.refine_voxel:                                  # denser points for the factor
+                res = align(downsample(frame, cfg.refine_voxel), keyframes[-1].field, res.pose,
+                            sigmas=cfg.refine_sigmas, w_hit=cfg.w_hit, voxel=None)
             odometry_factors.append(res)                          # Pose3 scan-to-scan factor
             keyframes.append(make_keyframe(index, frame, pose, path_length, cfg))
             tracked.append((len(keyframes) - 1, gtsam.Pose3()))

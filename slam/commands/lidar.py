@@ -62,7 +62,7 @@ def _write_poses(path: Path, poses) -> Path:
 def _config(args: argparse.Namespace):
     from slam.lidar3d import LidarConfig
 
-    return LidarConfig(kiss_voxel_size=1.5) if args.fast else LidarConfig()
+    return LidarConfig(kiss_voxel_size=1.5, refine_voxel=None) if args.fast else LidarConfig()
 
 
 def _plot_trajectories(path: Path, gt, result) -> Path:
