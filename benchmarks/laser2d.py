@@ -60,16 +60,15 @@ def run_dataset(name: str, out: Path, max_scans: int | None, progress: bool) -> 
     return row
 
 
-def graph_cost(res, sizes_frac=(0.25, 0.5, 0.75, 1.0), iterations: int = 5) -> list[dict]:
-    """Seconds per LM iteration on the first K keyframes of the final pose graph (all factors whose
-    keys are < K), from the optimised values perturbed by noise (so that LM has work to do)."""
+def graph_cost(res, sizes_frac=(0.25, 0.5, 0.75, 1.0), repeats: int = 7) -> list[dict]:
+    """Cost of one optimisation iteration (linearize + sparse solve + retract: the work of one
+    Gauss-Newton step, one LM trial) on the first K keyframes of the final pose graph (all factors
+    whose keys are < K, loop closures with their mixture noise included), best of ``repeats``."""
     import gtsam
 
     from slam.laser2d import X
-    from slam.optimize import optimize
     g, v = res.graph, res.values
     K = len(res.keyframes)
-    rng = np.random.default_rng(0)
     rows = []
     for f in sizes_frac:
         k = int(round(f * K))
@@ -80,12 +79,16 @@ def graph_cost(res, sizes_frac=(0.25, 0.5, 0.75, 1.0), iterations: int = 5) -> l
                 sub.add(fac)
         vals = gtsam.Values()
         for j in range(k):
-            p = v.atPose2(X(j))
-            vals.insert(X(j), gtsam.Pose2(p.x() + rng.normal(0, 0.05), p.y() + rng.normal(0, 0.05),
-                                          p.theta() + rng.normal(0, 0.01)))
-        r = optimize(sub, vals, "lm", max_iterations=iterations, rel_tol=0.0, abs_tol=0.0)
-        rows.append({"keyframes": k, "factors": sub.size(), "iterations": r.iterations,
-                     "s_per_iter": r.seconds / max(r.iterations, 1)})
+            vals.insert(X(j), v.atPose2(X(j)))
+        ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(sub)   # once per optimisation, as in LM
+        best = np.inf
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            lin = sub.linearize(vals)
+            delta = lin.optimize(ordering)
+            vals.retract(delta)
+            best = min(best, time.perf_counter() - t0)
+        rows.append({"keyframes": k, "factors": sub.size(), "s_per_iter": best})
     return rows
 
 
@@ -195,10 +198,10 @@ def main(argv=None) -> int:
         if base is None:
             base = run_dataset("intel", a.out, a.max_scans, not a.no_progress)["result"]
         g = graph_cost(base)
-        print("\n| keyframes | factors | LM iterations | ms per iteration | µs per iteration per keyframe |")
-        print("|---|---|---|---|---|")
+        print("\n| keyframes | factors | ms per iteration (linearize + solve + retract) | µs per keyframe |")
+        print("|---|---|---|---|")
         for r in g:
-            print(f"| {r['keyframes']} | {r['factors']} | {r['iterations']} | {1e3 * r['s_per_iter']:.1f} | "
+            print(f"| {r['keyframes']} | {r['factors']} | {1e3 * r['s_per_iter']:.2f} | "
                   f"{1e6 * r['s_per_iter'] / r['keyframes']:.1f} |")
         results["graph"] = g
     if "factor" in only:

@@ -10,7 +10,9 @@ The algorithm, one step per method of :class:`LaserSLAM`::
                                 covariance = inverse Gauss-Newton Hessian of the tempered NLL
             close_loops         correlative search (x, y, theta lattice, vectorised) of the
                                 keyframe against submaps of older keyframes nearby, refined by
-                                LM on the likelihood field, accepted by its inlier fraction;
+                                LM on the likelihood field, accepted by its inlier fraction and
+                                rejected as ambiguous when the score surface around the match
+                                is a ridge (lattice posterior std > loop_max_sigma: corridors);
                                 added as a BetweenFactorPose2 whose noise is a Gaussian-uniform
                                 *mixture* (factors.mixture via mEstimator.Custom), so a false
                                 closure is down-weighted to zero inside the optimisation
@@ -27,6 +29,7 @@ gtsam factors, so gtsam's C++ LM runs it (no CustomFactor Values-copy trap).
 """
 from __future__ import annotations
 
+import functools
 import sys
 import time
 from dataclasses import dataclass, field
@@ -150,6 +153,10 @@ def _vec(p: gtsam.Pose2) -> np.ndarray:
     return np.array([p.x(), p.y(), p.theta()])
 
 
+_MIXTURE_TABLE_STEP = 1e-3       # table step in units of the inlier scale
+_MIXTURE_TABLE_END = 60.0        # beyond 60 scales the Gaussian part is < 1e-780: exactly flat
+
+
 def mixture_noise(base: gtsam.noiseModel.Base, w_inlier: float, outlier_density: float,
                   scale: float = 1.0) -> gtsam.noiseModel.Base:
     """Gaussian-uniform mixture on the whitened residual norm r as a robust noise model.
@@ -157,19 +164,41 @@ def mixture_noise(base: gtsam.noiseModel.Base, w_inlier: float, outlier_density:
     loss(r) = -log p(r) + log p(0) with p(r) = w N(r; 0, scale^2) + (1 - w) u
     (factors.mixture.gaussian_uniform, i.e. log_mixture); IRLS weight = gamma(r) / scale^2,
     gamma = the inlier responsibility. ``scale`` > 1 widens the inlier component (graduated
-    optimisation).
+    optimisation). gtsam calls weight/loss once per factor and linearisation from C++, so both
+    are tabulated once (vectorised through gaussian_uniform, step 1e-3 scale) and linearly
+    interpolated in plain Python (~1 µs a call instead of ~20 µs of numpy overhead).
     """
-    lp0 = float(gaussian_uniform(np.zeros(1), scale, w_inlier, outlier_density)[0][0])
+    return gtsam.noiseModel.Robust.Create(_mixture_estimator(float(w_inlier), float(outlier_density), float(scale)),
+                                          base)
+
+
+@functools.lru_cache(maxsize=64)
+def _mixture_estimator(w_inlier: float, outlier_density: float, scale: float):
+    """The tabulated mEstimator of :func:`mixture_noise`, shared by every factor with these parameters."""
+    n = int(_MIXTURE_TABLE_END / _MIXTURE_TABLE_STEP) + 1
+    r_tab = np.arange(n) * (_MIXTURE_TABLE_STEP * scale)
+    lp, gamma = gaussian_uniform(r_tab, scale, w_inlier, outlier_density)
+    w_tab = (gamma / scale ** 2).tolist()
+    l_tab = (lp[0] - lp).tolist()
+    inv = 1.0 / (_MIXTURE_TABLE_STEP * scale)
+    last = n - 1
+
+    def _interp(tab: list, r: float) -> float:
+        u = abs(r) * inv
+        i = int(u)
+        if i >= last:
+            return tab[last]
+        f = u - i
+        return tab[i] + f * (tab[i + 1] - tab[i])
 
     def weight(r: float) -> float:
-        return float(gaussian_uniform(np.array([r]), scale, w_inlier, outlier_density)[1][0]) / scale ** 2
+        return _interp(w_tab, r)
 
     def loss(r: float) -> float:
-        return lp0 - float(gaussian_uniform(np.array([r]), scale, w_inlier, outlier_density)[0][0])
+        return _interp(l_tab, r)
 
-    est = gtsam.noiseModel.mEstimator.Custom(weight, loss, gtsam.noiseModel.mEstimator.Base.ReweightScheme.Block,
+    return gtsam.noiseModel.mEstimator.Custom(weight, loss, gtsam.noiseModel.mEstimator.Base.ReweightScheme.Block,
                                               "gaussian_uniform")
-    return gtsam.noiseModel.Robust.Create(est, base)
 
 
 def odometry_at_scans(scans: list[LaserScan], odom_times: np.ndarray | None = None,

@@ -61,11 +61,16 @@ def test_mixture_noise_weight_is_the_inlier_responsibility():
     from factors.mixture import gaussian_uniform
     base = gtsam.noiseModel.Isotropic.Sigma(3, 0.1)
     m = mixture_noise(base, 0.8, 1e-3)
-    for r in (0.0, 1.0, 3.0, 10.0):
+    # tabulated at 1e-3 steps and linearly interpolated: within 1e-6 of the exact mixture
+    for r in (0.0, 0.5, 1.0, 2.2345, 3.0, 4.1, 10.0, 100.0):
         gamma = gaussian_uniform(np.array([r]), 1.0, 0.8, 1e-3)[1][0]
-        assert abs(m.robust().weight(r) - gamma) < 1e-12
+        assert abs(m.robust().weight(r) - gamma) < 1e-6
         lp0, lp = (gaussian_uniform(np.array([x]), 1.0, 0.8, 1e-3)[0][0] for x in (0.0, r))
-        assert abs(m.robust().loss(r) - (lp0 - lp)) < 1e-12
+        assert abs(m.robust().loss(r) - (lp0 - lp)) < 1e-6
+    m3 = mixture_noise(base, 0.8, 1e-3, scale=3.0)
+    for r in (0.7, 6.0, 12.5):
+        gamma = gaussian_uniform(np.array([r]), 3.0, 0.8, 1e-3)[1][0]
+        assert abs(m3.robust().weight(r) - gamma / 9.0) < 1e-6
 
 
 def test_odometry_from_odom_lines_is_interpolated():
