@@ -41,7 +41,7 @@ class LidarConfig:
     max_dist: float = 1.0               # field clamp (uniform part of the mixture)
     sigmas: tuple[float, ...] = (0.15, 0.03)              # kiss-icp-initialised tracking
     refine_voxel: float | None = 0.3    # re-align each new keyframe with these denser points (None: off)
-    refine_sigmas: tuple[float, ...] = (0.05, 0.02, 0.01)
+    refine_sigmas: tuple[float, ...] = (0.03, 0.01)
     loop_sigmas: tuple[float, ...] = (0.5, 0.2, 0.1, 0.05, 0.03)  # loop closures: wider basin
     w_hit: float = 0.9
     loop_radius: float = 10.0           # candidate if odometry positions are this close
