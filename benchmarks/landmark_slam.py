@@ -134,13 +134,22 @@ def main(argv=None) -> int:
     for ds in args.datasets.split(","):
         log = load_dataset(ds)
         if ds.startswith("plaza"):
-            t, p, lm, sec = gtsam_plaza_practice(log)
+            failures, batch = 0, False
+            for seed in list(range(5)) + [0]:  # random beacon starts: iSAM2 can stop (indeterminate)
+                try:
+                    t, p, lm, sec = gtsam_plaza_practice(log, seed=seed, batch=batch)
+                    break
+                except RuntimeError:
+                    failures += 1
+                    batch = failures >= 5  # all five iSAM2 runs failed: the same graph by one LM
             ev_peer = _peer_eval(log, t, p, lm)
             d = evaluate(log, run_landmark_slam(log, suggested_config(log, sensor="range", noise="gaussian",
                                                                         marginals=False, em_rounds=0)))
             rows.append((ds, "range", "dead reckoning", d["dead_reckoning_ate_rmse_m"],
                          d["dead_reckoning_ate_rmse_aligned_m"], None, None, None, 0.0, None))
-            rows.append((ds, "range", "gtsam example practice (peer)", ev_peer["ate_rmse_m"],
+            rows.append((ds, "range", f"gtsam example practice (peer, seed {seed}"
+                         f"{f', iSAM2 indeterminate for {failures} seeds' if failures else ''}"
+                         f"{': batch LM instead' if batch else ''})", ev_peer["ate_rmse_m"],
                          ev_peer["ate_rmse_aligned_m"], ev_peer["landmark_rmse_aligned_m"],
                          ev_peer["landmark_mean_error_aligned_m"], None, sec, None))
             for n in noises:
