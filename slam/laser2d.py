@@ -57,7 +57,7 @@ class LaserConfig:
     z_hit: float = 0.9
     max_dist: float = 0.5             # distance field clamp (m)
     usable_range: float = 20.0        # beams beyond this are ignored (m)
-    beams: int = 180                  # beams per scan used for matching (subsampled to this)
+    beams: int = 360                  # beams per scan used for matching (subsampled to this)
     alpha: float = 0.1                # tempering of the beam product for the covariances
     local_keyframes: int = 12         # local map = last N keyframes
     local_radius: float = 12.0        # ... cropped to this radius around the robot (m)
