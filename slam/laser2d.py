@@ -57,8 +57,9 @@ class LaserConfig:
     z_hit: float = 0.9
     max_dist: float = 0.5             # distance field clamp (m)
     usable_range: float = 20.0        # beams beyond this are ignored (m)
-    beams: int = 360                  # beams per scan used for matching (subsampled to this)
+    beams: int = 180                  # beams per scan used for matching (subsampled to this)
     alpha: float = 0.1                # tempering of the beam product for the covariances
+    info_beams: int = 180             # a match's information is capped at that of this many beams
     local_keyframes: int = 12         # local map = last N keyframes
     local_radius: float = 12.0        # ... cropped to this radius around the robot (m)
     recover_below: float = 0.5        # inlier fraction below which a correlative search re-matches
@@ -266,7 +267,12 @@ class LaserSLAM:
         if m.inlier_fraction < self.cfg.recover_below:
             m = self._recover(core, pts, guess, m)
         self.stats["match_s"] += time.perf_counter() - t0
-        return m.pose, m.covariance
+        return m.pose, m.covariance * self._info_scale(pts)
+
+    def _info_scale(self, pts: np.ndarray) -> float:
+        """Covariance inflation n / info_beams (>= 1): the information of one match is capped at
+        that of ``info_beams`` beams, since neighbouring beams of a dense scan are correlated."""
+        return max(1.0, pts.shape[0] / self.cfg.info_beams)
 
     def _recover(self, core: ScanToMap, pts: np.ndarray, guess: np.ndarray, m):
         """Poor match from the odometry guess (fast turn, slip): correlative search around it."""
@@ -378,7 +384,7 @@ class LaserSLAM:
                 self.stats["loop_ambiguous"] += 1
                 continue
             self.closures.append(LoopClosure(j, k, best.pose, best.inlier_fraction))
-            self._closure_cov.append(cov if c.loop_cov == "lattice" else best.covariance)
+            self._closure_cov.append(cov if c.loop_cov == "lattice" else best.covariance * self._info_scale(pts))
             added += 1
         self.stats["loop_s"] += time.perf_counter() - t0
         return added
