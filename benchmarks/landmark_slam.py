@@ -162,10 +162,11 @@ def main(argv=None) -> int:
         elif ds.startswith("mrclam"):
             for sensor in ("range-bearing", "range", "bearing"):
                 for n in noises:
-                    ev_p, sec_p = mrclam_peer(log, sensor, n)
-                    rows.append((ds + " r1", sensor, f"gtsam LM from DR, {n if n in ('gaussian', 'huber', 'cauchy') else 'mixture'} (peer)",
-                                 ev_p["ate_rmse_m"], ev_p["ate_rmse_aligned_m"], ev_p["landmark_rmse_aligned_m"],
-                                 ev_p["landmark_mean_error_aligned_m"], None, sec_p, None))
+                    if n != "mixture-adaptive":  # the mixture peer serves both mixture rows
+                        ev_p, sec_p = mrclam_peer(log, sensor, n)
+                        rows.append((ds + " r1", sensor, f"gtsam LM from DR, {n} (peer)",
+                                     ev_p["ate_rmse_m"], ev_p["ate_rmse_aligned_m"], ev_p["landmark_rmse_aligned_m"],
+                                     ev_p["landmark_mean_error_aligned_m"], None, sec_p, None))
                     res = run_landmark_slam(log, suggested_config(log, sensor=sensor, noise=n, marginals=False))
                     ev = evaluate(log, res)
                     rows.append((ds + " r1", sensor, f"ours {n}", ev["ate_rmse_m"], ev["ate_rmse_aligned_m"],

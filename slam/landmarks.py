@@ -354,7 +354,8 @@ class LandmarkSLAM:
         model = _measurement_noise(self.cfg, self.params, self.range_span, raw_units=scaled, noise=noise)
         g.push_back(self._measurement_factors(active, model, scaled))
         for j in np.unique(self.m_lm[active]) if len(active) else ():
-            g.push_back(self._landmark_prior(int(j)))
+            if int(j) in self.lm_init:
+                g.push_back(self._landmark_prior(int(j)))
         if scaled:
             g.add(gtsam.PriorFactorPoint2(SCALE_KEY, gtsam.Point2(0.0, 1.0),
                                           gtsam.noiseModel.Diagonal.Sigmas(np.array([5.0, 0.5]))))
@@ -419,7 +420,7 @@ class LandmarkSLAM:
         while n_done < N or mk < len(self.m_pose):                   # 2. walk the log in chunks
             hi = min(N, n_done + c.chunk)
             new_values = gtsam.Values()
-            last = values.atPose2(X(n_done - 1)) if inc is None else inc.estimate().atPose2(X(n_done - 1))
+            last = values.atPose2(X(n_done - 1))  # the latest estimate (batch or iSAM2)
             for i in range(n_done, hi):                               # predict new poses
                 last = last.compose(gtsam.Pose2(*log.odometry[i - 1]))
                 new_values.insert(X(i), last)
@@ -460,7 +461,14 @@ class LandmarkSLAM:
                 r = optimize(graph, values, "lm", max_iterations=c.chunk_iterations)
                 est, values = r.values, r.values
                 iterations += r.iterations
-            poses[:hi] = _poses_of(est, hi)
+            if inc is None:
+                poses[:hi] = _poses_of(est, hi)
+            else:  # iSAM2 moves mostly the recent part: refresh the new chunk and the queued poses
+                need = np.unique(np.concatenate([np.arange(max(n_done - 1, 0), hi)] +
+                                                [self.m_pose[np.asarray(q[-c.init_window:])] for q in queues.values()]))
+                for i in need:
+                    p_ = est.atPose2(X(int(i)))
+                    poses[i] = (p_.x(), p_.y(), p_.theta())
             for j in landmarks:
                 landmarks[j] = np.asarray(est.atPoint2(L(j)))
             n_done = hi
@@ -686,7 +694,7 @@ def suggested_config(log: LandmarkLog, **overrides) -> LandmarkConfig:
     elif log.name == "victoria":
         kw.update(range_sigma=log.range_sigma or 0.6, bearing_sigma=log.bearing_sigma or 0.2,
                   odometry_rate=(1.0, 1.0, 1.0), estimate_range_scale=False,
-                  chunk=100 if overrides.get("incremental") else 300)
+                  frontend="isam2", chunk=100)
     kw.update({k: v for k, v in overrides.items() if v is not None})
     return LandmarkConfig(**kw)
 
