@@ -45,21 +45,32 @@ def interpolate_poses(gt_times, gt_poses, times) -> tuple[np.ndarray, np.ndarray
     return np.column_stack(cols), mask
 
 
-def align_se2(est, gt, weights=None) -> tuple[np.ndarray, np.ndarray]:
-    """(R, t) minimising sum_i w_i ||R est_i + t - gt_i||^2 (Umeyama 1991 without scale)."""
-    e = as_finite("est", est, ndim=2)[:, :2]
-    g = as_finite("gt", gt, ndim=2)[:, :2]
+def align_rigid(est, gt, weights=None) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) minimising sum_i w_i ||R est_i + t - gt_i||^2 for points (n, d), d = 2 or 3
+    (Umeyama 1991 without scale)."""
+    e = as_finite("est", est, ndim=2)
+    g = as_finite("gt", gt, ndim=2)
     n = same_length(est=e, gt=g)
+    if e.shape[1] != g.shape[1]:
+        raise ValueError(f"align_rigid: est has {e.shape[1]} columns, gt {g.shape[1]}")
     if n < 2:
-        raise ValueError(f"align_se2: needs >= 2 point pairs, got {n}")
+        raise ValueError(f"align_rigid: needs >= 2 point pairs, got {n}")
     w = np.ones(n) if weights is None else as_finite("weights", weights, nonnegative=True, ndim=1)
     w = w / w.sum()
     me, mg = w @ e, w @ g
     C = ((g - mg) * w[:, None]).T @ (e - me)
     U, _, Vt = np.linalg.svd(C)
-    D = np.diag([1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    D = np.eye(e.shape[1])
+    D[-1, -1] = np.sign(np.linalg.det(U @ Vt)) or 1.0
     R = U @ D @ Vt
     return R, mg - R @ me
+
+
+def align_se2(est, gt, weights=None) -> tuple[np.ndarray, np.ndarray]:
+    """SE(2) alignment of the x, y columns of poses/points (n, >=2): align_rigid in 2D."""
+    e = as_finite("est", est, ndim=2)[:, :2]
+    g = as_finite("gt", gt, ndim=2)[:, :2]
+    return align_rigid(e, g, weights)
 
 
 def apply_se2(R: np.ndarray, t: np.ndarray, pts) -> np.ndarray:

@@ -28,6 +28,7 @@ import numpy as np
 from factors.fields3d import NearestPlaneField
 from factors.mixture import gaussian_uniform
 from factors.scan3d import AlignResult, align
+from slam.evaluate import align_rigid
 
 X = gtsam.symbol_shorthand.X
 
@@ -325,21 +326,11 @@ def run_pipeline(frames: Sequence[np.ndarray], cfg: LidarConfig | None = None, o
 
 
 # ---------------------------------------------------------------- evaluation (SE(3) ATE)
-def align_se3(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """R, t minimising sum |R est_i + t - gt_i|^2 (Horn / Umeyama without scale).
-    [Private: slam/evaluate.py holds the SE(2) version.]"""
-    me, mg = est.mean(axis=0), gt.mean(axis=0)
-    U, _, Vt = np.linalg.svd((gt - mg).T @ (est - me))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = U @ D @ Vt
-    return R, mg - R @ me
-
-
 def ate_rmse(est: Sequence[gtsam.Pose3], gt: Sequence[gtsam.Pose3]) -> float:
     """Absolute trajectory error: RMSE of positions after the best SE(3) alignment."""
     if len(est) != len(gt):
         raise ValueError(f"mismatched lengths: est={len(est)}, gt={len(gt)}")
     e = np.array([p.translation() for p in est])
     g = np.array([p.translation() for p in gt])
-    R, t = align_se3(e, g)
+    R, t = align_rigid(e, g)
     return float(np.sqrt(np.mean(np.sum((e @ R.T + t - g) ** 2, axis=1))))

@@ -73,14 +73,14 @@ def _plot_trajectories(path: Path, gt, result) -> Path:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from slam.lidar3d import align_se3
+    from slam.evaluate import align_rigid
 
     g = np.array([p.translation() for p in gt])
     fig, ax = plt.subplots(figsize=(7, 5.5))
     ax.plot(g[:, 0], g[:, 1], "k-", lw=2, label="ground truth")
     for poses, style, name in ((result.odometry, "r--", "kiss-icp"), (result.poses, "b-", "ours (smoothed)")):
         e = np.array([p.translation() for p in poses])
-        R, t = align_se3(e, g)
+        R, t = align_rigid(e, g)
         e = e @ R.T + t
         ax.plot(e[:, 0], e[:, 1], style, lw=1, label=name)
     for lc in result.loops:
