@@ -843,7 +843,7 @@ def gtsam_plaza_practice(log: LandmarkLog, seed: int = 0, sigma_r: float = 100.0
 
 def _row(name: str, ev: dict, seconds: float) -> str:
     f = lambda v: "  n/a" if v is None else f"{v:5.2f}"  # noqa: E731
-    return (f"{name:<44} {f(ev['ate_rmse_m'])} / {f(ev['ate_rmse_aligned_m'])}   "
+    return (f"{name:<47} {f(ev['ate_rmse_m'])} / {f(ev['ate_rmse_aligned_m'])}   "
             f"{f(ev['landmark_rmse_m'])} / {f(ev['landmark_rmse_aligned_m'])}   "
             f"{f(ev['landmark_mean_error_aligned_m'])}   {seconds:6.1f}")
 
@@ -852,7 +852,7 @@ def demo(out: Path) -> None:
     """Plaza 2 range-only SLAM from the gtsam wheel: ours vs gtsam's example practice (table + PNG)."""
     from slam.evaluate import ate, landmark_errors
     log = load_dataset("plaza2")
-    print(f"Plaza 2 (gtsam wheel, {log.extra['source']}): {log.extra['dr_rows']} odometry rows, "
+    print(f"Plaza 2 ({log.extra['source']}): {log.extra['dr_rows']} odometry rows, "
           f"{len(log.meas_pose)} ranges to {len(log.landmark_ids)} beacons; ground truth: GPS path + surveyed beacons")
     res = run_landmark_slam(log, suggested_config(log, sensor="range", noise="mixture-adaptive"))
     ev = evaluate(log, res)
@@ -863,15 +863,18 @@ def demo(out: Path) -> None:
                 landmark_rmse_aligned_m=le.rmse_aligned, landmark_mean_error_aligned_m=le.mean_aligned)
     ev_dr = {k: None for k in ev}
     ev_dr.update(ate_rmse_m=ev["dead_reckoning_ate_rmse_m"], ate_rmse_aligned_m=ev["dead_reckoning_ate_rmse_aligned_m"])
-    print(f"{'method':<44} {'path RMSE m':>13}   {'beacon RMSE m':>13}   {'mean':>5}   {'s':>6}")
-    print(f"{'':<44} {'raw / aligned':>13}   {'raw / aligned':>13}   {'align':>5}")
+    print(f"{'method':<47} {'path RMSE m':>13}   {'beacon RMSE m':>13}   {'mean':>5}   {'s':>6}")
+    print(f"{'':<47} {'raw / aligned':>13}   {'raw / aligned':>13}   {'align':>5}")
     print(_row("dead reckoning (odometry only)", ev_dr, 0.0))
     print(_row("gtsam example (sigma 100 m, Tukey 15, random)", ev_g, gt_s))
     print(_row("ours (trilateration init, EM mixture + scale)", ev, res.seconds))
     p = res.noise
     print(f"EM-fitted range model: z = {p.range_offset:+.3f} m + {p.range_scale:.4f} * d, sigma "
           f"{p.range_sigma:.3f} m, inlier weight {p.inlier_weight:.3f}  (README: a=0.01, b=1.070, std 0.56)")
-    print("targets (aligned): path <= 0.40 m, mean beacon error <= 0.30 m, raw path below dead reckoning")
+    ok = lambda b: "met" if b else "MISSED"  # noqa: E731
+    print(f"targets: aligned path <= 0.40 m {ok(ev['ate_rmse_aligned_m'] <= 0.4)}, mean beacon error <= 0.30 m "
+          f"{ok(ev['landmark_mean_error_aligned_m'] <= 0.3)}, raw path below dead reckoning "
+          f"{ok(ev['ate_rmse_m'] < ev['dead_reckoning_ate_rmse_m'])}")
     png = plot_result(log, res, Path(out) / "plaza2.png", "Plaza 2 range-only: ours vs gtsam example",
                       others={"gtsam example": (gt_t, gt_p)})
     print(f"wrote {png}")

@@ -133,7 +133,8 @@ def load_plaza(source: str | Path = "plaza2") -> LandmarkLog:
     s = str(source)
     if s.lower() in PLAZA_NAMES:
         n = PLAZA_NAMES[s.lower()]
-        raw, origin = _read_mat(_wheel_mat(n)), "gtsam wheel"
+        p = _wheel_mat(n)
+        raw, origin = _read_mat(p), f"gtsam wheel: {p}"
     elif s.lower().startswith("shared:") and s.lower()[7:] in PLAZA_NAMES:
         n = PLAZA_NAMES[s.lower()[7:]]
         raw, origin = _read_txt(data_root() / "plaza", n), str(data_root() / "plaza")
