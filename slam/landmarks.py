@@ -8,24 +8,35 @@ The pipeline (``LandmarkSLAM.run``), one line per step:
          bearing-only  ray intersection once the baseline is large (GDOP * sigma_b below a bound),
          range-bearing inversion of the first sighting;
        then the landmark and all its queued measurements enter the graph;
-    3. after each chunk, smooth: batch LM over the graph so far (warm start), or one iSAM2 update
-       (``incremental``), both through slam/optimize.py;
-    4. noise "mixture-adaptive": EM rounds on the whole graph (E-step: inlier responsibilities
-       by factors.mixture.log_mixture; M-step: sigma, inlier weight, range scale b and offset a,
-       odometry sigmas), each round a warm-started LM;
+    3. after each chunk, smooth: batch LM over the graph so far (warm start, ``frontend="lm"``) or
+       one iSAM2 update (``frontend="isam2"``), both through slam/optimize.py;
+    4. final batch LM over everything (skipped with ``incremental``: the iSAM2 estimate is the
+       result); with "mixture-adaptive", EM rounds (E-step: inlier responsibilities by
+       factors.mixture.log_mixture; M-step: sigma, inlier weight), each a warm-started LM;
+       optional self-calibration: range offset/scale and odometry scale as graph variables,
+       velocity-command delay by profile likelihood;
     5. marginal covariances of the landmarks; a ``LandmarkResult`` with trajectory, landmarks,
        covariances, timings.
 
-Range scale / offset (Plaza ranges read ~7 % long): handled by CORRECTING THE MEASUREMENTS between
-EM rounds, z' = (z - a) / b with sigma' = sigma / b, where (a, b) is the responsibility-weighted
-least-squares fit of z = a + b ||x - l|| at the current estimate. This keeps every factor a
-built-in gtsam RangeFactor2D / BearingRangeFactor2D (C++ speed, no CustomFactor), at the cost of
-coordinate descent between (a, b) and the map instead of a joint solve.
+Range scale / offset (Plaza ranges read ~7 % long): EXTRA VARIABLES, s = (a, b) in one Point2,
+with a CustomFactor on (pose, landmark, s) whose prediction is a + b ||l - t||
+(``scaled_range_factor``), solved jointly with the map by the Python-driven LM of slam/optimize.py
+(no Values copy per callback). Correcting the measurements between EM rounds (z' = (z - a)/b,
+refitted each round) was tried first and converged too slowly: b crept 1.00 -> 1.055 in 8 rounds
+on Plaza 2 (coordinate descent between the scale and a map that bends to fit), the joint solve
+gets b = 1.067 in its first round. Odometry from velocity commands (MR.CLAM) is calibrated the same
+way (``calibrated_odometry_factor``: scales k_t, k_r as a variable; bearing-only keeps k_t = 1,
+bearings carry no metric scale) and the command execution delay is chosen by the lowest graph
+error over ``command_delays``.
 
 Noise models (``noise``): gaussian, huber (k = 1.345), cauchy (k = 1), mixture (Gaussian + uniform
-outliers, fixed weight), mixture-adaptive (the same, EM-tuned). Robust and mixture models are
-gtsam.noiseModel.Robust wrappers of the built-in factors (mixture: mEstimator.Custom whose
-weight is the inlier responsibility and whose loss is -log p up to a constant).
+outliers, factors.noise.GaussianUniform, fixed weight), mixture-adaptive (the same, EM-tuned).
+All are gtsam.noiseModel.Robust wrappers of gtsam's built-in range / bearing / bearing-range
+factors (mixture: loss = -log p + const, IRLS weight = inlier responsibility). The redescending
+mixture needs a start inside its basin: the initialisation pass runs ``frontend_noise`` (default
+Cauchy for the mixtures). ``incremental`` with a mixture therefore ends with that front-end model
+and without EM. Each landmark carries a weak prior (``landmark_prior_sigma``, 100 m) at its
+triangulated start, keeping weakly observed directions determinate for iSAM2.
 """
 from __future__ import annotations
 
