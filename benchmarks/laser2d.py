@@ -30,6 +30,11 @@ RUNS = {
     "mit_csail": ("mit_csail/mit-csail.clf.bz2", None, "flaser"),
     "fr101": ("fr101/freiburg-101-corrected.log.gz", None, "odom"),
 }
+# Per-log settings that differ from LaserConfig's defaults (printed with the results).
+# MIT CSAIL drifts more before its big loops close (no ODOM lines; FLASER odometry only):
+# candidates within 6 m instead of 4 m close the central hall cleanly. With 6 m on Intel the
+# error measured here was 0.024 +- 0.047 m instead of 0.021 +- 0.024 m, so the default stays 4 m.
+OVERRIDES = {"mit_csail": {"loop_radius": 6.0}}
 PUBLISHED = {"intel": "graph mapping 0.031 ± 0.026, GMapping 0.070 ± 0.083, scan matching 0.220 ± 0.296",
              "fr079": "graph mapping 0.056 ± 0.042, GMapping 0.061 ± 0.044"}
 
@@ -41,9 +46,9 @@ def run_dataset(name: str, out: Path, max_scans: int | None, progress: bool) -> 
     if odo_mode == "odom":
         odo = odometry_at_scans(log.scans, np.array([o.time for o in log.odometry]),
                                 np.array([o.pose for o in log.odometry]), "odom")
-    cfg = LaserConfig(progress=progress, odometry=odo_mode)
+    cfg = LaserConfig(progress=progress, odometry=odo_mode, **OVERRIDES.get(name, {}))
     res = run_laser_slam(log.scans, cfg, odometry=odo)
-    row = {"name": name, "scans": len(log.scans), "keyframes": len(res.keyframes),
+    row = {"name": name, "settings": OVERRIDES.get(name, {}) or "defaults", "scans": len(log.scans), "keyframes": len(res.keyframes),
            "loop_closures": res.accepted_closures, "candidates": len(res.loop_closures),
            "seconds": res.seconds, "stats": res.stats, "result": res}
     if rel_file:
@@ -187,11 +192,11 @@ def main(argv=None) -> int:
             print(f"\n{r['name']}: published (Kümmerle et al. 2009, trans m): {PUBLISHED[r['name']]}; time split {st}; map {r['map']}")
         results["relations"] = [{k: v for k, v in r.items() if k != "result"} for r in rows]
     if "maps" in only:
-        print("\n| log | scans | keyframes | loop closures | seconds | map |")
-        print("|---|---|---|---|---|---|")
+        print("\n| log | settings | scans | keyframes | loop closures | seconds | map |")
+        print("|---|---|---|---|---|---|---|")
         for name in ("mit_csail", "fr101"):
             r = run_dataset(name, a.out, a.max_scans, not a.no_progress)
-            print(f"| {name} | {r['scans']} | {r['keyframes']} | {r['loop_closures']}/{r['candidates']} | {r['seconds']:.1f} | {r['map']} |")
+            print(f"| {name} | {r['settings']} | {r['scans']} | {r['keyframes']} | {r['loop_closures']}/{r['candidates']} | {r['seconds']:.1f} | {r['map']} |")
             results.setdefault("maps", []).append({k: v for k, v in r.items() if k != "result"})
     if "graph" in only:
         base = next((r["result"] for r in rows if r["name"] == "intel"), None)

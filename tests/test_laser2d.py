@@ -15,7 +15,7 @@ from slam.laser2d import (LaserConfig, LaserSLAM, LoopClosure, X, mixture_noise,
 
 
 def test_intel_subset_accuracy(shared_data):
-    """First 1500 Intel scans; the 166 relations inside that window. Measured: 0.021 +- 0.013 m,
+    """First 1500 Intel scans; the 166 relations inside that window. Measured: 0.019 +- 0.012 m,
     0.21 +- 0.17 deg (raw odometry there: 0.017 m, 1.33 deg: the robot hardly moves early on)."""
     log = read_carmen(shared_data("intel_lab", "intel.clf.bz2"), max_scans=1500)
     rel = read_relations(shared_data("intel_lab", "intel.relations")).within(log.stamps())
