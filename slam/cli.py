@@ -13,7 +13,10 @@ COMMANDS = ("demo", "fit", "landmarks", "laser", "lidar")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sensor-slam", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="sensor-slam",
+        description="Probabilistic sensor models (beam, likelihood field, landmarks) as GTSAM factors: "
+                    "the demo, EM fitting and SLAM pipelines on real data.")
     sub = parser.add_subparsers(dest="command", required=True)
     for name in COMMANDS:
         try:
