@@ -10,7 +10,7 @@ import pytest
 from slam.cli import main
 from slam.datasets.carmen import read_carmen, read_relations
 from slam.evaluate import relations_error
-from slam.laser2d import (LaserConfig, LaserSLAM, LoopClosure, X, mixture_noise, odometry_at_scans,
+from slam.laser2d import (LaserConfig, LaserSLAM, LoopClosure, mixture_noise, odometry_at_scans,
                           run_laser_slam)
 
 
