@@ -82,6 +82,8 @@ class VoxelDistanceField:
         self.resolution = positive_scalar("resolution", resolution)
         self.max_dist = positive_scalar("max_dist", max_dist)
         pad = self.max_dist if padding is None else float(padding)
+        if not np.isfinite(pad) or pad < 0:  # a negative pad would index voxels out of the grid
+            raise ValueError(f"padding: must be a finite number >= 0, got {padding!r}")
         lo = points.min(axis=0) - pad
         hi = points.max(axis=0) + pad
         shape = np.ceil((hi - lo) / self.resolution).astype(int) + 2
@@ -191,7 +193,10 @@ class NearestPlaneField:
             normals = _points("normals", normals)
             if len(normals) != len(points):
                 raise ValueError(f"normals: {len(normals)} rows for {len(points)} points")
-            normals = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+            nn = np.linalg.norm(normals, axis=1, keepdims=True)
+            if (nn < 1e-12).any():
+                raise ValueError(f"normals: zero-length normal at row {int(np.flatnonzero(nn < 1e-12)[0])}")
+            normals = normals / nn
         self.points, self.normals = points, normals
         self.tree = cKDTree(points)
 

@@ -368,7 +368,15 @@ def lattice_scores(grid: ScoreGrid, points: np.ndarray, center, *, window_xy: fl
     theta, vectorised over offsets and beams); theta rotates about the center's origin.
     Returns (thetas (T,), dx (M,), dy (M,), scores (T, M)).
     """
-    pts = np.asarray(points, dtype=float)
+    pts = as_finite("points", points, ndim=2, nonempty=True)
+    if pts.shape[1] != 2:
+        raise ValueError(f"points: expected shape (n, 2), got {pts.shape}")
+    window_xy = float(as_finite("window_xy", window_xy, nonnegative=True, ndim=0))
+    window_th = float(as_finite("window_th", window_th, nonnegative=True, ndim=0))
+    step_th = positive_scalar("step_th", step_th)
+    if int(step_cells) != step_cells or step_cells < 1:
+        raise ValueError(f"step_cells: must be an integer >= 1, got {step_cells!r}")
+    step_cells = int(step_cells)
     cx, cy, cth = _pose_tuple(center)
     nth = int(np.floor(window_th / step_th))
     ths = cth + step_th * np.arange(-nth, nth + 1)
@@ -417,6 +425,7 @@ def lattice_covariance(grid: ScoreGrid, points: np.ndarray, pose, *, window_xy: 
     Returned in the Pose2 body tangent (v_x, v_y, omega) of ``pose``. A flat ridge of the score
     (a corridor) shows up as a large variance along it: the test for ambiguous matches.
     """
+    alpha = positive_scalar("alpha", alpha)
     x, y, th0 = _pose_tuple(pose)
     ths, dx, dy, sc = lattice_scores(grid, points, pose, window_xy=window_xy, window_th=window_th,
                                      step_th=step_th, step_cells=step_cells)

@@ -117,6 +117,10 @@ def test_bad_input_names_argument():
         EndPointModel3D(w_hit=1.5)
     with pytest.raises(ValueError, match="sigma"):
         EndPointModel3D(sigma=-1)
+    with pytest.raises(ValueError, match="padding"):  # would index voxels outside the grid
+        VoxelDistanceField(np.array([[0, 0, 0], [1, 1, 1.0]]), padding=-0.5)
+    with pytest.raises(ValueError, match="normals"):  # would give NaN distances
+        NearestPlaneField(np.eye(3), normals=np.zeros((3, 3)))
 
 
 def test_likelihood_field_log_likelihood_is_sum_of_logpdf():

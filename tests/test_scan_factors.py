@@ -181,6 +181,23 @@ def test_bad_inputs_raise_named_errors(room):
         EndPointResidual.make(z_hit=1.2)
 
 
+def test_correlative_search_bad_inputs_raise_named_errors(room):
+    field, _, _ = room
+    grid = ScoreGrid(field, EndPointModel(sigma_hit=0.05, z_hit=0.9, z_rand=0.1, max_dist=0.5, range_max=80.0))
+    pts = np.array([[1.0, 0.0], [0.0, 1.0]])
+    kw = dict(window_xy=0.2, window_th=0.1, step_th=0.05)
+    with pytest.raises(ValueError, match="step_th"):
+        correlative_search(grid, pts, (0, 0, 0), **{**kw, "step_th": 0.0})
+    with pytest.raises(ValueError, match="points"):
+        correlative_search(grid, np.r_[pts, [[np.nan, 0.0]]], (0, 0, 0), **kw)
+    with pytest.raises(ValueError, match="points"):  # an empty scan would "match" with score 0
+        correlative_search(grid, np.zeros((0, 2)), (0, 0, 0), **kw)
+    with pytest.raises(ValueError, match="window_xy"):
+        correlative_search(grid, pts, (0, 0, 0), **{**kw, "window_xy": -1.0})
+    with pytest.raises(ValueError, match="step_cells"):
+        correlative_search(grid, pts, (0, 0, 0), step_cells=0, **kw)
+
+
 def test_lattice_covariance_sees_corridor_ambiguity():
     """Two long parallel walls (a corridor along x): the score surface is a ridge along x, so the
     lattice posterior std along x is much larger than across (y)."""
