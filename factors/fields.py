@@ -400,8 +400,11 @@ def endpoints(pose, ranges: np.ndarray, angles: np.ndarray,
     c, s = np.cos(th), np.sin(th)
     sx = x + xs * c - ys * s
     sy = y + xs * s + ys * c
-    a = th + ths + np.asarray(angles, dtype=float)
-    r = np.asarray(ranges, dtype=float)
+    r = as_finite("ranges", ranges, nonnegative=True)
+    a = as_finite("angles", angles)
+    if r.shape != a.shape:
+        raise ValueError(f"mismatched shapes: ranges={r.shape}, angles={a.shape}")
+    a = th + ths + a
     return np.stack([sx + r * np.cos(a), sy + r * np.sin(a)], axis=-1)
 
 

@@ -111,6 +111,10 @@ def test_bad_field_inputs_raise():
         DistanceField.from_points([[0.0, np.nan]], 0.1)
     with pytest.raises(ValueError, match="points"):
         _random_field(0).interpolate(np.array([[0.0, np.inf]]))
+    with pytest.raises(ValueError, match="ranges"):  # was a silent NaN end point
+        endpoints((0.0, 0.0, 0.0), [np.nan], [0.0])
+    with pytest.raises(ValueError, match="mismatched"):
+        endpoints((0.0, 0.0, 0.0), [1.0, 2.0], [0.0, 0.1, 0.2])
 
 
 # ---------------------------------------------------------------------- end-point density
