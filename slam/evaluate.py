@@ -56,6 +56,9 @@ def align_rigid(est, gt, weights=None) -> tuple[np.ndarray, np.ndarray]:
     if n < 2:
         raise ValueError(f"align_rigid: needs >= 2 point pairs, got {n}")
     w = np.ones(n) if weights is None else as_finite("weights", weights, nonnegative=True, ndim=1)
+    same_length(est=e, weights=w)
+    if np.count_nonzero(w) < 2:  # all-zero weights gave a silent NaN alignment
+        raise ValueError(f"weights: needs >= 2 positive weights, got {np.count_nonzero(w)}")
     w = w / w.sum()
     me, mg = w @ e, w @ g
     C = ((g - mg) * w[:, None]).T @ (e - me)

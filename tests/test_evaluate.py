@@ -62,6 +62,10 @@ def test_ate_raw_and_aligned():
     assert np.isclose(ate(t, shift, t, gt).rmse_raw, 0.5)
     with pytest.raises(ValueError, match="mismatched"):
         ate(t[:10], est, t, gt)
+    with pytest.raises(ValueError, match="weights"):  # all-zero weights: was a silent NaN alignment
+        align_se2(est, gt, weights=np.zeros(len(t)))
+    with pytest.raises(ValueError, match="mismatched"):
+        align_se2(est, gt, weights=np.ones(3))
 
 
 def test_landmark_errors_with_trajectory_transform():
