@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from factors.validate import positive_scalar
+
 LOG_TINY = -745.0  # log of the smallest positive double: components with zero density
 
 
@@ -59,6 +61,11 @@ def gaussian_uniform(r: np.ndarray, sigma: float, w_inlier: float, outlier_densi
     likelihood field (Thrun et al. 2005, table 6.3: z_hit p_hit + z_rand / z_max) and the
     Gaussian-uniform mixture noise model of the landmark factors.
     """
+    sigma = positive_scalar("sigma", sigma)
+    outlier_density = positive_scalar("outlier_density", outlier_density)
+    w_inlier = float(w_inlier)
+    if not 0.0 <= w_inlier <= 1.0:  # also rejects NaN; outside [0, 1] log(w) was a silent NaN
+        raise ValueError(f"w_inlier: mixture weight must be in [0, 1], got {w_inlier}")
     lw = np.log(np.array([w_inlier, 1.0 - w_inlier]) + 1e-300)
     r = np.asarray(r, dtype=float)
     lc = np.stack([log_normal(r, sigma), np.full(r.shape, np.log(outlier_density))])

@@ -30,3 +30,15 @@ def test_gaussian_uniform_is_the_textbook_mixture():
     p_in = 0.8 * np.exp(log_normal(r, 0.5))
     np.testing.assert_allclose(np.exp(log_p), p_in + 0.2 * 0.1, rtol=1e-12)
     np.testing.assert_allclose(g, p_in / (p_in + 0.02), rtol=1e-9, atol=1e-15)
+
+
+def test_gaussian_uniform_bad_parameters_raise_named_errors():
+    # each of these gave a silent NaN (divide by zero, log of a negative weight)
+    with pytest.raises(ValueError, match="sigma"):
+        gaussian_uniform(np.ones(3), 0.0, 0.8, 0.1)
+    with pytest.raises(ValueError, match="w_inlier"):
+        gaussian_uniform(np.ones(3), 0.5, 1.5, 0.1)
+    with pytest.raises(ValueError, match="w_inlier"):
+        gaussian_uniform(np.ones(3), 0.5, float("nan"), 0.1)
+    with pytest.raises(ValueError, match="outlier_density"):
+        gaussian_uniform(np.ones(3), 0.5, 0.8, -0.1)
