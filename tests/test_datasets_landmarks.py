@@ -64,6 +64,12 @@ def _plaza_folder(tmp_path, td_bad_line: str | None = None):
 def test_plaza_text_folder_reads(tmp_path):
     log = load_plaza(_plaza_folder(tmp_path))
     assert len(log.meas_pose) == 4 and len(log.times) == 6 + 4
+    # each range sits on its own keyframe (times merged from DR and TD) with the values written above
+    np.testing.assert_array_equal(log.meas_pose, [1, 3, 5, 7])
+    np.testing.assert_allclose(log.times[log.meas_pose], 100.05 + 0.1 * np.arange(4))
+    np.testing.assert_allclose(log.meas_range, 7.0 - 0.05 * np.arange(4))
+    np.testing.assert_array_equal(log.meas_landmark, [0, 0, 0, 0])
+    assert set(log.gt_landmarks) == {0} and np.allclose(log.gt_landmarks[0], [5.0, 5.0])
 
 
 @pytest.mark.parametrize("bad,what", [("100.25 2 0 nan", "non-finite"), ("100.25 2 0", "expected 4"),
