@@ -96,4 +96,4 @@ def test_pointcloud_alignment(tmp_path, shared_data):
     cm0, _ = numbers(r"identity \(start\)\s+vs reference:\s+([\d.]+) cm, ([\d.]+) deg", out)
     cm, deg = numbers(r"graph \+ LM\s+vs reference:\s+([\d.]+) cm, ([\d.]+) deg", out)
     assert cm0 > 40
-    assert cm < 5.0 and deg < 0.3
+    assert cm < 2.0 and deg < 0.1  # the target (measured 1.46 cm, 0.087 deg)
