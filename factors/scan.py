@@ -278,6 +278,8 @@ def scan_to_scan_factor(key1: int, key2: int, ranges1, angles1, ranges2, angles2
 
 
 def make_scan_to_scan_factor(key1: int, key2: int, core: ScanToScan) -> gtsam.CustomFactor:
+    if key1 == key2:  # gtsam would build a Jacobian with two blocks for one variable
+        raise ValueError(f"key2: must differ from key1, both are {key1}")
     n = core.dim
 
     def error_func(this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:

@@ -136,6 +136,8 @@ class ScanToScanFactor3D(_FactorBase):
 
     def __init__(self, key_a: int, key_b: int, points_b: np.ndarray, field_a: DistanceField,
                  sigma: float = 0.1, w_hit: float = 0.9):
+        if key_a == key_b:  # gtsam would build a Jacobian with two blocks for one variable
+            raise ValueError(f"key_b: must differ from key_a, both are {key_a}")
         super().__init__(field_a, points_b, sigma, w_hit)
         self.keys = (key_a, key_b)
         n = len(self.points)

@@ -139,6 +139,9 @@ def test_align_bad_input():
     with pytest.raises(ValueError, match="initial"):
         align(np.ones((10, 3)), NearestPlaneField(np.random.default_rng(0).normal(size=(50, 3))),
               initial=np.eye(3))
+    pts = np.random.default_rng(0).normal(size=(50, 3))
+    with pytest.raises(ValueError, match="key_b"):  # a factor between a pose and itself
+        ScanToScanFactor3D(1, 1, pts, NearestPlaneField(pts))
 
 
 def test_align_real_hdl32_pair(shared_data):

@@ -179,6 +179,8 @@ def test_bad_inputs_raise_named_errors(room):
         scan_points(r, ang, max_range=80.0, subsample=0)
     with pytest.raises(ValueError, match="z_hit"):
         EndPointResidual.make(z_hit=1.2)
+    with pytest.raises(ValueError, match="key2"):  # a factor between a pose and itself
+        scan_to_scan_factor(1, 1, r, ang, r, ang, max_range=80.0)
 
 
 def test_correlative_search_bad_inputs_raise_named_errors(room):
