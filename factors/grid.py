@@ -286,7 +286,12 @@ def read_pgm(path: str | Path) -> np.ndarray:
         if start == pos:
             raise ValueError(f"{path}: truncated PGM header")
         tokens.append(data[start:pos])
-    magic, w, h, maxval = tokens[0], int(tokens[1]), int(tokens[2]), int(tokens[3])
+    try:
+        magic, w, h, maxval = tokens[0], int(tokens[1]), int(tokens[2]), int(tokens[3])
+    except ValueError:
+        raise ValueError(f"{path}: PGM header width/height/maxval are not integers: {tokens[1:]!r}") from None
+    if w < 1 or h < 1:
+        raise ValueError(f"{path}: PGM size must be >= 1 x 1, got {w} x {h}")
     if maxval != 255:
         raise ValueError(f"{path}: only 8-bit PGM (maxval 255) is supported, got {maxval}")
     if magic == b"P5":
@@ -296,9 +301,14 @@ def read_pgm(path: str | Path) -> np.ndarray:
             raise ValueError(f"{path}: expected {w * h} pixel bytes, file too short")
         return raw.reshape(h, w).copy()
     if magic == b"P2":
-        vals = np.array(data[pos:].split(), dtype=np.int64)
+        try:
+            vals = np.array(data[pos:].split(), dtype=np.int64)
+        except ValueError:
+            raise ValueError(f"{path}: non-integer pixel value in the P2 data") from None
         if vals.size != w * h:
             raise ValueError(f"{path}: expected {w * h} pixels, got {vals.size}")
+        if vals.size and (vals.min() < 0 or vals.max() > 255):  # uint8 would wrap them silently
+            raise ValueError(f"{path}: pixel values must be in [0, 255], got [{vals.min()}, {vals.max()}]")
         return vals.reshape(h, w).astype(np.uint8)
     raise ValueError(f"{path}: not a PGM file (magic {magic!r})")
 

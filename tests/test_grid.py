@@ -127,6 +127,14 @@ def test_bad_inputs_raise(tmp_path):
     bad.write_text("image: x.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
     with pytest.raises(ValueError, match="too short"):
         OccupancyGrid.load(bad)
+    # PGM headers/pixels: errors name the file (int() gave a bare message; 300 wrapped to 44)
+    for name, content, what in [("h.pgm", b"P5\nfour 4\n255\n", "not integers"),
+                                ("z.pgm", b"P2\n0 4\n255\n", "size"),
+                                ("v.pgm", b"P2\n2 1\n255\n300 0\n", r"\[0, 255\]"),
+                                ("t.pgm", b"P2\n2 1\n255\n1 x\n", "non-integer")]:
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(ValueError, match=rf"{name}: .*{what}"):
+            read_pgm(tmp_path / name)
 
 
 def test_expected_ranges_match_brute_force():
