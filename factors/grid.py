@@ -164,10 +164,10 @@ class OccupancyGrid:
 
     def occupied(self, threshold: float = 0.65) -> np.ndarray:
         """Boolean grid (rows = y, cols = x): probability > threshold."""
-        return self.probability() > threshold
+        return self.probability() > _probability("threshold", threshold)
 
     def free(self, threshold: float = 0.196) -> np.ndarray:
-        return self.probability() < threshold
+        return self.probability() < _probability("threshold", threshold)
 
     def distance_field(self, max_dist: float = 2.0, threshold: float = 0.65):
         """The likelihood field of this map (factors.fields.DistanceField)."""
@@ -177,6 +177,10 @@ class OccupancyGrid:
     # ------------------------------------------------------------------ map files
     def to_pgm_array(self, occupied_thresh: float = 0.65, free_thresh: float = 0.196) -> np.ndarray:
         """uint8 image, first row = top (largest y): 0 occupied, 254 free, 205 unknown."""
+        occupied_thresh = _probability("occupied_thresh", occupied_thresh)
+        free_thresh = _probability("free_thresh", free_thresh)
+        if free_thresh > occupied_thresh:
+            raise ValueError(f"free_thresh: must be <= occupied_thresh={occupied_thresh}, got {free_thresh}")
         p = self.probability()
         img = np.full(self.shape, 205, dtype=np.uint8)
         img[p < free_thresh] = 254
@@ -237,6 +241,14 @@ class OccupancyGrid:
 
 
 # ---------------------------------------------------------------------- helpers
+def _probability(name: str, p) -> float:
+    """A threshold on p(m_i | z, x): a finite number in [0, 1] (outside, the map came out silently empty)."""
+    v = float(p)
+    if not 0.0 <= v <= 1.0:
+        raise ValueError(f"{name}: must be a probability in [0, 1], got {p!r}")
+    return v
+
+
 def _sensor_rays(pose, angles: np.ndarray, sensor_offset) -> tuple[np.ndarray, np.ndarray]:
     """Sensor position (2,) and unit beam directions (N, 2) in the world frame."""
     x, y, th = (float(v) for v in pose)

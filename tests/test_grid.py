@@ -127,6 +127,10 @@ def test_bad_inputs_raise(tmp_path):
     bad.write_text("image: x.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
     with pytest.raises(ValueError, match="too short"):
         OccupancyGrid.load(bad)
+    with pytest.raises(ValueError, match="threshold"):  # a threshold > 1 gave an empty map
+        g.occupied(2.0)
+    with pytest.raises(ValueError, match="free_thresh"):
+        g.to_pgm_array(occupied_thresh=0.1, free_thresh=0.9)
     # PGM headers/pixels: errors name the file (int() gave a bare message; 300 wrapped to 44)
     for name, content, what in [("h.pgm", b"P5\nfour 4\n255\n", "not integers"),
                                 ("z.pgm", b"P2\n0 4\n255\n", "size"),
