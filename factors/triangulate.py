@@ -128,12 +128,40 @@ def _conditioning(J: np.ndarray) -> tuple[float, float]:
     return gdop, smin
 
 
+def _gauss_newton(p: np.ndarray, residuals, max_iterations: int, tol: float) -> tuple[np.ndarray, int]:
+    """Gauss-Newton with step halving: a step is taken only if it lowers sum r^2, so the result is
+    never worse than the start. ``residuals(p) -> (r, J)`` or None where undefined (on a beacon)."""
+    rj = residuals(p)
+    if rj is None:
+        return p, 0
+    r, J = rj
+    cost = float(r @ r)
+    it = 0
+    for it in range(1, max_iterations + 1):
+        step, *_ = np.linalg.lstsq(J, -r, rcond=None)
+        t = 1.0
+        while t > 1e-6:
+            q = p + t * step
+            rq = residuals(q)
+            if rq is not None and float(rq[0] @ rq[0]) < cost:
+                break
+            t *= 0.5
+        else:
+            break  # no step lowers the cost: p is the (local) optimum
+        p, (r, J) = q, rq
+        cost = float(r @ r)
+        if t * np.hypot(*step) < tol * max(1.0, np.hypot(*p)):
+            break
+    return p, it
+
+
 def trilaterate(beacons, ranges, weights=None, *, refine: bool = True, max_iterations: int = 20,
                 tol: float = 1e-10) -> Triangulation:
     """Least-squares point from n >= 3 beacon positions (n, 2) and distances (n,).
 
     Linearised start: 2 b_i . p - s = |b_i|^2 - d_i^2 with s = |p|^2 as a third unknown (exact on
-    noise-free data), then Gauss-Newton on r_i = ||p - b_i|| - d_i weighted by ``weights``.
+    noise-free data), then Gauss-Newton (step halving: never worse than the start) on
+    r_i = ||p - b_i|| - d_i weighted by ``weights``.
     Raises DegenerateGeometryError for fewer than 3 beacons or (near-)collinear beacons, whose
     mirror image across the line fits equally well.
     """
@@ -154,19 +182,16 @@ def trilaterate(beacons, ranges, weights=None, *, refine: bool = True, max_itera
     rhs = (np.sum(b * b, axis=1) - d * d) * sw
     sol, *_ = np.linalg.lstsq(A, rhs, rcond=None)
     p = sol[:2].copy()
+    def residuals(q):
+        diff = q - b
+        dist = np.hypot(diff[:, 0], diff[:, 1])
+        if np.any(dist <= 1e-12):
+            return None  # on a beacon: the unit vector is undefined
+        return (dist - d) * sw, diff / dist[:, None] * sw[:, None]
+
     it = 0
     if refine:
-        for it in range(1, max_iterations + 1):
-            diff = p - b
-            dist = np.hypot(diff[:, 0], diff[:, 1])
-            if np.any(dist <= 1e-12):
-                break  # on a beacon: the unit vector is undefined; the linear answer stands
-            J = diff / dist[:, None] * sw[:, None]
-            r = (dist - d) * sw
-            step, *_ = np.linalg.lstsq(J, -r, rcond=None)
-            p = p + step
-            if np.hypot(*step) < tol * max(1.0, np.hypot(*p)):
-                break
+        p, it = _gauss_newton(p, residuals, max_iterations, tol)
     diff = p - b
     dist = np.hypot(diff[:, 0], diff[:, 1])
     J = np.where(dist[:, None] > 1e-12, diff / np.maximum(dist, 1e-12)[:, None], 0.0) * sw[:, None]
@@ -209,19 +234,17 @@ def intersect_rays(origins, angles, weights=None, *, refine: bool = True, max_it
     if np.median(np.sum((p - o) * u, axis=1)) <= 0:
         raise DegenerateGeometryError("intersect_rays: the rays meet behind the observers")
     sw = np.sqrt(w)
+    def residuals(q):
+        diff = q - o
+        r2 = np.sum(diff * diff, axis=1)
+        if np.any(r2 <= 1e-24):
+            return None  # on an observer: the bearing is undefined
+        J = np.column_stack([-diff[:, 1], diff[:, 0]]) / r2[:, None] * sw[:, None]
+        return wrap_angle(np.arctan2(diff[:, 1], diff[:, 0]) - th) * sw, J
+
     it = 0
     if refine:
-        for it in range(1, max_iterations + 1):
-            diff = p - o
-            r2 = np.sum(diff * diff, axis=1)
-            if np.any(r2 <= 1e-24):
-                break
-            J = np.column_stack([-diff[:, 1], diff[:, 0]]) / r2[:, None] * sw[:, None]
-            r = wrap_angle(np.arctan2(diff[:, 1], diff[:, 0]) - th) * sw
-            step, *_ = np.linalg.lstsq(J, -r, rcond=None)
-            p = p + step
-            if np.hypot(*step) < tol * max(1.0, np.hypot(*p)):
-                break
+        p, it = _gauss_newton(p, residuals, max_iterations, tol)
     diff = p - o
     depth = np.sum(diff * u, axis=1)
     if np.median(depth) <= 0:

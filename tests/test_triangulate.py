@@ -147,3 +147,30 @@ def test_invert_range_bearing_roundtrip():
     assert np.allclose(invert_range_bearing(poses, r, b), l)
     with pytest.raises(ValueError, match="mismatched"):
         invert_range_bearing(poses, r[:3], b)
+
+
+def test_refinement_never_worse_than_linear_start():
+    """Gauss-Newton with step acceptance: the refined cost never exceeds the linear start's."""
+    r = np.random.default_rng(7)
+    for _ in range(300):
+        b = r.uniform(-20, 20, (4, 2))
+        p = r.uniform(-20, 20, 2)
+        d = np.hypot(*(b - p).T) + r.normal(0, 3.0, 4)  # badly inconsistent ranges
+        d = np.abs(d)
+        try:
+            lin = trilaterate(b, d, refine=False)
+            ref = trilaterate(b, d)
+        except DegenerateGeometryError:
+            continue
+        cost = lambda q: float(np.sum((np.hypot(*(q - b).T) - d) ** 2))
+        assert cost(ref.point) <= cost(lin.point) + 1e-9
+        assert np.hypot(*ref.point) < 1e3
+        o = r.uniform(-20, 20, (3, 2))
+        th = np.arctan2(*(p - o).T[::-1]) + r.normal(0, 0.2, 3)
+        try:
+            lin_r = intersect_rays(o, th, refine=False)
+            ref_r = intersect_rays(o, th)
+        except DegenerateGeometryError:
+            continue
+        cost_r = lambda q: float(np.sum(wrap_angle(np.arctan2(*(q - o).T[::-1]) - th) ** 2))
+        assert cost_r(ref_r.point) <= cost_r(lin_r.point) + 1e-12
