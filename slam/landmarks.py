@@ -22,8 +22,8 @@ Range scale / offset (Plaza ranges read ~7 % long): EXTRA VARIABLES, s = (a, b) 
 with a CustomFactor on (pose, landmark, s) whose prediction is a + b ||l - t||
 (``scaled_range_factor``), solved jointly with the map by the Python-driven LM of slam/optimize.py
 (no Values copy per callback). Correcting the measurements between EM rounds (z' = (z - a)/b,
-refitted each round) was tried first and converged too slowly: b crept 1.00 -> 1.055 in 8 rounds
-on Plaza 2 (coordinate descent between the scale and a map that bends to fit), the joint solve
+refitted each round) was tried first during development and converged much more slowly on Plaza 2
+(coordinate descent between the scale and a map that bends to fit), the joint solve
 gets b = 1.067 in its first round. Odometry from velocity commands (MR.CLAM) is calibrated the same
 way (``calibrated_odometry_factor``: scales k_t, k_r as a variable; bearing-only keeps k_t = 1,
 bearings carry no metric scale) and the command execution delay is chosen by the lowest graph
