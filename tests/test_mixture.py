@@ -42,3 +42,31 @@ def test_gaussian_uniform_bad_parameters_raise_named_errors():
         gaussian_uniform(np.ones(3), 0.5, float("nan"), 0.1)
     with pytest.raises(ValueError, match="outlier_density"):
         gaussian_uniform(np.ones(3), 0.5, 0.8, -0.1)
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+from hypothesis.extra.numpy import arrays  # noqa: E402
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(2, 5).flatmap(lambda K: st.tuples(
+    arrays(float, K, elements=st.floats(0.01, 1.0)),
+    arrays(float, (K, 7), elements=st.floats(-700.0, 50.0)))))
+def test_log_mixture_property(args):
+    """For any weights and component log-densities: log p == logsumexp, gamma >= 0 sums to 1."""
+    w, lc = args
+    w = w / w.sum()
+    log_p, gamma = log_mixture(np.log(w), lc)
+    np.testing.assert_allclose(log_p, logsumexp(np.log(w)[:, None] + lc, axis=0), rtol=1e-10, atol=1e-10)
+    assert np.all(gamma >= 0) and np.allclose(gamma.sum(axis=0), 1.0)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(0.01, 5.0), st.floats(0.01, 0.99), st.floats(1e-3, 1.0),
+       arrays(float, 9, elements=st.floats(-50.0, 50.0)))
+def test_gaussian_uniform_responsibility_is_bayes(sigma, w, u, r):
+    """gamma_inlier(r) = w N(r) / (w N(r) + (1 - w) u) for any parameters (Bayes' rule)."""
+    log_p, g = gaussian_uniform(r, sigma, w, u)
+    p_in = w * np.exp(log_normal(r, sigma))
+    np.testing.assert_allclose(np.exp(log_p), p_in + (1 - w) * u, rtol=1e-9)
+    np.testing.assert_allclose(g, p_in / (p_in + (1 - w) * u), rtol=1e-7, atol=1e-300)
