@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from factors.detection import wrap_angle
 from factors.validate import as_finite, same_length
 
 __all__ = ["DegenerateGeometryError", "Triangulation", "two_distances", "two_bearings",
@@ -47,11 +48,6 @@ class Triangulation:
     sigma_min: float
     rms: float
     iterations: int
-
-
-def wrap_angle(a):
-    """Wrap angles to [-pi, pi)."""
-    return (np.asarray(a, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def _point(name: str, p) -> np.ndarray:

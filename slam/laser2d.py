@@ -39,6 +39,7 @@ import gtsam
 import numpy as np
 
 from factors.fields import DistanceField
+from factors.detection import wrap_angle
 from factors.mixture import gaussian_uniform
 from factors.scan import (EndPointResidual, ScanToMap, ScoreGrid, correlative_search, lattice_covariance,
                           refine, scan_points)
@@ -128,17 +129,13 @@ class LaserResult:
 # ---------------------------------------------------------------------- small SE(2) helpers
 def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     c, s = np.cos(a[2]), np.sin(a[2])
-    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], _wrap(a[2] + b[2])])
+    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], wrap_angle(a[2] + b[2])])
 
 
 def _between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     c, s = np.cos(a[2]), np.sin(a[2])
     dx, dy = b[0] - a[0], b[1] - a[1]
-    return np.array([c * dx + s * dy, -s * dx + c * dy, _wrap(b[2] - a[2])])
-
-
-def _wrap(t):
-    return (t + np.pi) % (2 * np.pi) - np.pi
+    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[2] - a[2])])
 
 
 def _transform(p: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -224,7 +221,7 @@ def odometry_at_scans(scans: list[LaserScan], odom_times: np.ndarray | None = No
     t = np.array([s.time for s in scans])
     th = np.unwrap(odom_poses[:, 2])
     out = np.stack([np.interp(t, odom_times, odom_poses[:, 0]), np.interp(t, odom_times, odom_poses[:, 1]),
-                    _wrap(np.interp(t, odom_times, th))], axis=1)
+                    wrap_angle(np.interp(t, odom_times, th))], axis=1)
     return out
 
 
@@ -460,7 +457,7 @@ class LaserSLAM:
             if self.local is not None and pts.shape[0] >= 10:
                 pose, cov = self.match(pts, pose)                            # match
             moved = last_kf_pose is None or (
-                np.hypot(*(pose[:2] - last_kf_pose[:2])) > c.kf_distance or abs(_wrap(pose[2] - last_kf_pose[2])) > c.kf_angle)
+                np.hypot(*(pose[:2] - last_kf_pose[:2])) > c.kf_distance or abs(wrap_angle(pose[2] - last_kf_pose[2])) > c.kf_angle)
             if moved and (pts.shape[0] >= 10 or last_kf_pose is None):
                 k = self.add_keyframe(i, pose, self.points(scan, dense=True), cov if cov is not None else np.eye(3) * 1e-2)
                 last_kf_pose = pose.copy()
@@ -560,7 +557,7 @@ def demo(out: Path) -> None:
             c, s = np.cos(a[2]), np.sin(a[2])
             d = b[:2] - a[:2]
             rows.append([scans[i].time, scans[i + lag].time, c * d[0] + s * d[1], -s * d[0] + c * d[1],
-                         _wrap(b[2] - a[2])])
+                         wrap_angle(b[2] - a[2])])
     rel = np.array(rows)
     cfg = LaserConfig(progress=False, loop_min_gap=20, resolution=0.03)
     res = run_laser_slam(scans, cfg)

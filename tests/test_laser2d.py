@@ -80,7 +80,8 @@ def test_odometry_from_odom_lines_is_interpolated():
     odo = odometry_at_scans(scans, np.array([1.0, 2.0, 3.0]),
                             np.array([[0.0, 0.0, 3.0], [1.0, 2.0, -3.0], [2.0, 4.0, -3.0]]), "odom")
     # heading unwrapped across +-pi: halfway between 3.0 and -3.0 (= 2 pi - 3) is pi
-    np.testing.assert_allclose(odo[0], [0.5, 1.0, -np.pi], atol=1e-9)
+    np.testing.assert_allclose(odo[0][:2], [0.5, 1.0], atol=1e-9)
+    assert abs(np.angle(np.exp(1j * (odo[0][2] - np.pi)))) < 1e-9  # pi and -pi are one heading
     np.testing.assert_allclose(odo[1, :2], [1.25, 2.5])
     # ODOM lines stamped 0 in corrected logs (GMapping's poses written back) are not odometry
     odo2 = odometry_at_scans(scans, np.array([1.0, 0.0, 2.0, 0.0, 3.0]),

@@ -18,11 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from factors.detection import wrap_angle  # noqa: F401  (re-exported for tests and pipelines)
 from factors.validate import as_finite, positive_scalar
-
-
-def wrap_angle(a):
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 # ====================================================================== worlds
