@@ -94,11 +94,21 @@ def pair_benchmark(repeats: int) -> tuple[list[str], dict]:
     return lines, res
 
 
-def loop_benchmark(seed: int, crop_floor: float | None, fast: bool, jitter: float = 0.6) -> tuple[list[str], dict]:
+# pipeline settings compared on seed 0 besides the default and --fast (label, LidarConfig overrides)
+EARLIER = ("earlier default: tracking / keyframe alignment to step 1e-3, 1e-5 m, refinement sigmas 0.03, 0.01 m",
+           {"track_tol": (1e-3, 1e-5), "refine_sigmas": (0.03, 0.01)})
+KEYFRAMES_ONLY = ("keyframes only: frames between keyframes keep kiss-icp's motion (no per-frame tracking)",
+                  {"track_frames": False})
+
+
+def loop_benchmark(seed: int, crop_floor: float | None, fast: bool, jitter: float = 0.6,
+                   variant: tuple[str, dict] | None = None, seq=None) -> tuple[list[str], dict]:
     t0 = time.perf_counter()
-    seq = simulate_sequence(seed=seed, crop_floor=crop_floor, ring_jitter_deg=jitter)
+    if seq is None:
+        seq = simulate_sequence(seed=seed, crop_floor=crop_floor, ring_jitter_deg=jitter)
     t_sim = time.perf_counter() - t0
-    cfg = lidar3d.LidarConfig(kiss_voxel_size=1.5, refine_voxel=None) if fast else lidar3d.LidarConfig()
+    cfg = lidar3d.LidarConfig(kiss_voxel_size=1.5, refine_voxel=None) if fast else \
+        lidar3d.LidarConfig(**(variant[1] if variant else {}))
     t0, c0 = time.perf_counter(), time.process_time()
     result = lidar3d.run_pipeline(seq.frames, cfg)
     t_pipe, c_pipe = time.perf_counter() - t0, time.process_time() - c0
@@ -109,13 +119,14 @@ def loop_benchmark(seed: int, crop_floor: float | None, fast: bool, jitter: floa
     s = result.seconds
     label = ("no crop" if crop_floor is None else f"floor cropped at z < {crop_floor} m") + \
         (", `--fast`: kiss-icp voxel 1.5 m, no keyframe refinement" if fast else ", kiss-icp default (voxel 1.0 m)") + \
-        ("" if jitter == 0.6 else f", ring jitter {jitter} deg")
+        ("" if jitter == 0.6 else f", ring jitter {jitter} deg") + (f", {variant[0]}" if variant else "")
     lines = [f"| {seed} | {label} | {n} | {pts:.0f} | {len(result.keyframes)} | {len(result.loops)} | "
              f"{ate_kiss:.3f} | {ate_ours:.3f} | {ate_ours / ate_kiss:.2f} | "
              f"{n / s['kiss_icp']:.1f} | {n / t_pipe:.1f} | {1000 * c_pipe / n:.0f} | {t_sim:.1f} | "
              f"{os.getloadavg()[0]:.1f} |"]
     return lines, {"frames": n, "points": pts, "ate_ours": ate_ours, "ate_kiss": ate_kiss,
-                   "fps_kiss": n / s["kiss_icp"], "fps_pipeline": n / t_pipe, "seconds": s}
+                   "fps_kiss": n / s["kiss_icp"], "fps_pipeline": n / t_pipe, "seconds": s,
+                   "cpu_ms": 1000 * c_pipe / n, "seq": seq}
 
 
 def write_section(text: str) -> None:
@@ -146,8 +157,16 @@ def main(argv=None) -> int:
     for seed, crop, fast, jitter in variants:
         rows, r = loop_benchmark(seed, crop, fast, jitter)
         loop_rows += rows
+        if loops:
+            r.pop("seq")  # keep only the first row's frames (reused below)
         loops.append(r)
     first, fast = loops[0], loops[1]
+    settings = []  # same seed-0 frames, other pipeline settings (not in the "all rows" target counts)
+    for v in (EARLIER, KEYFRAMES_ONLY):
+        rows, r = loop_benchmark(seeds[0], None, False, 0.6, variant=v, seq=first["seq"])
+        settings.append((rows, r))
+    for r in loops:
+        r.pop("seq", None)
     ours_pair = pair["ours: Pose3 likelihood field + mixture (align)"]
     targets = [
         f"- pair within 2 cm and 0.1 deg of relative.txt: {ours_pair[0] * 100:.2f} cm, "
@@ -178,6 +197,15 @@ def main(argv=None) -> int:
         "kiss-icp fps | pipeline fps | pipeline CPU ms/frame | sim [s] | load avg |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         *loop_rows, "",
+        f"Other pipeline settings on the same seed-{seeds[0]} frames (sim column: 0, frames reused), same run:", "",
+        "| seed | variant | frames | pts/frame | keyframes | loops | ATE kiss-icp [m] | ATE ours [m] | ours / kiss | "
+        "kiss-icp fps | pipeline fps | pipeline CPU ms/frame | sim [s] | load avg |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        *[row for rows, _ in settings for row in rows], "",
+        f"Default vs the earlier default on the same frames: CPU {first['cpu_ms']:.0f} vs "
+        f"{settings[0][1]['cpu_ms']:.0f} ms/frame, ATE {first['ate_ours']:.4f} vs {settings[0][1]['ate_ours']:.4f} m; "
+        f"keyframes only: CPU {settings[1][1]['cpu_ms']:.0f} ms/frame but ATE {settings[1][1]['ate_ours']:.3f} m "
+        f"(kiss-icp's frame-to-frame jitter stays in the frames between keyframes).", "",
         "Pipeline seconds by stage (first row): " + ", ".join(f"{k} {v:.1f}" for k, v in first["seconds"].items()),
         "", "Targets:", *targets,
     ])

@@ -3,9 +3,12 @@ loop closures -> smoothing -> global map.
 
     for each frame:                                   (tqdm over the frames)
         pose = kiss_icp.register_frame(frame)         odometry front end
-        if far enough from the last keyframe:
-            add keyframe (its likelihood field)
-            align(keyframe -> previous keyframe)      our Pose3 factor, initialised by kiss-icp
+        points = downsample(frame, 1 m)               once per frame
+        rel = track(points -> last keyframe field)    every frame (kiss-icp's frame-to-frame jitter,
+                                                      5-15 cm on the simulated loop, would stay otherwise)
+        if rel far enough from the last keyframe:
+            align(0.3 m points -> previous keyframe)  our Pose3 factor, from the tracked pose
+            add keyframe (its likelihood field)       0.2 m points, PCA normals
             graph += BetweenFactorPose3(inverse-Hessian covariance)
     loops = candidates by distance                    (odometry positions, index gap)
             accepted by the field score               (inlier fraction = mean responsibility)
@@ -13,6 +16,12 @@ loop closures -> smoothing -> global map.
     values = optimize(graph, initial)                 slam.optimize front door
     map = voxel-downsampled union of keyframes        PLY
 
+Cost (simulated loop, 32k-point frames, one core): kiss-icp ~36 ms CPU per frame (two threads),
+ours ~29 ms: tracking ~10 ms per frame (KD-tree queries of the nearest-plane field dominate),
+per keyframe (every ~3 frames) alignment ~28 ms + normals ~13 ms. Tracking and keyframe
+alignment stop at a 1 cm (coarse stages) / 0.1 mm (last stage) step (``track_tol``); the
+keyframe alignment is one sigma stage from the tracked pose. ``track_frames=False`` (frames
+between keyframes keep kiss-icp's motion) is cheaper but far less accurate (BENCHMARKS.md).
 The style follows kiss-icp's ``kiss_icp.py``: each line one step, each step a small function.
 """
 from __future__ import annotations
@@ -40,9 +49,14 @@ class LidarConfig:
     source_voxel: float = 1.0           # frame points aligned to the keyframe field
     field_voxel: float = 0.2            # keyframe points that make its likelihood field
     max_dist: float = 1.0               # field clamp (uniform part of the mixture)
+    track_frames: bool = True           # every frame aligned to the keyframe field (False: frames between
+                                        # keyframes keep kiss-icp's motion; measured far worse, BENCHMARKS.md)
     sigmas: tuple[float, ...] = (0.15, 0.03)              # kiss-icp-initialised tracking
-    refine_voxel: float | None = 0.3    # re-align each new keyframe with these denser points (None: off)
-    refine_sigmas: tuple[float, ...] = (0.03, 0.01)
+    track_tol: tuple[float, float] = (1e-2, 1e-4)         # step norm ending a coarse / the last stage
+                                                          # (tracking and keyframe alignment)
+    refine_voxel: float | None = 0.3    # each new keyframe re-aligned with these denser points (None: off)
+    refine_sigmas: tuple[float, ...] = (0.01,)            # ... from the tracked pose
+    keyframe_sigmas: tuple[float, ...] = (0.15, 0.03, 0.01)  # track_frames False: from kiss-icp's motion
     loop_sigmas: tuple[float, ...] = (0.5, 0.2, 0.1, 0.05, 0.03)  # loop closures: wider basin
     w_hit: float = 0.9
     loop_radius: float = 10.0           # candidate if odometry positions are this close
@@ -117,12 +131,27 @@ def downsample(frame: np.ndarray, voxel: float) -> np.ndarray:
     return np.asarray(voxel_down_sample(frame, voxel), dtype=np.float64)
 
 
-def track(frame: np.ndarray, kf: Keyframe, pose: np.ndarray, cfg: LidarConfig) -> AlignResult:
-    """T_keyframe_frame: the frame's points aligned to the keyframe's likelihood field,
-    initialised by kiss-icp's motion since the keyframe."""
-    points = downsample(frame, cfg.source_voxel)
-    return align(points, kf.field, np.linalg.inv(kf.odometry) @ pose, sigmas=cfg.sigmas,
-                 w_hit=cfg.w_hit, voxel=None)
+def track(points: np.ndarray, kf: Keyframe, pose: np.ndarray, cfg: LidarConfig) -> AlignResult:
+    """T_keyframe_frame: the frame's points (source_voxel) aligned to the keyframe's likelihood
+    field, initialised by kiss-icp's motion since the keyframe. The coarse stage stops at a 1 cm
+    step, the last at 0.1 mm (``track_tol``)."""
+    return align(points, kf.field, np.linalg.inv(kf.odometry) @ pose, sigmas=cfg.sigmas, w_hit=cfg.w_hit, voxel=None,
+                 coarse_tol=cfg.track_tol[0], tol=cfg.track_tol[1])
+
+
+def align_keyframe(field_points: np.ndarray, points: np.ndarray, kf: Keyframe, initial: gtsam.Pose3,
+                   cfg: LidarConfig, tracked: AlignResult | None = None) -> AlignResult:
+    """T_kf_frame for a new keyframe (the scan-to-scan factor): its points aligned to the previous
+    keyframe's field, from the tracked pose (``refine_sigmas``) or, without tracking, from
+    kiss-icp's motion (``keyframe_sigmas``). Points: refine_voxel, downsampled from the frame's
+    field_voxel points (no second pass over the full frame); None refine_voxel: the
+    source_voxel points (with tracking: the tracked pose itself)."""
+    if tracked is not None and not cfg.refine_voxel:
+        return tracked
+    sigmas = cfg.keyframe_sigmas if tracked is None else cfg.refine_sigmas
+    src = downsample(field_points, cfg.refine_voxel) if cfg.refine_voxel else points
+    return align(src, kf.field, initial, sigmas=sigmas, w_hit=cfg.w_hit, voxel=None,
+                 coarse_tol=cfg.track_tol[0], tol=cfg.track_tol[1])
 
 
 def estimate_normals_o3d(points: np.ndarray, k: int = 20) -> np.ndarray:
@@ -135,12 +164,13 @@ def estimate_normals_o3d(points: np.ndarray, k: int = 20) -> np.ndarray:
     return np.asarray(pcd.normals)
 
 
-def make_keyframe(index: int, frame: np.ndarray, pose: np.ndarray, path_length: float,
-                  cfg: LidarConfig) -> Keyframe:
-    field_points = downsample(frame, cfg.field_voxel)
+def make_keyframe(index: int, field_points: np.ndarray, points: np.ndarray, pose: np.ndarray,
+                  path_length: float, cfg: LidarConfig) -> Keyframe:
+    """A keyframe from the frame's field_voxel points (its likelihood field and map cloud) and
+    its source_voxel points (already computed for tracking)."""
     field = NearestPlaneField(field_points, max_dist=cfg.max_dist, normals=estimate_normals_o3d(field_points))
-    return Keyframe(index=index, odometry=pose.copy(), points=downsample(frame, cfg.source_voxel),
-                    cloud=field_points, field=field, path_length=path_length)
+    return Keyframe(index=index, odometry=pose.copy(), points=points, cloud=field_points, field=field,
+                    path_length=path_length)
 
 
 def between_noise(res: AlignResult, cfg: LidarConfig) -> gtsam.noiseModel.Base:
@@ -294,21 +324,26 @@ def run_pipeline(frames: Sequence[np.ndarray], cfg: LidarConfig | None = None, o
         odometry.append(pose)
         tb = time.perf_counter()
         t_kiss += tb - ta
+        points = downsample(frame, cfg.source_voxel)              # once per frame
         if not keyframes:
-            keyframes.append(make_keyframe(index, frame, pose, path_length, cfg))
+            keyframes.append(make_keyframe(index, downsample(frame, cfg.field_voxel), points, pose,
+                                           path_length, cfg))
             tracked.append((0, gtsam.Pose3()))
             t_align += time.perf_counter() - tb
             continue
-        res = track(frame, keyframes[-1], pose, cfg)              # refine against the keyframe field
-        if is_keyframe(res.pose, cfg):
-            if cfg.refine_voxel:                                  # denser points for the factor
-                res = align(downsample(frame, cfg.refine_voxel), keyframes[-1].field, res.pose,
-                            sigmas=cfg.refine_sigmas, w_hit=cfg.w_hit, voxel=None)
+        if cfg.track_frames:
+            res = track(points, keyframes[-1], pose, cfg)         # refine against the keyframe field
+            rel = res.pose
+        else:                                                     # kiss-icp's motion since the keyframe
+            res, rel = None, gtsam.Pose3(np.linalg.inv(keyframes[-1].odometry) @ pose)
+        if is_keyframe(rel, cfg):
+            field_points = downsample(frame, cfg.field_voxel)
+            res = align_keyframe(field_points, points, keyframes[-1], rel, cfg, res)  # denser points
             odometry_factors.append(res)                          # Pose3 scan-to-scan factor
-            keyframes.append(make_keyframe(index, frame, pose, path_length, cfg))
+            keyframes.append(make_keyframe(index, field_points, points, pose, path_length, cfg))
             tracked.append((len(keyframes) - 1, gtsam.Pose3()))
         else:
-            tracked.append((len(keyframes) - 1, res.pose))
+            tracked.append((len(keyframes) - 1, rel))
         t_align += time.perf_counter() - tb
     tc = time.perf_counter()
     loops = detect_loops(keyframes, odometry_factors, cfg)
