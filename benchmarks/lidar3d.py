@@ -125,6 +125,7 @@ def loop_benchmark(seed: int, crop_floor: float | None, fast: bool, jitter: floa
              f"{n / s['kiss_icp']:.1f} | {n / t_pipe:.1f} | {1000 * c_pipe / n:.0f} | {t_sim:.1f} | "
              f"{os.getloadavg()[0]:.1f} |"]
     return lines, {"frames": n, "points": pts, "ate_ours": ate_ours, "ate_kiss": ate_kiss,
+                   "cfg": cfg, "odometry": [T.matrix() for T in result.odometry],
                    "fps_kiss": n / s["kiss_icp"], "fps_pipeline": n / t_pipe, "seconds": s,
                    "cpu_ms": 1000 * c_pipe / n, "seq": seq}
 
@@ -165,6 +166,14 @@ def main(argv=None) -> int:
     for v in (EARLIER, KEYFRAMES_ONLY):
         rows, r = loop_benchmark(seeds[0], None, False, 0.6, variant=v, seq=first["seq"])
         settings.append((rows, r))
+    backend = []  # CPU of our part alone: the same kiss-icp poses replayed, best of 2, new vs earlier
+    for r in (first, settings[0][1]):
+        cpu = []
+        for _ in range(2):
+            c0 = time.process_time()
+            lidar3d.run_pipeline(first["seq"].frames, r["cfg"], progress=False, odometry=r["odometry"])
+            cpu.append(1000 * (time.process_time() - c0) / first["frames"])
+        backend.append(min(cpu))
     for r in loops:
         r.pop("seq", None)
     ours_pair = pair["ours: Pose3 likelihood field + mixture (align)"]
@@ -203,7 +212,9 @@ def main(argv=None) -> int:
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         *[row for rows, _ in settings for row in rows], "",
         f"Default vs the earlier default on the same frames: CPU {first['cpu_ms']:.0f} vs "
-        f"{settings[0][1]['cpu_ms']:.0f} ms/frame, ATE {first['ate_ours']:.4f} vs {settings[0][1]['ate_ours']:.4f} m; "
+        f"{settings[0][1]['cpu_ms']:.0f} ms/frame (all threads, kiss-icp's two included), our part alone "
+        f"(kiss-icp's poses replayed, best of 2) {backend[0]:.1f} vs {backend[1]:.1f} ms/frame, "
+        f"ATE {first['ate_ours']:.4f} vs {settings[0][1]['ate_ours']:.4f} m; "
         f"keyframes only: CPU {settings[1][1]['cpu_ms']:.0f} ms/frame but ATE {settings[1][1]['ate_ours']:.3f} m "
         f"(kiss-icp's frame-to-frame jitter stays in the frames between keyframes).", "",
         "Pipeline seconds by stage (first row): " + ", ".join(f"{k} {v:.1f}" for k, v in first["seconds"].items()),

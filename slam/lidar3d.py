@@ -296,17 +296,33 @@ def build_map(keyframes: list[Keyframe], values: gtsam.Values, voxel: float,
 
 
 # ---------------------------------------------------------------- the pipeline
+class _Replay:
+    """Front-end stand-in that replays given T_world_sensor poses (``run_pipeline(odometry=...)``)."""
+
+    def __init__(self, poses: Sequence[np.ndarray]):
+        self.poses, self.i, self.last_pose = poses, 0, None
+
+    def register_frame(self, frame: np.ndarray, timestamps: np.ndarray) -> None:
+        if self.i >= len(self.poses):
+            raise ValueError(f"odometry: {len(self.poses)} poses for more frames")
+        self.last_pose = np.asarray(self.poses[self.i], dtype=np.float64)
+        self.i += 1
+
+
 def run_pipeline(frames: Sequence[np.ndarray], cfg: LidarConfig | None = None, out_dir: Path | None = None,
-                 progress: bool = True) -> LidarResult:
-    """kiss-icp -> keyframes -> Pose3 likelihood-field factors -> loops -> smoothing -> map."""
+                 progress: bool = True, odometry: Sequence[np.ndarray] | None = None) -> LidarResult:
+    """kiss-icp -> keyframes -> Pose3 likelihood-field factors -> loops -> smoothing -> map.
+
+    ``odometry``: precomputed front-end poses (4x4 T_world_sensor per frame) replayed instead of
+    running kiss-icp, e.g. to time the back end alone (benchmarks/lidar3d.py)."""
     from tqdm import tqdm
 
     cfg = cfg or LidarConfig()
     if len(frames) < 2:
         raise ValueError(f"frames: need >= 2 frames, got {len(frames)}")
     t0 = time.perf_counter()
-    kiss = make_kiss_icp(cfg)
-    odometry: list[np.ndarray] = []
+    kiss = make_kiss_icp(cfg) if odometry is None else _Replay(odometry)
+    odometry = []
     keyframes: list[Keyframe] = []
     odometry_factors: list[AlignResult] = []
     path_length = 0.0
