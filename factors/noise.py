@@ -260,6 +260,18 @@ class _MixtureNoise:
     def _replace(self, sigma, scales, weights):
         raise NotImplementedError
 
+    _fit_scales = True  # GaussianUniform: a single Gaussian, no scales to learn
+
+    def fit(self, residuals, *, max_iter: int = 100, tol: float = 1e-8):
+        """EM refit (soft E-step via log_mixture) of weights, base sigma and, unless the model has
+        a single Gaussian, the other scales; the outlier density stays (it is the measurement
+        support, not a learnable shape). Returns a new model with ``loglik_history``."""
+        sigma, scales, weights, hist = self._em(residuals, fit_sigma=True, fit_scales=self._fit_scales,
+                                                fit_weights=True, max_iter=max_iter, tol=tol)
+        out = self._replace(sigma, scales, weights)
+        out.loglik_history = hist
+        return out
+
 
 class ScaleMixture(_MixtureNoise):
     """p(r) = sum_k w_k N(r; 0, c_k^2 S) + (1 - sum w) u  (a scale mixture of Gaussians)."""
@@ -271,14 +283,6 @@ class ScaleMixture(_MixtureNoise):
 
     def _replace(self, sigma, scales, weights):
         return type(self)(sigma, scales, weights, self.outlier_density)
-
-    def fit(self, residuals, *, max_iter: int = 100, tol: float = 1e-8) -> "ScaleMixture":
-        """EM refit of weights, base sigma (first component) and the other scales."""
-        sigma, scales, weights, hist = self._em(residuals, fit_sigma=True, fit_scales=True,
-                                                fit_weights=True, max_iter=max_iter, tol=tol)
-        out = self._replace(sigma, scales, weights)
-        out.loglik_history = hist
-        return out
 
     def rvs(self, size: int, random_state=None) -> np.ndarray:
         """Samples of r; needs outlier weight 0 (a uniform on R^d is not a density)."""
@@ -335,14 +339,7 @@ class GaussianUniform(ScaleMixture):
     def _replace(self, sigma, scales, weights):
         return GaussianUniform(sigma, float(weights[0]), self.outlier_density)
 
-    def fit(self, residuals, *, max_iter: int = 100, tol: float = 1e-8) -> "GaussianUniform":
-        """EM refit of (sigma per dimension, w_inlier); the outlier density stays (it is the
-        measurement support, not a learnable shape)."""
-        sigma, _, weights, hist = self._em(residuals, fit_sigma=True, fit_scales=False,
-                                           fit_weights=True, max_iter=max_iter, tol=tol)
-        out = self._replace(sigma, None, weights)
-        out.loglik_history = hist
-        return out
+    _fit_scales = False
 
     def rvs(self, size: int, random_state=None, half_width: float | None = None) -> np.ndarray:
         """Samples; outliers uniform on the cube of side 2 * half_width centred at 0 (the
@@ -391,14 +388,6 @@ class MaxMixture(_MixtureNoise):
 
     def _replace(self, sigma, scales, weights):
         return MaxMixture(sigma, scales, weights, self.outlier_density)
-
-    def fit(self, residuals, *, max_iter: int = 100, tol: float = 1e-8) -> "MaxMixture":
-        """EM refit (soft E-step via log_mixture) of weights, base sigma and scales."""
-        sigma, scales, weights, hist = self._em(residuals, fit_sigma=True, fit_scales=True,
-                                                fit_weights=True, max_iter=max_iter, tol=tol)
-        out = self._replace(sigma, scales, weights)
-        out.loglik_history = hist
-        return out
 
     def __repr__(self) -> str:
         return (f"MaxMixture(sigma={self.sigma.tolist()}, scales={self.scales.tolist()}, "

@@ -45,6 +45,7 @@ from factors.scan import (EndPointResidual, ScanToMap, ScoreGrid, correlative_se
                           refine, scan_points)
 from slam.datasets.carmen import LaserScan
 from slam.optimize import optimize
+from slam.se2 import compose, relative_pose
 
 X = gtsam.symbol_shorthand.X
 
@@ -126,16 +127,14 @@ class LaserResult:
         return {s: p for s, p in zip(self.stamps, self.poses)}
 
 
-# ---------------------------------------------------------------------- small SE(2) helpers
-def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    c, s = np.cos(a[2]), np.sin(a[2])
-    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], wrap_angle(a[2] + b[2])])
+def compose1(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a (+) b for single poses (slam.se2.compose)."""
+    return compose(a, b)[0]
 
 
-def _between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    c, s = np.cos(a[2]), np.sin(a[2])
-    dx, dy = b[0] - a[0], b[1] - a[1]
-    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[2] - a[2])])
+def between1(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a^-1 (+) b for single poses (slam.se2.relative_pose)."""
+    return relative_pose(a, b)[0]
 
 
 def _transform(p: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -317,7 +316,7 @@ class LaserSLAM:
         if k == 0:
             self.graph.add(gtsam.PriorFactorPose2(X(0), _pose2(pose), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)))
         else:
-            rel = _between(self.kf_pose[k - 1], pose)
+            rel = between1(self.kf_pose[k - 1], pose)
             self.graph.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), _pose2(rel), self._edge_noise(cov)))
         return k
 
@@ -328,7 +327,7 @@ class LaserSLAM:
         c = self.cfg
         lo, hi = max(0, k - c.loop_submap), min(len(self.kf_pose) - c.loop_min_gap // 2, k + c.loop_submap + 1)
         hi = max(hi, k + 1)
-        pts = np.concatenate([_transform(_between(self.kf_pose[k], self.kf_pose[j]), self.kf_points[j])
+        pts = np.concatenate([_transform(between1(self.kf_pose[k], self.kf_pose[j]), self.kf_points[j])
                               for j in range(lo, hi)])
         fine = DistanceField.from_points(pts, c.resolution, margin=c.max_dist, max_dist=c.max_dist)
         pad = int(np.ceil(c.loop_window_xy / c.loop_coarse_res)) + 2
@@ -361,7 +360,7 @@ class LaserSLAM:
         for j in chosen:
             self.stats["loop_tries"] += 1
             fine, grid = self._submap(j)
-            guess = _between(self.kf_pose[j], self.kf_pose[k])
+            guess = between1(self.kf_pose[j], self.kf_pose[k])
             coarse_pts = pts[:: max(1, pts.shape[0] // 60)]
             cands, _ = correlative_search(grid, coarse_pts, guess, window_xy=c.loop_window_xy,
                                           window_th=c.loop_window_th, step_th=c.loop_step_th, top=3)
@@ -451,7 +450,7 @@ class LaserSLAM:
         for i in it:
             scan = scans[i]
             if i > 0:
-                pose = _compose(pose, _between(odo[i - 1], odo[i]))          # predict
+                pose = compose1(pose, between1(odo[i - 1], odo[i]))          # predict
             pts = self.points(scan)
             cov = None
             if self.local is not None and pts.shape[0] >= 10:
@@ -471,10 +470,10 @@ class LaserSLAM:
                 self.rebuild_local_map(pose)
             k_ref = len(self.kf_pose) - 1
             self.scan_kf.append(k_ref)
-            self.scan_rel.append(_between(self.kf_pose[k_ref], pose))
+            self.scan_rel.append(between1(self.kf_pose[k_ref], pose))
         self.optimise(final=True)
         kp = np.array(self.kf_pose)
-        poses = np.array([_compose(kp[k], r) for k, r in zip(self.scan_kf, self.scan_rel)])
+        poses = compose(kp[np.asarray(self.scan_kf)], np.asarray(self.scan_rel))
         return LaserResult(stamps=[s.stamp for s in scans], poses=poses, odometry=odo, keyframes=list(self.kf_scan),
                            keyframe_poses=kp, loop_closures=self.closures, seconds=time.perf_counter() - t_start,
                            optimize_iterations=self.opt_iterations, graph=self._graph_with_closures(1.0),

@@ -38,7 +38,7 @@ def test_false_loop_closure_is_switched_off():
     truth = np.c_[5 * np.cos(t), 5 * np.sin(t), t + np.pi / 2]
     slam = LaserSLAM(LaserConfig(progress=False))
     slam._closure_cov = []
-    from slam.laser2d import _between, _compose
+    from slam.laser2d import between1 as _between, compose1 as _compose
     est = truth[0].copy()
     for k in range(n):
         if k:

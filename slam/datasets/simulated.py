@@ -20,6 +20,7 @@ import numpy as np
 
 from factors.detection import wrap_angle  # noqa: F401  (re-exported for tests and pipelines)
 from factors.validate import as_finite, positive_scalar
+from slam.se2 import compose, relative_pose  # noqa: F401  (re-exported)
 
 
 # ====================================================================== worlds
@@ -245,24 +246,6 @@ def random_walk(seed: int, n_steps: int, world: GridWorld | None = None, step: f
         pose = np.array([nxt[0], nxt[1], float(wrap_angle(th))])
         out.append(pose)
     return np.array(out)
-
-
-def relative_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """between(a, b) in a's frame for (N, 3) arrays: (R_a^T (t_b - t_a), wrap(th_b - th_a))."""
-    a = np.atleast_2d(a)
-    b = np.atleast_2d(b)
-    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
-    dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
-    return np.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[:, 2] - a[:, 2])], axis=1)
-
-
-def compose(a: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """a ⊕ d for (N, 3) arrays (Pose2 compose)."""
-    a = np.atleast_2d(a)
-    d = np.atleast_2d(d)
-    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
-    return np.stack([a[:, 0] + c * d[:, 0] - s * d[:, 1], a[:, 1] + s * d[:, 0] + c * d[:, 1],
-                     wrap_angle(a[:, 2] + d[:, 2])], axis=1)
 
 
 def odometry(poses: np.ndarray, sigma=(0.02, 0.01, 0.01), seed: int = 0
