@@ -1,6 +1,6 @@
 """Align two real Velodyne HDL-32 scans with a 3D likelihood field, in a 2-key Pose3 graph.
 
-Data: /work/shared/data/lidar3d_hdl32_pair (koide3/fast_gicp's test pair; relative.txt is
+Data: data/lidar3d_hdl32_pair (koide3/fast_gicp's test pair; relative.txt is
 fast_gicp's reference T_target_source, itself a registration result, not ground truth).
 The target cloud becomes a point-to-plane distance field (factors.fields3d.NearestPlaneField);
 factors.scan3d.ScanToScanFactor3D scores the source cloud in it through the end-point mixture

@@ -9,7 +9,7 @@ import argparse
 import importlib
 import sys
 
-COMMANDS = ("demo", "fit", "landmarks", "laser", "lidar")
+COMMANDS = ("demo", "fit", "landmarks", "laser", "lidar", "localize")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,4 +1,4 @@
-"""Dataset readers, one module per format. ``data_root()`` finds the shared real datasets."""
+"""Dataset readers, one module per format. ``data_root()`` finds the real datasets in ``data/``."""
 from __future__ import annotations
 
 import os
@@ -9,14 +9,15 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def data_root() -> Path:
-    """Folder of the shared real datasets: $GTSAM_SENSOR_MODELS_DATA, else ../shared/data beside the repo."""
+    """Folder of the real datasets: the repository's ``data/`` (or ``$GTSAM_SENSOR_MODELS_DATA``)."""
     env = os.environ.get(DATA_ENV)
-    return Path(env) if env else REPO_ROOT.parent / "shared" / "data"
+    return Path(env) if env else REPO_ROOT / "data"
 
 
 def dataset_path(*parts: str) -> Path:
-    """Path of a file or folder under ``data_root()``; FileNotFoundError naming it and the env variable."""
+    """Path of a file or folder under ``data_root()``; FileNotFoundError naming it."""
     p = data_root().joinpath(*parts)
     if not p.exists():
-        raise FileNotFoundError(f"{p} not found (set {DATA_ENV} to the folder holding the shared datasets)")
+        raise FileNotFoundError(f"{p} not found (the datasets live in {REPO_ROOT / 'data'}; "
+                                f"{DATA_ENV} points elsewhere)")
     return p

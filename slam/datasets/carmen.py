@@ -1,6 +1,6 @@
 """CARMEN log reader (FLASER, ROBOTLASER1, ODOM) and Kümmerle et al. 2009 relations files.
 
-Formats (one message per line, SI units; see ../shared/data/intel_lab/README.md):
+Formats (one message per line, SI units; see data/intel_lab/README.md):
 - ``ODOM x y theta tv rv accel ipc_timestamp ipc_hostname logger_timestamp``
 - ``FLASER n r_1..r_n x y theta odom_x odom_y odom_theta ipc_timestamp ipc_hostname logger_timestamp``
   (no angles in the message: beam k is at -90 deg + k * 180/n deg, or 180/(n-1) for odd n)
