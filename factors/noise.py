@@ -49,6 +49,7 @@ for every z*, with de/dz* = -d log p / dz* / e (factors.beam.BeamMixture.logpdf_
 """
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 
@@ -155,13 +156,28 @@ class _MixtureNoise:
         return self.weight, self.loss
 
     def model(self) -> gtsam.noiseModel.Robust:
-        """The gtsam noise model: Robust(mEstimator.Custom(weight, loss, Block), Diagonal(sigma))."""
+        """The gtsam noise model: Robust(mEstimator.Custom(weight, loss, Block), Diagonal(sigma)).
+
+        The estimator's name is ``model_name(self)``: the class and its constructor arguments, so
+        the model says what it is when printed and factors.io can save it."""
         if self._model is None:
             weight, loss = self._callbacks()
             est = gtsam.noiseModel.mEstimator.Custom.Create(weight, loss, None, None, _BLOCK,
-                                                            type(self).__name__)
+                                                            model_name(self))
             self._model = gtsam.noiseModel.Robust.Create(est, self.base())
         return self._model
+
+    def init_args(self) -> dict:
+        """Constructor keyword arguments (JSON-ready) rebuilding this model: type(self)(**args)."""
+        return {"sigma": self.sigma.tolist(), "scales": self.scales.tolist(),
+                "weights": self.weights.tolist(), "outlier_density": self.outlier_density}
+
+    def __getstate__(self) -> dict:
+        """Pickle / deepcopy state without the cached gtsam model (its Python callbacks do not
+        survive gtsam's serialisation); ``model()`` rebuilds it on demand."""
+        state = self.__dict__.copy()
+        state["_model"] = None
+        return state
 
     # ------------------------------------------------------------------ vectorised densities
     def whitened_norm(self, r) -> np.ndarray:
@@ -313,7 +329,13 @@ class GaussianUniform(ScaleMixture):
 
     @property
     def w_inlier(self) -> float:
+        """Weight w of the Gaussian (inlier) component."""
         return float(self.weights[0])
+
+    def init_args(self) -> dict:
+        """Constructor keyword arguments (JSON-ready) rebuilding this model."""
+        return {"sigma": self.sigma.tolist(), "w_inlier": self.w_inlier,
+                "outlier_density": self.outlier_density}
 
     def _callbacks(self):
         """Closed forms of loss / weight for one Gaussian + uniform (the hot path: called per
@@ -392,6 +414,12 @@ class MaxMixture(_MixtureNoise):
     def __repr__(self) -> str:
         return (f"MaxMixture(sigma={self.sigma.tolist()}, scales={self.scales.tolist()}, "
                 f"weights={self.weights.tolist()})")
+
+
+def model_name(noise) -> str:
+    """``"<class> <JSON constructor arguments>"``: the name our mEstimator.Custom models carry
+    (gtsam prints it; factors.io reads it back, with full float precision)."""
+    return f"{type(noise).__name__} {json.dumps(noise.init_args(), allow_nan=False)}"
 
 
 def robust_model(kind: str, sigma, k: float | None = None, dim: int | None = None):
@@ -526,12 +554,24 @@ class BeamRange:
         return float(max(w, 0.0))
 
     def model(self) -> gtsam.noiseModel.Robust:
+        """Robust(mEstimator.Custom(weight, loss), Isotropic(sigma_hit)): the symmetrised density
+        (the estimator is named ``model_name(self)``)."""
         if self._model is None:
             est = gtsam.noiseModel.mEstimator.Custom.Create(self.weight, self.loss, None, None,
-                                                            _BLOCK, "BeamRange")
+                                                            _BLOCK, model_name(self))
             self._model = gtsam.noiseModel.Robust.Create(
                 est, gtsam.noiseModel.Isotropic.Sigma(1, self.sigma))
         return self._model
+
+    def init_args(self) -> dict:
+        """Constructor keyword arguments (JSON-ready; ``beam`` as BeamMixture.params())."""
+        return {"beam": self.beam.params(), "z": self.z, "z_star": self.z_star, "l_min": self.l_min}
+
+    def __getstate__(self) -> dict:
+        """Pickle / deepcopy state without the cached gtsam model (rebuilt by ``model()``)."""
+        state = self.__dict__.copy()
+        state["_model"] = None
+        return state
 
 
 # ------------------------------------------------------------------------------------------
