@@ -15,6 +15,9 @@ y in [oy + i res, oy + (i+1) res), where (ox, oy) = ``origin`` is the lower-left
   caster, the distance recomputed exactly (optional; open3d is imported only then).
 - :func:`raycast` / :func:`expected_ranges` — (poses, beam angles) -> (N, B) expected ranges.
 - :class:`ExpectedRangeTable` — precomputed z* over (x, y, theta bins) for all free cells.
+- :func:`cast_cones` / :func:`expected_cone_ranges` — the sonar's z*: the range of the nearest
+  occupied point inside a cone (exact, see :func:`cast_cones`), with the incidence angle of the
+  cone's axis on the surface there.
 - :func:`cast_ray_reference` — brute-force reference for one ray: exact ray/box intersection
   with every occupied cell (for tests).
 """
@@ -438,6 +441,171 @@ def cast_ray_reference(grid, x: float, y: float, theta: float, range_max: float)
 
 
 # --------------------------------------------------------------------------------------------
+# cones (sonar): the nearest occupied point inside the opening angle
+# --------------------------------------------------------------------------------------------
+_CONE_CACHE: dict = {}
+
+
+def _boundary_cells(g: GridView):
+    """Occupied cells with a free (or off-map) 4-neighbour: (lower-left corners (M, 2) in world
+    units, a cKDTree of their centres), cached per occupancy content."""
+    import hashlib
+    occ = g.occupied
+    key = (occ.shape, g.resolution, g.origin, hashlib.blake2b(np.packbits(occ), digest_size=16).digest())
+    hit = _CONE_CACHE.get(key)
+    if hit is None:
+        from scipy.ndimage import gaussian_filter
+        from scipy.spatial import cKDTree
+        pad = np.zeros((occ.shape[0] + 2, occ.shape[1] + 2), bool)
+        pad[1:-1, 1:-1] = occ
+        inner = pad[:-2, 1:-1] & pad[2:, 1:-1] & pad[1:-1, :-2] & pad[1:-1, 2:]
+        ii, jj = np.nonzero(occ & ~inner)
+        res = g.resolution
+        lo = np.c_[g.origin[0] + jj * res, g.origin[1] + ii * res]
+        tree = cKDTree(lo + 0.5 * res) if lo.size else None
+        # surface normals: minus the gradient of the occupancy blurred over 1.5 cells
+        # (per cell; axis 0 = rows = y), pointing from occupied into free space
+        f = occ.astype(float)
+        nx = -gaussian_filter(f, 1.5, order=(0, 1), mode="nearest")
+        ny = -gaussian_filter(f, 1.5, order=(1, 0), mode="nearest")
+        hit = (lo, tree, nx, ny)
+        if len(_CONE_CACHE) >= 4:
+            _CONE_CACHE.pop(next(iter(_CONE_CACHE)))
+        _CONE_CACHE[key] = hit
+    return hit
+
+
+def cast_cones(grid, x, y, theta, opening: float, range_max: float, *,
+               return_incidence: bool = False, chunk: int = 4096):
+    """Expected range of a sonar at (x, y) with axis theta (broadcast) and full opening angle
+    ``opening`` (< pi): the distance to the nearest occupied point inside the cone
+    |bearing - theta| <= opening / 2, clipped at ``range_max`` (Thrun et al. sec. 6.3: a sonar
+    measures the nearest obstacle within its cone).
+
+    Exact, not a fan of rays: the nearest point of the union of occupied cells inside the
+    (convex) cone lies either on one of the cone's two edge rays (cast exactly with
+    :func:`cast_rays`) or is a cell's own nearest point to the apex (the box point clamp(apex))
+    lying inside the cone: the distance to a box is convex, so its minimum over box ∩ cone is
+    the unconstrained one unless that falls outside the cone, and then it lies on an edge ray.
+    Only cells on the boundary of the occupied region can hold it, and only those within the
+    edge/axis rays' range bound are tested (a k-d tree ball query per cone). An apex inside an
+    occupied cell has range 0.
+
+    ``return_incidence=True`` also returns the incidence angle in [0, pi/2] between the cone's
+    axis and the surface normal at that nearest point (the normal = minus the gradient of the
+    occupancy blurred over 1.5 cells, read in the free cell in front of the point); NaN where
+    nothing lies within range_max or the apex is inside an obstacle.
+    """
+    g = as_grid(grid)
+    R = positive_scalar("range_max", range_max)
+    half = 0.5 * positive_scalar("opening", opening)
+    if half >= 0.5 * np.pi:
+        raise ValueError(f"opening: must be below pi (a convex cone), got {opening}")
+    x = as_finite("x", x)
+    y = as_finite("y", y)
+    theta = as_finite("theta", theta)
+    try:
+        x, y, theta = np.broadcast_arrays(x, y, theta)
+    except ValueError:
+        raise ValueError(f"x, y, theta: shapes {x.shape}, {y.shape}, {theta.shape} do not broadcast") from None
+    shape = x.shape
+    x, y, theta = x.ravel(), y.ravel(), theta.ravel()
+    z = np.empty(x.size)
+    inc = np.empty(x.size)
+    if int(chunk) < 1:
+        raise ValueError(f"chunk: must be >= 1, got {chunk!r}")
+    for lo in range(0, x.size, int(chunk)):
+        sl = slice(lo, min(lo + int(chunk), x.size))
+        z[sl], inc[sl] = _cones(g, x[sl], y[sl], theta[sl], half, R, return_incidence)
+    z = z.reshape(shape)
+    return (z, inc.reshape(shape)) if return_incidence else z
+
+
+def _cones(g: GridView, x, y, th, half, R, want_incidence):
+    """:func:`cast_cones` for one chunk of flat cones: (ranges, incidence or NaN)."""
+    n = x.size
+    lo, tree, nx, ny = _boundary_cells(g)
+    res = g.resolution
+    # edge rays and the axis: exact casts, their minimum bounds the cone's range
+    rays = cast_rays(g, x[:, None], y[:, None], th[:, None] + np.array([-half, 0.0, half]), R)
+    k = rays.argmin(axis=1)
+    best = rays[np.arange(n), k]
+    hx = x + best * np.cos(th + (k - 1) * half)   # nearest point found so far
+    hy = y + best * np.sin(th + (k - 1) * half)
+    if tree is not None:
+        live = np.flatnonzero(best > 0)
+        # boundary cells whose box can lie within the bound: centre within best + res / sqrt 2
+        lists = tree.query_ball_point(np.c_[x[live], y[live]], best[live] + 0.7072 * res,
+                                      return_sorted=False)
+        lens = np.fromiter(map(len, lists), np.int64, live.size)
+        if lens.sum():
+            from itertools import chain
+            cell = np.fromiter(chain.from_iterable(lists), np.int64, int(lens.sum()))
+            cone = np.repeat(live, lens)
+            ax, ay = x[cone], y[cone]
+            qx = np.clip(ax, lo[cell, 0], lo[cell, 0] + res)   # the box's nearest point
+            qy = np.clip(ay, lo[cell, 1], lo[cell, 1] + res)
+            ux, uy = qx - ax, qy - ay
+            d = np.hypot(ux, uy)
+            c, s = np.cos(th[cone]), np.sin(th[cone])
+            inside = (ux * c + uy * s >= d * np.cos(half)) & (d < best[cone])
+            if inside.any():
+                cone, d, qx, qy = cone[inside], d[inside], qx[inside], qy[inside]
+                order = np.lexsort((d, cone))              # per cone, the nearest first
+                cone, d, qx, qy = cone[order], d[order], qx[order], qy[order]
+                first = np.r_[True, cone[1:] != cone[:-1]]
+                w = cone[first]
+                best[w], hx[w], hy[w] = d[first], qx[first], qy[first]
+    z = np.minimum(best, R)
+    inc = np.full(n, np.nan)
+    if want_incidence:
+        got = (best > 0) & (best < R)
+        if got.any():
+            inc[got] = _incidence(g, nx, ny, x[got], y[got], th[got], hx[got], hy[got], best[got])
+    return z, inc
+
+
+def _incidence(g: GridView, nx, ny, x, y, th, hx, hy, d):
+    """Angle between the cone axis and the surface normal at the hit (hx, hy), the normal read
+    half a cell in front of the hit along the line of sight (in free space); where that cell
+    has no gradient the line of sight itself stands for the normal."""
+    res = g.resolution
+    H, W = g.occupied.shape
+    ux, uy = (hx - x) / d, (hy - y) / d
+    j = np.clip(np.floor((hx - 0.5 * res * ux - g.origin[0]) / res).astype(np.int64), 0, W - 1)
+    i = np.clip(np.floor((hy - 0.5 * res * uy - g.origin[1]) / res).astype(np.int64), 0, H - 1)
+    mx, my = nx[i, j], ny[i, j]
+    norm = np.hypot(mx, my)
+    ok = norm > 1e-9
+    mx = np.where(ok, mx / np.where(ok, norm, 1.0), -ux)
+    my = np.where(ok, my / np.where(ok, norm, 1.0), -uy)
+    cos_inc = np.abs(mx * np.cos(th) + my * np.sin(th))
+    return np.arccos(np.clip(cos_inc, 0.0, 1.0))
+
+
+def expected_cone_ranges(grid, poses, angles, opening: float, range_max: float, *,
+                         sensor_offsets=None, return_incidence: bool = False):
+    """Cone ranges (N, K) for poses (N, 3) and K sonars with axes ``angles`` (K,) in the body
+    frame, mounted at ``sensor_offsets`` (K, 2) = body-frame (x, y) of each sonar (default: the
+    robot's origin); see :func:`cast_cones`."""
+    poses = as_finite("poses", poses, ndim=2)
+    if poses.shape[1] != 3:
+        raise ValueError(f"poses: expected (N, 3) rows of (x, y, theta), got {poses.shape}")
+    angles = as_finite("angles", angles, ndim=1, nonempty=True)
+    if sensor_offsets is None:
+        off = np.zeros((angles.size, 2))
+    else:
+        off = as_finite("sensor_offsets", sensor_offsets, ndim=2)
+        if off.shape != (angles.size, 2):
+            raise ValueError(f"sensor_offsets: expected ({angles.size}, 2), got {off.shape}")
+    c, s = np.cos(poses[:, 2:3]), np.sin(poses[:, 2:3])
+    x = poses[:, 0:1] + c * off[:, 0] - s * off[:, 1]
+    y = poses[:, 1:2] + s * off[:, 0] + c * off[:, 1]
+    return cast_cones(grid, x, y, poses[:, 2:3] + angles, opening, range_max,
+                      return_incidence=return_incidence)
+
+
+# --------------------------------------------------------------------------------------------
 class ExpectedRangeTable:
     """Precomputed expected ranges over (free cell, theta bin) — the lookup table that makes the
     beam model affordable for many particles / poses (Thrun et al. sec. 6.3.4 / 6.3.5).
@@ -554,4 +722,4 @@ class ExpectedRangeTable:
 
 
 __all__ = ["GridView", "as_grid", "cast_rays", "expected_ranges", "raycast",
-           "cast_ray_reference", "ExpectedRangeTable"]
+           "cast_ray_reference", "ExpectedRangeTable", "cast_cones", "expected_cone_ranges"]
