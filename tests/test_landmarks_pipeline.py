@@ -115,7 +115,7 @@ def test_cli_on_a_victoria_style_file(tmp_path, capsys):
         lines.append(f"LANDMARK {i} {n + j} {r * np.cos(b):.9g} {r * np.sin(b):.9g} 0.01 0 0.01")
     p.write_text("\n".join(lines) + "\n")
     traj, lms, png = tmp_path / "t.txt", tmp_path / "l.txt", tmp_path / "p.png"
-    rc = main(["landmarks", "--dataset", str(p), "--noise", "cauchy", "--json", "--trajectory", str(traj),
+    rc = main(["landmarks", "--dataset", str(p), "--noise", "cauchy", "--json", "--trajectory", str(traj), "--format", "plain",
                "--landmarks", str(lms), "--plot", str(png)])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)

@@ -106,11 +106,11 @@ def test_cli_json_trajectory_and_map(shared_data, tmp_path, capsys):
                 "rot_err_mean_deg", "rot_err_std_deg", "seconds"):
         assert key in out
     assert out["scans"] == 400 and out["relations"] > 0 and out["trans_err_mean_m"] < 0.05
-    lines = traj.read_text().splitlines()
+    lines = [ln for ln in traj.read_text().splitlines() if not ln.startswith("#")]
     assert len(lines) == 400
     stamps = read_carmen(log, max_scans=400).stamps()
     assert [ln.split()[0] for ln in lines] == stamps          # exactly as in the log
-    assert all(len(ln.split()) == 4 for ln in lines)
+    assert all(len(ln.split()) == 8 for ln in lines)           # TUM: timestamp x y z qx qy qz qw
     for ext in ("pgm", "yaml", "png"):
         assert (tmp_path / f"map.{ext}").stat().st_size > 0
 

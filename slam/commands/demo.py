@@ -27,10 +27,15 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from slam.commands._common import check_output_dir
+
+    check_output_dir(args.out, "--out")
+    chosen = [(t, f) for t, f in SECTIONS if not args.only or args.only.lower() in t.lower()]
+    if not chosen:
+        raise ValueError(f"--only {args.only!r}: no section title contains it (titles: "
+                         + "; ".join(t for t, _ in SECTIONS) + ")")
     args.out.mkdir(parents=True, exist_ok=True)
-    for title, target in SECTIONS:
-        if args.only and args.only.lower() not in title.lower():
-            continue
+    for title, target in chosen:
         module, func = target.split(":")
         print(f"\n=== {title}")
         t0 = time.perf_counter()

@@ -8,12 +8,15 @@ from pathlib import Path
 
 import numpy as np
 
+from slam.commands._common import add_progress_arg, add_trajectory_args, check_outputs, write_trajectory_arg
+from slam.commands._validity import check_landmark_args, check_landmark_log
+
 
 def register(sub) -> None:
     p = sub.add_parser("landmarks", help="landmark SLAM with triangulation initialisation (range / bearing / range-bearing)")
     p.add_argument("--dataset", default="plaza2",
                    help="plaza1 | plaza2 | mrclam7 | victoria | PATH (PlazaN_.mat or folder, MR.CLAM folder, victoria-style .txt)")
-    p.add_argument("--robot", type=int, default=1, help="MR.CLAM robot number (1-5)")
+    p.add_argument("--robot", type=int, default=None, help="MR.CLAM robot number (1-5, default 1)")
     p.add_argument("--sensor", choices=("range", "bearing", "range-bearing"), default=None,
                    help="measurements to use (default: range for Plaza, range-bearing otherwise)")
     p.add_argument("--noise", choices=("gaussian", "huber", "cauchy", "mixture", "mixture-adaptive"),
@@ -22,18 +25,19 @@ def register(sub) -> None:
     p.add_argument("--incremental", action="store_true", help="iSAM2 over the log instead of batch smoothing")
     p.add_argument("--json", action="store_true", help="print one JSON object with the results")
     p.add_argument("--plot", type=Path, default=None, help="PNG: estimate, ground truth, landmarks with covariance ellipses")
-    p.add_argument("--trajectory", type=Path, default=None, help="write 'timestamp x y theta' per pose")
+    add_trajectory_args(p)
     p.add_argument("--landmarks", type=Path, default=None, help="write 'id x y' per landmark")
-    p.add_argument("--progress", action="store_true", help="progress bar on stderr")
+    add_progress_arg(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from slam.landmarks import evaluate, load_dataset, plot_result, run_landmark_slam, suggested_config
-    if args.robot < 1:
-        raise ValueError(f"--robot: must be >= 1, got {args.robot}")
-    log = load_dataset(args.dataset, robot=args.robot)
+    check_landmark_args(args)
+    check_outputs(args, plot="--plot", landmarks="--landmarks")
+    log = load_dataset(args.dataset, robot=args.robot or 1)
     sensor = args.sensor or ("range" if log.name.startswith("plaza") else "range-bearing")
+    flags = check_landmark_log(log, sensor)
     if args.noise is None:
         args.noise = ("mixture-adaptive" if log.name.startswith("plaza") else
                       "cauchy" if log.name.startswith("mrclam") else "gaussian")
@@ -46,10 +50,7 @@ def run(args: argparse.Namespace) -> int:
     if log.name == "victoria":
         from slam.datasets.victoria import gtsam_graph_error
         extra["gtsam_graph_error"] = gtsam_graph_error(log, res.poses, res.landmarks)
-    if args.trajectory:
-        args.trajectory.parent.mkdir(parents=True, exist_ok=True)
-        np.savetxt(args.trajectory, np.column_stack([res.times, res.poses]), fmt="%.9g",
-                   header="timestamp x y theta")
+    write_trajectory_arg(args, res.times, np.asarray(res.poses).reshape(-1, 3))
     if args.landmarks:
         args.landmarks.parent.mkdir(parents=True, exist_ok=True)
         ids = sorted(res.landmarks)
@@ -62,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     out = {
         "dataset": log.name, "sensor": sensor, "noise": args.noise, "incremental": args.incremental,
         "poses": int(len(res.poses)), "landmarks": int(len(res.landmarks)),
-        "uninitialised_landmarks": res.uninitialised,
+        "uninitialised_landmarks": res.uninitialised, **flags,
         **ev, **extra,
         "seconds": res.seconds, "iterations": res.iterations, "final_error": res.final_error,
         "factors": res.factors, "timings": res.timings,

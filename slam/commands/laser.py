@@ -6,6 +6,9 @@ import json
 import sys
 from pathlib import Path
 
+from slam.commands._common import (add_progress_arg, add_trajectory_args, check_input_file, check_outputs,
+                                   reading, write_trajectory_arg)
+
 
 def register(sub) -> None:
     p = sub.add_parser("laser", help="2D laser SLAM on a CARMEN log (FLASER / ROBOTLASER1 / ODOM)")
@@ -15,13 +18,12 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object with the results")
     p.add_argument("--map", dest="map_prefix", type=Path, default=None,
                    help="write the occupancy map as PREFIX.pgm/.yaml/.png")
-    p.add_argument("--trajectory", type=Path, default=None,
-                   help="write 'timestamp x y theta' of every scan")
+    add_trajectory_args(p)
     p.add_argument("--max-scans", type=int, default=None, help="use only the first N laser scans")
     p.add_argument("--odometry", choices=("flaser", "odom"), default="flaser",
                    help="odometry source: the laser lines' pose fields (raw logs) or the ODOM lines "
                         "(corrected logs, whose laser poses are already corrected)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    add_progress_arg(p)
     p.set_defaults(func=run)
 
 
@@ -34,10 +36,13 @@ def run(args: argparse.Namespace) -> int:
 
     if args.max_scans is not None and args.max_scans < 1:
         raise ValueError(f"--max-scans: must be >= 1, got {args.max_scans}")
-    log = read_carmen(args.log, max_scans=args.max_scans)
+    check_outputs(args, map_prefix="--map")
+    check_input_file(args.relations, "--relations")
+    with reading(args.log, "--log"):
+        log = read_carmen(args.log, max_scans=args.max_scans)
     if not log.scans:
         raise ValueError(f"{args.log}: no FLASER / ROBOTLASER1 line")
-    cfg = LaserConfig(progress=not args.no_progress, odometry=args.odometry)
+    cfg = LaserConfig(progress=args.progress, odometry=args.odometry)
     odo = None
     if args.odometry == "odom":
         odo = odometry_at_scans(log.scans, np.array([o.time for o in log.odometry]),
@@ -47,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
            "loop_closures": res.accepted_closures, "loop_closure_candidates": len(res.loop_closures),
            "optimize_iterations": res.optimize_iterations, "seconds": round(res.seconds, 3)}
     if args.relations is not None:
-        rel = read_relations(args.relations)
+        with reading(args.relations, "--relations"):
+            rel = read_relations(args.relations)
         if args.max_scans is not None:
             rel = rel.within(res.stamps)
         e = relations_error((res.stamps, res.poses), rel)
@@ -57,14 +63,10 @@ def run(args: argparse.Namespace) -> int:
                    odometry_trans_err_mean_m=o["trans_mean_m"], odometry_rot_err_mean_deg=o["rot_mean_deg"])
     else:
         out.update(trans_err_mean_m=None, trans_err_std_m=None, rot_err_mean_deg=None, rot_err_std_deg=None)
-    if args.trajectory is not None:
-        args.trajectory.parent.mkdir(parents=True, exist_ok=True)
-        with open(args.trajectory, "w") as f:
-            for s, p in zip(res.stamps, res.poses):
-                f.write(f"{s} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f}\n")
+    if write_trajectory_arg(args, res.stamps, np.asarray(res.poses).reshape(-1, 3)):
         out["trajectory"] = str(args.trajectory)
     if args.map_prefix is not None:
-        grid = build_map(res, log.scans, cfg.map_resolution, progress=not args.no_progress)
+        grid = build_map(res, log.scans, cfg.map_resolution, progress=args.progress)
         files = grid.save(args.map_prefix)
         out["map"] = {k: str(v) for k, v in files.items()}
     if args.json:

@@ -13,6 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from slam.commands._common import (add_progress_arg, add_trajectory_args, check_input_file, check_output_dir,
+                                   check_outputs, native_stdout_to_stderr, quiet_open3d, write_trajectory_arg)
+from slam.commands._validity import check_frames
+
 
 def register(sub) -> None:
     p = sub.add_parser("lidar", help="3D LiDAR: pair alignment, simulated loop, or a folder of clouds",
@@ -32,6 +36,8 @@ def register(sub) -> None:
                    help="simulation: drop points below sensor-frame height Z (e.g. -1.5)")
     p.add_argument("--fast", action="store_true",
                    help="kiss-icp front end at voxel 1.5 m (its default: max_range / 100 = 1.0 m)")
+    add_trajectory_args(p)  # timestamps: the frame number (the clouds carry no clock)
+    add_progress_arg(p)
     p.set_defaults(func=run)
 
 
@@ -98,19 +104,35 @@ def _plot_trajectories(path: Path, gt, result) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output_dir(args.out, "--out")
+    check_outputs(args)
+    for path, flag in zip((*(args.pair or ()), args.reference), ("--pair", "--pair", "--reference")):
+        check_input_file(path, flag)
+    quiet_open3d()
+    with native_stdout_to_stderr():  # open3d / kiss-icp native output never mixes into the results
+        out = _run(args)
+    if args.json:
+        print(json.dumps(out))
+    elif args.pair:
+        print("T_target_source =")
+        for row in out["T_target_source"]:
+            print("  " + " ".join(f"{x: .6f}" for x in row))
+        print(f"{out['iterations']} iterations, inlier fraction {out['inlier_fraction']:.3f}, "
+              f"{out['seconds']:.3f} s")
+        if out["t_err_m"] is not None:
+            print(f"vs reference: t_err {out['t_err_m'] * 100:.2f} cm, r_err {out['r_err_deg']:.4f} deg")
+    else:
+        for k, v in out.items():
+            print(f"{k:>22}: {v:.4f}" if isinstance(v, float) else f"{k:>22}: {v}")
+    return 0
+
+
+def _run(args: argparse.Namespace) -> dict:
     if args.pair:
         out = _pair(args)
-        if args.json:
-            print(json.dumps(out))
-        else:
-            print("T_target_source =")
-            for row in out["T_target_source"]:
-                print("  " + " ".join(f"{x: .6f}" for x in row))
-            print(f"{out['iterations']} iterations, inlier fraction {out['inlier_fraction']:.3f}, "
-                  f"{out['seconds']:.3f} s")
-            if out["t_err_m"] is not None:
-                print(f"vs reference: t_err {out['t_err_m'] * 100:.2f} cm, r_err {out['r_err_deg']:.4f} deg")
-        return 0
+        if args.trajectory is not None:
+            raise ValueError("--trajectory: --pair gives one relative pose, not a trajectory")
+        return out
 
     from slam import lidar3d
 
@@ -118,9 +140,10 @@ def run(args: argparse.Namespace) -> int:
     if args.simulate:
         from slam.datasets.simulated3d import simulate_sequence
 
-        seq = simulate_sequence(seed=args.seed, n_frames=args.max_frames, crop_floor=args.crop_floor)
+        seq = simulate_sequence(seed=args.seed, n_frames=args.max_frames, crop_floor=args.crop_floor,
+                                progress=args.progress)
         t_pipe = time.perf_counter()
-        result = lidar3d.run_pipeline(seq.frames, _config(args), out_dir=args.out)
+        result = lidar3d.run_pipeline(seq.frames, _config(args), out_dir=args.out, progress=args.progress)
         t_pipe = time.perf_counter() - t_pipe
         plot = _plot_trajectories(args.out / "lidar3d_simulated.png", seq.poses, result)
         out = {"frames": len(seq.frames), "pipeline_seconds": t_pipe,
@@ -134,18 +157,16 @@ def run(args: argparse.Namespace) -> int:
 
         reader = FolderReader(args.frames)
         frames = [reader[i] for i in range(min(len(reader), args.max_frames or len(reader)))]
-        result = lidar3d.run_pipeline(frames, _config(args), out_dir=args.out)
+        check_frames(frames, _config(args), reader.files)
+        result = lidar3d.run_pipeline(frames, _config(args), out_dir=args.out, progress=args.progress)
         out = {"frames": len(frames), "keyframes": len(result.keyframes),
                "loop_closures": len(result.loops), "seconds": time.perf_counter() - t0,
                "map": str(result.map_path)}
     out["poses"] = str(_write_poses(args.out / "lidar3d_poses.txt", result.poses))
     out["frames_per_second"] = out["frames"] / out["seconds"]
-    if args.json:
-        print(json.dumps(out))
-    else:
-        for k, v in out.items():
-            print(f"{k:>22}: {v:.4f}" if isinstance(v, float) else f"{k:>22}: {v}")
-    return 0
+    if write_trajectory_arg(args, np.arange(len(result.poses), dtype=float), result.poses):
+        out["trajectory"] = str(args.trajectory)
+    return out
 
 
 def demo(out_dir: Path) -> None:
