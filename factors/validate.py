@@ -37,8 +37,9 @@ def positive_scalar(name: str, x) -> float:
 
 
 def same_length(**arrays) -> int:
-    """Raise ValueError if the named arrays differ in length; return the common length."""
-    lengths = {k: len(np.atleast_1d(v)) for k, v in arrays.items()}
+    """Raise ValueError if the named arrays differ in length; return the common length.
+    A list / tuple counts its items (a list of scans of different sizes is valid)."""
+    lengths = {k: len(v) if isinstance(v, (list, tuple)) else len(np.atleast_1d(v)) for k, v in arrays.items()}
     if len(set(lengths.values())) > 1:
         raise ValueError("mismatched lengths: " + ", ".join(f"{k}={n}" for k, n in lengths.items()))
     return next(iter(lengths.values()))

@@ -103,6 +103,24 @@ def test_from_scans_autosizes():
     assert g.occupied().sum() > 100
 
 
+def test_scans_of_different_sizes_integrate_like_one_by_one():
+    """A ROBOTLASER1 log mixes 180- and 181-beam scans: a list of ragged scans is valid input."""
+    world = room_world(2)
+    sim = simulate_laser(2, world=world, n_beams=181, range_max=6.0, step=1.0)
+    n = len(sim.poses)
+    ranges = [sim.ranges[k] if k % 2 else sim.ranges[k][:-1] for k in range(n)]
+    angles = [sim.angles if k % 2 else sim.angles[:-1] for k in range(n)]
+    g = OccupancyGrid(world.resolution, world.origin, world.occupied.shape)
+    g.integrate(sim.poses, ranges, angles, sim.range_max, progress=False)
+    ref = OccupancyGrid(world.resolution, world.origin, world.occupied.shape)
+    for p, r, a in zip(sim.poses, ranges, angles):
+        ref.update(p, r, a, sim.range_max)
+    np.testing.assert_array_equal(g.log_odds, ref.log_odds)
+    assert g.occupied().sum() > 100
+    with pytest.raises(ValueError, match=r"mismatched lengths: scans\[1\]=180, angles\[1\]=181"):
+        g.integrate(sim.poses[:2], [ranges[0], ranges[0]], angles[:2], sim.range_max, progress=False)
+
+
 def test_bad_inputs_raise(tmp_path):
     g = OccupancyGrid(0.1, (0.0, 0.0), (10, 10))
     with pytest.raises(ValueError, match="ranges"):
