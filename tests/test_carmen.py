@@ -76,12 +76,52 @@ def test_compressed_and_plain_files_read_the_same(tmp_path):
     "ODOM 1 2 3 0 0 0\n",                                              # no timestamp
     "ODOM 1 2 inf 0 0 0 5.0 h 5.0\n",                                  # non-finite
     "ROBOTLASER1 0 -1.57 3.14 1.57 81.9 0.01 0 5 1 2\n",               # truncated
+    RL1_LINE.replace(" 0 3 1.0 2.0 3.0 0 ", " 0 3 1.0 2.0 3.0 -2 "),  # negative remission count
+    RL1_LINE.replace(" 0 3 1.0 2.0 3.0 0 ", " 0 3 1.0 2.0 3.0 x "),   # bad remission count
+    RL1_LINE.replace(" 0 3 1.0 2.0 3.0 0 ", " 0 3 1.0 2.0 3.0 5 1 "), # remissions missing
+    RL1_LINE.replace(" 0 3 1.0 2.0 3.0 0 ", " 0 0 0 "),                # no beams
+    RL1_LINE.replace("3.1415926 1.5707963", "0.0 1.5707963"),          # field of view 0
+    RL1_LINE.replace("3.1415926 1.5707963", "3.1415926 -0.01"),        # negative resolution
+    RL1_LINE.replace("3.1415926 1.5707963", "3.1415926 2.5"),          # 3 beams span more than the fov
+    RL1_LINE.replace("1.5707963 81.9", "1.5707963 0.0"),               # maximum range 0
+    RL1_LINE.replace("-1.5707963", "nan"),                             # start angle NaN
 ])
 def test_bad_line_names_file_and_line(tmp_path, bad):
     p = tmp_path / "bad.clf"
     p.write_text(ODOM_LINE + FLASER_LINE + bad)
     with pytest.raises(CarmenFormatError, match=r"bad\.clf:3:"):
         read_carmen(p)
+
+
+def test_robotlaser1_fr_clinic_per_line_geometry(shared_data):
+    """fr-clinic: ROBOTLASER1 only, beam count 180/181 and start angle changing from line to line."""
+    path = shared_data("fr_clinic", "fr-clinic_robotlaser.clf.bz2")
+    log = read_carmen(path)
+    assert len(log.scans) == 6917 and len(log.odometry) == 0
+    sizes = np.array([s.ranges.size for s in log.scans])
+    assert set(sizes.tolist()) == {180, 181} and (sizes == 181).sum() == 1748
+    starts = {round(float(s.angles[0]), 6) for s in log.scans}
+    assert starts == {-1.570796, -1.566433, -1.56207, -1.557706}
+    for s in log.scans[:300]:
+        assert s.kind == "ROBOTLASER1" and s.max_range == 81.9 and s.angles.size == s.ranges.size
+        np.testing.assert_allclose(np.diff(s.angles), np.radians(1.0), atol=1e-6)
+        assert abs(s.fov - np.pi) < 1e-6 and abs(s.angular_resolution - np.radians(1.0)) < 1e-6
+        assert s.angles[-1] <= s.angles[0] + s.fov + 1e-9
+    # the first line (181 beams, -90..90 deg) exactly as written
+    first = log.scans[0]
+    assert first.line == 1 and first.stamp == "1232658478.161285" and first.ranges.size == 181
+    np.testing.assert_allclose(first.angles[[0, -1]], [-1.570796, -1.570796 + 180 * 0.017453])
+    np.testing.assert_allclose(first.pose, [0.22, 0.0, 0.0])
+
+
+def test_scans_of_different_sizes_flow_through_laser_slam_and_map(shared_data):
+    from slam.laser2d import LaserConfig, build_map, run_laser_slam
+    log = read_carmen(shared_data("fr_clinic", "fr-clinic_robotlaser.clf.bz2"), max_scans=40)
+    assert len({s.ranges.size for s in log.scans}) == 2
+    res = run_laser_slam(log.scans, LaserConfig(progress=False))
+    assert res.poses.shape == (40, 3) and np.isfinite(res.poses).all()
+    grid = build_map(res, log.scans, 0.1, progress=False)
+    assert grid.occupied().sum() > 100
 
 
 def test_bad_relations_and_missing_file(tmp_path):

@@ -7,6 +7,9 @@ Formats (one message per line, SI units; see data/intel_lab/README.md):
 - ``ROBOTLASER1 laser_type start_angle fov angular_res max_range accuracy remission_mode
   n r_1..r_n n_rem rem_1..rem_m laser_x laser_y laser_theta robot_x robot_y robot_theta
   tv rv forward_safety_dist side_safety_dist turn_axis ipc_timestamp ipc_hostname logger_timestamp``
+  (every line carries its own beam count, start angle, field of view, resolution and maximum
+  range: fr-clinic mixes 180- and 181-beam lines; each LaserScan keeps its own angles, and
+  nothing downstream may stack scans into one array)
 Files ending in ``.bz2`` / ``.gz`` are decompressed transparently. Timestamps keep the exact
 string of the log (``stamp``) next to its float value, so that results can be written back
 and matched against relations without rounding.
@@ -37,6 +40,8 @@ class LaserScan:
     odom: np.ndarray           # (3,) odometry pose of the robot as logged
     kind: str = "FLASER"
     line: int = 0              # 1-based line number in the file
+    fov: float = FLASER_FOV    # field of view of the laser (rad), from the line (ROBOTLASER1)
+    angular_resolution: float = np.nan   # angle between beams (rad); FLASER: fov / n or fov / (n - 1)
 
 
 @dataclass
@@ -113,44 +118,60 @@ def _parse_flaser(tok: list[str], max_range: float, lineno: int) -> LaserScan:
     poses = _floats(tok[2 + n:2 + n + 6], "FLASER pose")
     stamp = tok[2 + n + 6]
     t = _floats([stamp], "FLASER ipc_timestamp")[0]
-    return LaserScan(stamp=stamp, time=float(t), ranges=ranges, angles=flaser_angles(n),
-                     max_range=max_range, pose=poses[:3], odom=poses[3:6], kind="FLASER", line=lineno)
+    angles = flaser_angles(n)
+    return LaserScan(stamp=stamp, time=float(t), ranges=ranges, angles=angles, max_range=max_range,
+                     pose=poses[:3], odom=poses[3:6], kind="FLASER", line=lineno,
+                     angular_resolution=float(angles[1] - angles[0]) if n > 1 else FLASER_FOV)
 
 
 def _parse_robotlaser1(tok: list[str], lineno: int) -> LaserScan:
+    """One ROBOTLASER1 line: the laser's own start angle, field of view, angular resolution,
+    maximum range and beam count (all may change from line to line); beam k at start + k res."""
     if len(tok) < 9:
-        raise ValueError("ROBOTLASER1: too few fields")
-    hdr = _floats(tok[2:7], "ROBOTLASER1 header")
-    start, fov, res, max_range, _acc = hdr
-    try:
-        n = int(tok[8])
-    except ValueError:
-        raise ValueError(f"ROBOTLASER1: beam count {tok[8]!r} is not an integer") from None
-    if n <= 0:
-        raise ValueError(f"ROBOTLASER1: beam count must be > 0, got {n}")
+        raise ValueError(f"ROBOTLASER1: too few fields ({len(tok)}) for the header")
+    start, fov, res, max_range, _acc = _floats(tok[2:7], "ROBOTLASER1 header")
+    if abs(start) > 2 * np.pi:
+        raise ValueError(f"ROBOTLASER1: start_angle {start} rad is outside [-2 pi, 2 pi]")
+    if not 0 < fov <= 2 * np.pi + 1e-6:
+        raise ValueError(f"ROBOTLASER1: field_of_view must be in (0, 2 pi] rad, got {fov}")
+    if res <= 0:
+        raise ValueError(f"ROBOTLASER1: angular_resolution must be > 0, got {res}")
+    if max_range <= 0:
+        raise ValueError(f"ROBOTLASER1: maximum_range must be > 0, got {max_range}")
+    n = _count(tok[8], "beam count (num_readings)", positive=True)
+    if (n - 1) * res > fov + 0.5 * res:
+        raise ValueError(f"ROBOTLASER1: {n} beams at {res} rad span {(n - 1) * res:.6f} rad, more than "
+                         f"the field of view {fov}")
     i = 9
     if len(tok) < i + n + 1:
-        raise ValueError(f"ROBOTLASER1: expected {n} ranges, line too short")
+        raise ValueError(f"ROBOTLASER1: expected {n} ranges and a remission count, line has {len(tok)} fields")
     ranges = _floats(tok[i:i + n], "ROBOTLASER1 ranges")
     if (ranges < 0).any():
         raise ValueError(f"ROBOTLASER1 ranges: negative range {ranges[ranges < 0][0]}")
     i += n
-    try:
-        n_rem = int(tok[i])
-    except ValueError:
-        raise ValueError(f"ROBOTLASER1: remission count {tok[i]!r} is not an integer") from None
+    n_rem = _count(tok[i], "remission count", positive=False)
     i += 1 + n_rem
     if len(tok) < i + 11 + 3:
-        raise ValueError("ROBOTLASER1: line too short for poses and timestamps")
+        raise ValueError(f"ROBOTLASER1: line too short for {n_rem} remissions, poses and timestamps "
+                         f"({len(tok)} fields, need {i + 14})")
     poses = _floats(tok[i:i + 6], "ROBOTLASER1 poses")
     i += 11
     stamp = tok[i]
     t = _floats([stamp], "ROBOTLASER1 ipc_timestamp")[0]
-    if max_range <= 0:
-        raise ValueError(f"ROBOTLASER1: maximum_range must be > 0, got {max_range}")
     angles = start + res * np.arange(n)
     return LaserScan(stamp=stamp, time=float(t), ranges=ranges, angles=angles, max_range=float(max_range),
-                     pose=poses[:3], odom=poses[3:6], kind="ROBOTLASER1", line=lineno)
+                     pose=poses[:3], odom=poses[3:6], kind="ROBOTLASER1", line=lineno, fov=float(fov),
+                     angular_resolution=float(res))
+
+
+def _count(token: str, what: str, positive: bool) -> int:
+    try:
+        n = int(token)
+    except ValueError:
+        raise ValueError(f"ROBOTLASER1: {what} {token!r} is not an integer") from None
+    if n < (1 if positive else 0):
+        raise ValueError(f"ROBOTLASER1: {what} must be {'> 0' if positive else '>= 0'}, got {n}")
+    return n
 
 
 def _parse_odom(tok: list[str], lineno: int) -> Odometry:
