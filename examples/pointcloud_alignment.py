@@ -3,7 +3,7 @@
 Data: data/lidar3d_hdl32_pair (koide3/fast_gicp's test pair; relative.txt is
 fast_gicp's reference T_target_source, itself a registration result, not ground truth).
 The target cloud becomes a point-to-plane distance field (factors.fields3d.NearestPlaneField);
-factors.scan3d.ScanToScanFactor3D scores the source cloud in it through the end-point mixture
+factors.scan3d.scan_to_scan_factor_3d scores the source cloud in it through the end-point mixture
 of Thrun et al. table 6.3.  LM runs on {prior on X0, one scan-to-scan factor}, coarse to fine
 over the mixture's sigma (each stage starts where the last one ended).  factors.scan3d.align,
 the one-call form of the same likelihood, is shown for comparison.
@@ -19,7 +19,7 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 
 from factors.fields3d import NearestPlaneField, voxel_downsample
-from factors.scan3d import ScanToScanFactor3D, align, relative_error
+from factors.scan3d import align, relative_error, scan_to_scan_factor_3d
 from slam.datasets import data_root
 from slam.datasets.pointclouds import read_matrix4, read_pcd
 
@@ -43,7 +43,7 @@ params.setlambdaUpperBound(1e12)  # the nearest-plane field is piecewise: small 
 for sigma in [0.5, 0.2, 0.1, 0.05, 0.02, 0.01]:
     graph = gtsam.NonlinearFactorGraph()
     graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
-    graph.add(ScanToScanFactor3D(X(0), X(1), src, field, sigma=sigma, w_hit=0.9).factor)
+    graph.add(scan_to_scan_factor_3d(X(0), X(1), None, src, field=field, sigma=sigma, w_hit=0.9))
     initial = gtsam.Values()
     initial.insert(X(0), gtsam.Pose3())
     initial.insert(X(1), estimate)

@@ -152,6 +152,7 @@ class BeamMixture:
 
     @property
     def log_weights(self) -> np.ndarray:
+        """log of (z_hit, z_short, z_max, z_rand) (-inf for a zero weight)."""
         with np.errstate(divide="ignore"):
             return np.log(self.weights)
 

@@ -145,6 +145,7 @@ class Detection2D:
 
     @property
     def ncol(self) -> int:
+        """Columns of a reading: (range, bearing) or (range, bearing, signature)."""
         return 2 if self.sigma_signature is None else 3
 
     def expected(self, pose, landmark, signature=None) -> np.ndarray:
@@ -189,6 +190,7 @@ class Detection2D:
         return out
 
     def pdf(self, z, z_exp) -> np.ndarray:
+        """p(z | z_exp) = exp(logpdf)."""
         return np.exp(self.logpdf(z, z_exp))
 
     def landmark_model_known_correspondence(self, z, pose, landmark, signature=None) -> np.ndarray:
@@ -257,6 +259,8 @@ class Detection3D:
         return z, c
 
     def logpdf(self, z, z_exp) -> np.ndarray:
+        """log p(z | z_exp) of readings (range, azimuth, elevation): range normal truncated to
+        r >= 0, azimuth wrapped normal, elevation normal truncated to [-pi/2, pi/2]."""
         z, c = self._check(z, z_exp)
         out = _log_trunc_normal(z[..., 0], c[..., 0], self.sigma_range, 0.0, np.inf)
         out = out + log_wrapped_normal(z[..., 1] - c[..., 1], self.sigma_azimuth)
@@ -264,12 +268,15 @@ class Detection3D:
         return out
 
     def pdf(self, z, z_exp) -> np.ndarray:
+        """p(z | z_exp) = exp(logpdf)."""
         return np.exp(self.logpdf(z, z_exp))
 
     def landmark_model_known_correspondence(self, z, pose, landmark) -> np.ndarray:
+        """log p(z | x, m) of readings z of a landmark at ``landmark`` from ``pose`` (table 6.4)."""
         return self.logpdf(z, self.expected(pose, landmark))
 
     def rvs(self, z_exp, size=None, random_state=None) -> np.ndarray:
+        """Readings (range, azimuth, elevation) sampled from the density around z_exp."""
         c = as_finite("z_exp", z_exp)
         if c.shape[-1:] != (3,):
             raise ValueError(f"z_exp: expected (..., 3) columns, got shape {c.shape}")

@@ -308,6 +308,7 @@ class EndPointModel:
         return lp
 
     def pdf(self, d: np.ndarray) -> np.ndarray:
+        """p(d) = exp(logpdf(d))."""
         return np.exp(self.logpdf(d))
 
     def rvs(self, size: int | tuple = 1, random_state=None) -> np.ndarray:

@@ -41,7 +41,8 @@ def _workers(n: int) -> int:
 class DistanceField(Protocol):
     max_dist: float
 
-    def distance(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+    def distance(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(r (N,), dr/dq (N, 3)) at query points q (N, 3); r = max_dist, grad 0 where nothing is near."""
 
 
 def _points(name: str, x) -> np.ndarray:
@@ -91,13 +92,32 @@ class VoxelDistanceField:
             raise ValueError(f"resolution: grid of {tuple(shape)} voxels over a "
                              f"{np.round(hi - lo, 1)} m box exceeds {MAX_VOXELS}; coarsen the "
                              "resolution or crop the cloud")
-        self.origin = lo
-        self.shape = tuple(int(s) for s in shape)
         idx = np.rint((points - lo) / self.resolution).astype(np.int64)
-        free = np.ones(self.shape, dtype=bool)
+        free = np.ones(tuple(int(s) for s in shape), dtype=bool)
         free[idx[:, 0], idx[:, 1], idx[:, 2]] = False
         d = ndimage.distance_transform_edt(free, sampling=self.resolution)
-        self.grid = np.minimum(d, self.max_dist).astype(np.float32)
+        self._set_grid(np.minimum(d, self.max_dist).astype(np.float32), lo)
+
+    @classmethod
+    def from_grid(cls, grid: np.ndarray, origin, resolution: float, max_dist: float) -> "VoxelDistanceField":
+        """Wrap an existing clamped distance grid (node (i, j, k) at origin + resolution (i, j, k))."""
+        g = np.asarray(grid)
+        if g.ndim != 3 or min(g.shape) < 2 or not np.isfinite(g).all() or (g < 0).any():
+            raise ValueError(f"grid: expected a finite non-negative 3-D grid of >= 2 nodes per axis, "
+                             f"got shape {g.shape}")
+        o = np.asarray(origin, dtype=float)
+        if o.shape != (3,) or not np.isfinite(o).all():
+            raise ValueError(f"origin: expected a finite (x, y, z), got {origin!r}")
+        self = cls.__new__(cls)
+        self.resolution = positive_scalar("resolution", resolution)
+        self.max_dist = positive_scalar("max_dist", max_dist)
+        self._set_grid(np.minimum(g, self.max_dist).astype(np.float32), o)
+        return self
+
+    def _set_grid(self, grid: np.ndarray, origin: np.ndarray) -> None:
+        self.origin = origin
+        self.shape = tuple(int(s) for s in grid.shape)
+        self.grid = np.ascontiguousarray(grid)
         self._flat = self.grid.ravel()
         self._strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1], dtype=np.int64)
 
@@ -144,6 +164,7 @@ class NearestPointField:
         self.tree = cKDTree(self.points)
 
     def distance(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Distance to the nearest map point (clamped at max_dist) and its gradient (q - p_j) / r."""
         q = np.asarray(q, dtype=float)
         d, j = self.tree.query(q, k=1, distance_upper_bound=self.max_dist, workers=_workers(len(q)))
         hit = np.isfinite(d) & (d > 1e-12)
@@ -201,6 +222,7 @@ class NearestPlaneField:
         self.tree = cKDTree(points)
 
     def distance(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Signed plane distance n_j . (q - p_j) of the nearest map point j and its gradient n_j."""
         q = np.asarray(q, dtype=float)
         d, j = self.tree.query(q, k=1, distance_upper_bound=self.max_dist, workers=_workers(len(q)))
         hit = np.isfinite(d)
@@ -234,6 +256,7 @@ class EndPointModel3D:
 
     @property
     def outlier_density(self) -> float:
+        """Density 1 / (2 max_dist) of the uniform (rand) component."""
         return 1.0 / (2.0 * self.max_dist)
 
     def _mix(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -244,9 +267,11 @@ class EndPointModel3D:
         return log_p, gamma[0]
 
     def logpdf(self, r: np.ndarray) -> np.ndarray:
+        """log p(r) of field distances r (via factors.mixture.log_mixture)."""
         return self._mix(r)[0]
 
     def pdf(self, r: np.ndarray) -> np.ndarray:
+        """p(r) = exp(logpdf(r))."""
         return np.exp(self.logpdf(r))
 
     def responsibility(self, r: np.ndarray) -> np.ndarray:
@@ -258,6 +283,7 @@ class EndPointModel3D:
         return self._mix(r)
 
     def rvs(self, size: int, rng: np.random.Generator | int | None = None) -> np.ndarray:
+        """``size`` samples of r: hits N(0, sigma^2) with probability w_hit, else U(-max_dist, max_dist)."""
         rng = np.random.default_rng(rng)
         hit = rng.random(size) < self.w_hit
         return np.where(hit, rng.normal(0.0, self.sigma, size),

@@ -32,6 +32,7 @@ from factors.validate import as_finite, positive_scalar, same_length
 
 
 def logit(p: float | np.ndarray) -> float | np.ndarray:
+    """Log odds log(p / (1 - p)) of a probability (the occupancy-grid representation)."""
     return np.log(p) - np.log1p(-p)
 
 
@@ -86,6 +87,7 @@ class OccupancyGrid:
     # ------------------------------------------------------------------ geometry
     @property
     def extent(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) of the grid in world metres (matplotlib imshow extent)."""
         h, w = self.shape
         ox, oy = self.origin
         return ox, ox + w * self.resolution, oy, oy + h * self.resolution
@@ -167,6 +169,7 @@ class OccupancyGrid:
         return self.probability() > _probability("threshold", threshold)
 
     def free(self, threshold: float = 0.196) -> np.ndarray:
+        """Boolean grid of cells with occupancy probability below ``threshold`` (ROS free_thresh)."""
         return self.probability() < _probability("threshold", threshold)
 
     def distance_field(self, max_dist: float = 2.0, threshold: float = 0.65):

@@ -38,6 +38,8 @@ import math
 import gtsam
 import numpy as np
 
+from factors.custom import SensorFactor, register
+
 
 __all__ = ["as_noise_model", "range_factor_2d", "bearing_factor_2d", "bearing_range_factor_2d",
            "range_factor_3d", "bearing_factor_3d", "bearing_range_factor_3d",
@@ -268,7 +270,8 @@ def bearing_factor_2d(pose_key, point_key, measured, noise, body_T_sensor: gtsam
     T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose2)
     if T is None:
         return gtsam.BearingFactor2D(kx, kl, b, m)
-    return gtsam.CustomFactor(m, [kx, kl], _bearing_2d_error(b, T))
+    return SensorFactor(m, [kx, kl], "bearing_factor_2d", {"measured": b, "body_T_sensor": T},
+                        _bearing_2d_error(b, T))
 
 
 def bearing_range_factor_2d(pose_key, point_key, bearing, range, noise,
@@ -281,7 +284,8 @@ def bearing_range_factor_2d(pose_key, point_key, bearing, range, noise,
     T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose2)
     if T is None:
         return gtsam.BearingRangeFactor2D(kx, kl, b, z, m)
-    return gtsam.CustomFactor(m, [kx, kl], _bearing_range_2d_error(b, z, T))
+    return SensorFactor(m, [kx, kl], "bearing_range_factor_2d",
+                        {"bearing": b, "range": z, "body_T_sensor": T}, _bearing_range_2d_error(b, z, T))
 
 
 def beam_range_factor_2d(pose_key, point_key, beam_range, body_T_sensor: gtsam.Pose2 | None = None):
@@ -291,7 +295,8 @@ def beam_range_factor_2d(pose_key, point_key, beam_range, body_T_sensor: gtsam.P
         raise TypeError(f"beam_range: expected factors.noise.BeamRange, got {type(beam_range).__name__}")
     kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
     T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose2)
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [kx, kl], _beam_error(beam_range, T, False))
+    return SensorFactor(gtsam.noiseModel.Unit.Create(1), [kx, kl], "beam_range_factor_2d",
+                        {"beam_range": beam_range, "body_T_sensor": T}, _beam_error(beam_range, T, False))
 
 
 # ------------------------------------------------------------------------------------------
@@ -317,7 +322,8 @@ def bearing_factor_3d(pose_key, point_key, measured, noise, body_T_sensor: gtsam
     T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose3)
     if T is None:
         return gtsam.BearingFactor3D(kx, kl, b, m)
-    return gtsam.CustomFactor(m, [kx, kl], _bearing_3d_error(b, T))
+    return SensorFactor(m, [kx, kl], "bearing_factor_3d", {"measured": b, "body_T_sensor": T},
+                        _bearing_3d_error(b, T))
 
 
 def bearing_range_factor_3d(pose_key, point_key, bearing, range, noise,
@@ -330,7 +336,8 @@ def bearing_range_factor_3d(pose_key, point_key, bearing, range, noise,
     T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose3)
     if T is None:
         return gtsam.BearingRangeFactor3D(kx, kl, b, z, m)
-    return gtsam.CustomFactor(m, [kx, kl], _bearing_range_3d_error(b, z, T))
+    return SensorFactor(m, [kx, kl], "bearing_range_factor_3d",
+                        {"bearing": b, "range": z, "body_T_sensor": T}, _bearing_range_3d_error(b, z, T))
 
 
 def azimuth_elevation_range_factor_3d(pose_key, point_key, azimuth, elevation, range, noise,
@@ -347,7 +354,9 @@ def azimuth_elevation_range_factor_3d(pose_key, point_key, azimuth, elevation, r
     z = _range_value("range", range)
     m = as_noise_model(noise, 3)
     T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose3)
-    return gtsam.CustomFactor(m, [kx, kl], _azelr_error(az, el, z, T))
+    return SensorFactor(m, [kx, kl], "azimuth_elevation_range_factor_3d",
+                        {"azimuth": az, "elevation": el, "range": z, "body_T_sensor": T},
+                        _azelr_error(az, el, z, T))
 
 
 def beam_range_factor_3d(pose_key, point_key, beam_range, body_T_sensor: gtsam.Pose3 | None = None):
@@ -357,4 +366,21 @@ def beam_range_factor_3d(pose_key, point_key, beam_range, body_T_sensor: gtsam.P
         raise TypeError(f"beam_range: expected factors.noise.BeamRange, got {type(beam_range).__name__}")
     kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
     T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose3)
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [kx, kl], _beam_error(beam_range, T, True))
+    return SensorFactor(gtsam.noiseModel.Unit.Create(1), [kx, kl], "beam_range_factor_3d",
+                        {"beam_range": beam_range, "body_T_sensor": T}, _beam_error(beam_range, T, True))
+
+
+# ------------------------------------------------------------------------------------------
+# builders: rebuild a SensorFactor of this module from (keys, noise model, args) (factors.io)
+# ------------------------------------------------------------------------------------------
+def _builder(ctor, with_noise: bool = True):
+    def build(keys, noise_model, **args):
+        return ctor(*keys, noise=noise_model, **args) if with_noise else ctor(*keys, **args)
+    return build
+
+
+for _ctor in (bearing_factor_2d, bearing_range_factor_2d, bearing_factor_3d, bearing_range_factor_3d,
+              azimuth_elevation_range_factor_3d):
+    register(_ctor.__name__, _builder(_ctor))
+for _ctor in (beam_range_factor_2d, beam_range_factor_3d):
+    register(_ctor.__name__, _builder(_ctor, with_noise=False))

@@ -149,6 +149,7 @@ class _MixtureNoise:
 
     # ------------------------------------------------------------------ gtsam
     def base(self) -> gtsam.noiseModel.Diagonal:
+        """The Gaussian base model Diagonal(sigma) that Robust wraps."""
         return gtsam.noiseModel.Diagonal.Sigmas(self.sigma.copy())
 
     def _callbacks(self):
@@ -181,6 +182,7 @@ class _MixtureNoise:
 
     # ------------------------------------------------------------------ vectorised densities
     def whitened_norm(self, r) -> np.ndarray:
+        """s = |S^{-1/2} r| of residuals r (n, dim) (or (n,) if dim 1)."""
         r = as_finite("r", r)
         if self.dim == 1 and (r.ndim == 0 or r.shape[-1:] != (1,)):
             return np.abs(r) / self.sigma[0]
@@ -207,6 +209,7 @@ class _MixtureNoise:
         return log_mixture(lw, lc)[0]
 
     def pdf(self, r) -> np.ndarray:
+        """p(r) = exp(logpdf(r))."""
         return np.exp(self.logpdf(r))
 
     def responsibilities(self, r) -> np.ndarray:
@@ -226,6 +229,7 @@ class _MixtureNoise:
 
     @property
     def log_normalizer(self) -> float:
+        """log of the normaliser that logpdf subtracts (0 for sum mixtures, already normalised)."""
         return 0.0
 
     # ------------------------------------------------------------------ EM
@@ -406,6 +410,7 @@ class MaxMixture(_MixtureNoise):
 
     @property
     def log_normalizer(self) -> float:
+        """log of the integral of max_k w_k N_k over R^d (0 with a uniform floor: unnormalised)."""
         return self._log_z
 
     def _replace(self, sigma, scales, weights):
@@ -628,6 +633,7 @@ class BearingRangeMixture:
         return np.stack([lb + lr, short, rand])
 
     def logpdf(self, r_bearing, r_range, z) -> np.ndarray:
+        """log p of (bearing, range) residuals of readings z: log sum_k w_k p_k (log_mixture)."""
         with np.errstate(divide="ignore"):
             return log_mixture(np.log(self.weights), self.log_components(r_bearing, r_range, z))[0]
 

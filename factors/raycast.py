@@ -40,6 +40,7 @@ class GridView:
 
     @property
     def shape(self) -> tuple[int, int]:
+        """(rows, columns) of the grid."""
         return self.occupied.shape
 
 

@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from factors.custom import SensorFactor, register
 from factors.fields import DistanceField, EndPointModel
 from factors.validate import as_finite, positive_scalar, same_length
 
@@ -145,15 +146,24 @@ class ScanToMap:
     def from_scan(cls, field: DistanceField, ranges, angles, *, max_range: float, sigma: float = 0.05,
                   z_hit: float = 0.9, alpha: float = 1.0, subsample: int = 1, min_range: float = 0.0,
                   sensor_offset=(0.0, 0.0, 0.0)) -> "ScanToMap":
+        """The core of one raw scan (ranges, angles) against ``field`` (see scan_points)."""
         pts = scan_points(ranges, angles, max_range=max_range, min_range=min_range, subsample=subsample,
                           sensor_offset=sensor_offset)
         return cls(field, pts, EndPointResidual.make(sigma, z_hit, field.max_dist, max_range, alpha))
 
     def factor(self, key: int) -> gtsam.CustomFactor:
+        """The gtsam factor on one Pose2 key (a factors.custom.SensorFactor)."""
         return make_scan_to_map_factor(key, self)
+
+    def __repr__(self) -> str:
+        m = self.residual.model
+        return (f"{type(self).__name__}({self.dim} points, field {self.field.shape[1]}x{self.field.shape[0]} "
+                f"@ {self.field.resolution:g} m, sigma={m.sigma_hit:.6g}, z_hit={m.z_hit:.6g}, "
+                f"alpha={self.residual.alpha:.6g})")
 
     @property
     def dim(self) -> int:
+        """Rows of the error: one per used beam."""
         return self.points.shape[0]
 
     def error_vector(self, pose, jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
@@ -213,7 +223,7 @@ def make_scan_to_map_factor(key: int, core: ScanToMap) -> gtsam.CustomFactor:
             H[0] = _check_jacobian(J, n, "scan_to_map_factor")
         return e
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n), [key], error_func)
+    return SensorFactor(gtsam.noiseModel.Unit.Create(n), [key], "scan_to_map_2d", {"core": core}, error_func)
 
 
 # ---------------------------------------------------------------------- scan-to-scan
@@ -235,22 +245,51 @@ class ScanToScan:
         self.inner = ScanToMap(field, points_second, residual)
 
     @classmethod
+    def from_field(cls, field: DistanceField, points_second: np.ndarray, residual: EndPointResidual) -> "ScanToScan":
+        """The core for a field already built in the first scan's frame."""
+        self = cls.__new__(cls)
+        self.inner = ScanToMap(field, points_second, residual)
+        return self
+
+    def __repr__(self) -> str:
+        return repr(self.inner).replace("ScanToMap", "ScanToScan", 1)
+
+    @property
+    def field(self) -> DistanceField:
+        """The first scan's distance field (its robot frame)."""
+        return self.inner.field
+
+    @property
+    def points(self) -> np.ndarray:
+        """The second scan's end points (its robot frame)."""
+        return self.inner.points
+
+    @property
+    def residual(self) -> EndPointResidual:
+        """The per-beam whitened residual (end-point model and tempering)."""
+        return self.inner.residual
+
+    @classmethod
     def from_scans(cls, ranges1, angles1, ranges2, angles2, *, max_range: float, sigma: float = 0.05,
                    z_hit: float = 0.9, alpha: float = 1.0, subsample: int = 1, min_range: float = 0.0,
                    resolution: float = 0.03, max_dist: float = 0.5, sensor_offset=(0.0, 0.0, 0.0)) -> "ScanToScan":
+        """The core of two raw scans: the field of scan 1's end points scores scan 2."""
         p1 = scan_points(ranges1, angles1, max_range=max_range, min_range=min_range, sensor_offset=sensor_offset)
         p2 = scan_points(ranges2, angles2, max_range=max_range, min_range=min_range, subsample=subsample,
                          sensor_offset=sensor_offset)
         return cls(p1, p2, EndPointResidual.make(sigma, z_hit, max_dist, max_range, alpha), resolution)
 
     def factor(self, key1: int, key2: int) -> gtsam.CustomFactor:
+        """The gtsam factor on two Pose2 keys (a factors.custom.SensorFactor)."""
         return make_scan_to_scan_factor(key1, key2, self)
 
     @property
     def dim(self) -> int:
+        """Rows of the error: one per used beam of the second scan."""
         return self.inner.dim
 
     def error_vector(self, pose1, pose2, jacobian: bool = True):
+        """(e, de/dxi_1, de/dxi_2) at poses x1, x2 (Pose2 or (x, y, theta))."""
         p1 = pose1 if isinstance(pose1, gtsam.Pose2) else gtsam.Pose2(*_pose_tuple(pose1))
         p2 = pose2 if isinstance(pose2, gtsam.Pose2) else gtsam.Pose2(*_pose_tuple(pose2))
         rel = p1.between(p2)
@@ -261,6 +300,7 @@ class ScanToScan:
         return e, J1, Jr
 
     def nll(self, pose1, pose2) -> float:
+        """-alpha sum_k log p of the second scan's beams at the relative pose x1^-1 x2."""
         p1 = pose1 if isinstance(pose1, gtsam.Pose2) else gtsam.Pose2(*_pose_tuple(pose1))
         p2 = pose2 if isinstance(pose2, gtsam.Pose2) else gtsam.Pose2(*_pose_tuple(pose2))
         return self.inner.nll(p1.between(p2))
@@ -278,6 +318,7 @@ def scan_to_scan_factor(key1: int, key2: int, ranges1, angles1, ranges2, angles2
 
 
 def make_scan_to_scan_factor(key1: int, key2: int, core: ScanToScan) -> gtsam.CustomFactor:
+    """Wrap a ScanToScan core as a gtsam factor on two Pose2 keys (Unit noise of dimension core.dim)."""
     if key1 == key2:  # gtsam would build a Jacobian with two blocks for one variable
         raise ValueError(f"key2: must differ from key1, both are {key1}")
     n = core.dim
@@ -290,7 +331,12 @@ def make_scan_to_scan_factor(key1: int, key2: int, core: ScanToScan) -> gtsam.Cu
             H[1] = _check_jacobian(J2, n, "scan_to_scan_factor")
         return e
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n), [key1, key2], error_func)
+    return SensorFactor(gtsam.noiseModel.Unit.Create(n), [key1, key2], "scan_to_scan_2d", {"core": core},
+                        error_func)
+
+
+register("scan_to_map_2d", lambda keys, noise_model, core: make_scan_to_map_factor(keys[0], core))
+register("scan_to_scan_2d", lambda keys, noise_model, core: make_scan_to_scan_factor(keys[0], keys[1], core))
 
 
 # ---------------------------------------------------------------------- matching

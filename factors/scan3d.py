@@ -28,6 +28,7 @@ from typing import Sequence
 import gtsam
 import numpy as np
 
+from factors.custom import SensorFactor, register
 from factors.fields3d import (DistanceField, EndPointModel3D, LikelihoodField3D, NearestPlaneField,
                               _points, voxel_downsample)
 from factors.validate import positive_scalar
@@ -83,82 +84,177 @@ def _check_jacobian(J: np.ndarray, n: int) -> None:
         raise RuntimeError(f"internal: Jacobian of shape {J.shape} (expected ({n}, 6)) or non-finite")
 
 
-class _FactorBase:
-    def __init__(self, field: DistanceField, points: np.ndarray, sigma: float, w_hit: float):
+class ScanToMap3D:
+    """The numeric core of the Pose3 scan-to-map factor: a scan (sensor-frame points) scored in
+    a world-frame distance field by the end-point mixture (EndPointModel3D, table 6.3).
+
+    ``factor(key)`` is the gtsam factor (N rows, unit noise: the mixture is in the whitening);
+    ``error_vector(pose)`` its whitened error and Jacobian; ``nll(pose)`` = -sum_i log p(r_i).
+    """
+
+    def __init__(self, field: DistanceField, points: np.ndarray, sigma: float = 0.1, w_hit: float = 0.9):
         self.points = _points("points", points)
+        self.field = field
+        self.sigma = positive_scalar("sigma", sigma)
+        self.w_hit = float(w_hit)
         self.likelihood = LikelihoodField3D(field, sigma=sigma, w_hit=w_hit)
         self.model = self.likelihood.model
-        self.field = field
 
-    def negative_log_likelihood(self, q: np.ndarray) -> float:
-        """-sum_i log p(r(q_i)) for world (or reference-frame) points q."""
-        return -self.likelihood.log_likelihood(q)
+    def init_args(self) -> dict:
+        """Constructor arguments rebuilding this core (factors.io)."""
+        return {"field": self.field, "points": self.points, "sigma": self.sigma, "w_hit": self.w_hit}
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}({len(self.points)} points, {type(self.field).__name__}, "
+                f"sigma={self.sigma:.6g}, w_hit={self.w_hit:.6g})")
+
+    @property
+    def dim(self) -> int:
+        """Rows of the error: one per point."""
+        return len(self.points)
+
+    def factor(self, key: int) -> gtsam.CustomFactor:
+        """The gtsam factor on one Pose3 key (a factors.custom.SensorFactor)."""
+        return make_scan_to_map_factor_3d(key, self)
+
+    def world_points(self, pose: gtsam.Pose3) -> np.ndarray:
+        """The scan's points in the world frame at ``pose``."""
+        return self.points @ pose.rotation().matrix().T + pose.translation()
+
+    def error_vector(self, pose: gtsam.Pose3, jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Whitened error e (N,) (0.5 |e|^2 = -sum log p + N log p(0)) and de/dxi (N, 6)."""
+        R = pose.rotation().matrix()
+        r, g = self.field.distance(self.points @ R.T + pose.translation())
+        e, de, _, _ = whiten(self.model, r)
+        if not jacobian:
+            return e, None
+        return e, de[:, None] * pose_jacobian(self.points, R, g)
+
+    def nll(self, pose: gtsam.Pose3) -> float:
+        """-sum_i log p(r(T p_i)): the negative log-likelihood of the scan (no constant dropped)."""
+        return -self.likelihood.log_likelihood(self.world_points(pose))
 
     def constant(self) -> float:
-        """error() - negative_log_likelihood(): N log p(0)."""
+        """error() - nll(pose): N log p(0)."""
         return len(self.points) * float(self.model.logpdf(np.zeros(1))[0])
 
 
-class ScanToMapFactor3D(_FactorBase):
-    """Unary Pose3 factor: a scan (sensor frame) against a world-frame field.
+class ScanToScan3D:
+    """The numeric core of the Pose3 scan-to-scan factor: the second scan's points scored in the
+    first scan's field (in frame 1): q = T_1^-1 T_2 p; error = -log-likelihood of scan 2 given
+    scan 1, up to a constant. The field defaults to a NearestPlaneField of ``points_first``."""
 
-    ``.factor`` is the gtsam.CustomFactor (N rows, unit noise: the mixture is in the whitening).
-    """
+    def __init__(self, points_first: np.ndarray | None, points_second: np.ndarray, sigma: float = 0.1,
+                 w_hit: float = 0.9, max_dist: float = 1.0, field: DistanceField | None = None):
+        if field is None:
+            if points_first is None:
+                raise ValueError("points_first: needed when no field is given")
+            field = NearestPlaneField(_points("points_first", points_first), max_dist=max_dist)
+        self.inner = ScanToMap3D(field, points_second, sigma, w_hit)
 
-    def __init__(self, key: int, points: np.ndarray, field: DistanceField, sigma: float = 0.1,
-                 w_hit: float = 0.9):
-        super().__init__(field, points, sigma, w_hit)
-        self.key = key
-        n = len(self.points)
-        self.factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n), [key], self._error)
+    @classmethod
+    def from_field(cls, field: DistanceField, points_second: np.ndarray, sigma: float = 0.1,
+                   w_hit: float = 0.9) -> "ScanToScan3D":
+        """The core for a field already built in the first scan's frame."""
+        return cls(None, points_second, sigma, w_hit, field=field)
 
-    def world_points(self, pose: gtsam.Pose3) -> np.ndarray:
-        return self.points @ pose.rotation().matrix().T + pose.translation()
+    def init_args(self) -> dict:
+        """Arguments of ``from_field`` rebuilding this core (factors.io)."""
+        i = self.inner
+        return {"field": i.field, "points_second": i.points, "sigma": i.sigma, "w_hit": i.w_hit}
 
-    def _error(self, this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
-        pose = values.atPose3(this.keys()[0])
-        R = pose.rotation().matrix()
-        q = self.points @ R.T + pose.translation()
+    def __repr__(self) -> str:
+        return repr(self.inner).replace("ScanToMap3D", "ScanToScan3D", 1)
+
+    @property
+    def field(self) -> DistanceField:
+        """The first scan's distance field (its frame)."""
+        return self.inner.field
+
+    @property
+    def points(self) -> np.ndarray:
+        """The second scan's points (its sensor frame)."""
+        return self.inner.points
+
+    @property
+    def dim(self) -> int:
+        """Rows of the error: one per point of the second scan."""
+        return self.inner.dim
+
+    def factor(self, key1: int, key2: int) -> gtsam.CustomFactor:
+        """The gtsam factor on two Pose3 keys (a factors.custom.SensorFactor)."""
+        return make_scan_to_scan_factor_3d(key1, key2, self)
+
+    def error_vector(self, pose1: gtsam.Pose3, pose2: gtsam.Pose3, jacobian: bool = True):
+        """(e, de/dxi_1, de/dxi_2): dr/dxi_2 = [p x h, h] (h = R_12^T g), dr/dxi_1 = [g x q, -g]."""
+        T12 = pose1.between(pose2)
+        R12 = T12.rotation().matrix()
+        q = self.points @ R12.T + T12.translation()
         r, g = self.field.distance(q)
-        e, de, _, _ = whiten(self.model, r)
+        e, de, _, _ = whiten(self.inner.model, r)
+        if not jacobian:
+            return e, None, None
+        J1 = np.hstack([np.cross(g, q), -g]) * de[:, None]
+        J2 = de[:, None] * pose_jacobian(self.points, R12, g)
+        return e, J1, J2
+
+    def nll(self, pose1: gtsam.Pose3, pose2: gtsam.Pose3) -> float:
+        """-sum_i log p of scan 2's points at the relative pose T_1^-1 T_2."""
+        return self.inner.nll(pose1.between(pose2))
+
+
+def make_scan_to_map_factor_3d(key: int, core: ScanToMap3D) -> gtsam.CustomFactor:
+    """Wrap a ScanToMap3D core as a gtsam factor (unit noise of dimension core.dim)."""
+    n = core.dim
+
+    def error_func(this, values, H):
+        e, J = core.error_vector(values.atPose3(this.keys()[0]), jacobian=H is not None)
         if H is not None:
-            J = de[:, None] * pose_jacobian(self.points, R, g)
-            _check_jacobian(J, len(self.points))
+            _check_jacobian(J, n)
             H[0] = J
         return e
 
+    return SensorFactor(gtsam.noiseModel.Unit.Create(n), [key], "scan_to_map_3d", {"core": core}, error_func)
 
-class ScanToScanFactor3D(_FactorBase):
-    """Binary Pose3 factor: scan b's points scored in scan a's field (built in frame a).
 
-    q = T_a^-1 T_b p;  error = -log-likelihood of scan b given scan a, up to a constant.
-    """
+def make_scan_to_scan_factor_3d(key1: int, key2: int, core: ScanToScan3D) -> gtsam.CustomFactor:
+    """Wrap a ScanToScan3D core as a gtsam factor on two Pose3 keys."""
+    if key1 == key2:  # gtsam would build a Jacobian with two blocks for one variable
+        raise ValueError(f"key2: must differ from key1, both are {key1}")
+    n = core.dim
 
-    def __init__(self, key_a: int, key_b: int, points_b: np.ndarray, field_a: DistanceField,
-                 sigma: float = 0.1, w_hit: float = 0.9):
-        if key_a == key_b:  # gtsam would build a Jacobian with two blocks for one variable
-            raise ValueError(f"key_b: must differ from key_a, both are {key_a}")
-        super().__init__(field_a, points_b, sigma, w_hit)
-        self.keys = (key_a, key_b)
-        n = len(self.points)
-        self.factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n), [key_a, key_b], self._error)
-
-    def _error(self, this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
-        ka, kb = this.keys()
-        Ta, Tb = values.atPose3(ka), values.atPose3(kb)
-        Tab = Ta.between(Tb)
-        Rab = Tab.rotation().matrix()
-        q = self.points @ Rab.T + Tab.translation()
-        r, g = self.field.distance(q)
-        e, de, _, _ = whiten(self.model, r)
+    def error_func(this, values, H):
+        k1, k2 = this.keys()
+        e, J1, J2 = core.error_vector(values.atPose3(k1), values.atPose3(k2), jacobian=H is not None)
         if H is not None:
-            Ja = np.hstack([np.cross(g, q), -g]) * de[:, None]
-            Jb = de[:, None] * pose_jacobian(self.points, Rab, g)
-            _check_jacobian(Ja, len(self.points))
-            _check_jacobian(Jb, len(self.points))
-            H[0] = Ja
-            H[1] = Jb
+            _check_jacobian(J1, n)
+            _check_jacobian(J2, n)
+            H[0] = J1
+            H[1] = J2
         return e
+
+    return SensorFactor(gtsam.noiseModel.Unit.Create(n), [key1, key2], "scan_to_scan_3d", {"core": core},
+                        error_func)
+
+
+def scan_to_map_factor_3d(key: int, field: DistanceField, points: np.ndarray, *, sigma: float = 0.1,
+                          w_hit: float = 0.9) -> gtsam.CustomFactor:
+    """Scan-to-map factor on one Pose3 (same argument order as factors.scan.scan_to_map_factor):
+    0.5 |e|^2 = -sum_i log p(r(T p_i)) + const."""
+    return make_scan_to_map_factor_3d(key, ScanToMap3D(field, points, sigma, w_hit))
+
+
+def scan_to_scan_factor_3d(key1: int, key2: int, points_first: np.ndarray | None, points_second: np.ndarray, *,
+                           sigma: float = 0.1, w_hit: float = 0.9, max_dist: float = 1.0,
+                           field: DistanceField | None = None) -> gtsam.CustomFactor:
+    """Scan-to-scan factor on two Pose3 keys (like factors.scan.scan_to_scan_factor: the first
+    scan's field, a NearestPlaneField unless ``field`` is given, scores the second scan)."""
+    return make_scan_to_scan_factor_3d(key1, key2, ScanToScan3D(points_first, points_second, sigma, w_hit,
+                                                                max_dist, field))
+
+
+register("scan_to_map_3d", lambda keys, noise_model, core: make_scan_to_map_factor_3d(keys[0], core))
+register("scan_to_scan_3d", lambda keys, noise_model, core: make_scan_to_scan_factor_3d(keys[0], keys[1], core))
 
 
 # ---------------------------------------------------------------- one-pose alignment
@@ -179,6 +275,7 @@ class AlignResult:
 
     @property
     def matrix(self) -> np.ndarray:
+        """T_target_source as a 4x4 homogeneous matrix."""
         return self.pose.matrix()
 
 

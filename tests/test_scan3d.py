@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from factors.fields3d import EndPointModel3D, NearestPlaneField
-from factors.scan3d import ScanToMapFactor3D, ScanToScanFactor3D, align, relative_error, whiten
+from factors.scan3d import (ScanToMap3D, ScanToScan3D, align, relative_error, scan_to_map_factor_3d,
+                            scan_to_scan_factor_3d, whiten)
 
 X = gtsam.symbol_shorthand.X
 
@@ -62,13 +63,13 @@ def test_scan_to_map_jacobian(seed):
     T = _random_pose(rng, 0.1)
     pts_world = _surface_points(field, rng)
     pts = np.asarray([T.transformTo(p) for p in pts_world])
-    fac = ScanToMapFactor3D(X(0), pts, field, sigma=0.15, w_hit=0.8)
+    fac = scan_to_map_factor_3d(X(0), field, pts, sigma=0.15, w_hit=0.8)
     v = gtsam.Values()
     v.insert(X(0), T.retract(rng.normal(scale=0.02, size=6)))
-    A, b = fac.factor.linearize(v).jacobian()
+    A, b = fac.linearize(v).jacobian()
     assert A.shape == (len(pts), 6)
-    np.testing.assert_allclose(A, _numerical_jacobian(fac.factor, v, X(0)), atol=1e-5, rtol=1e-5)
-    np.testing.assert_allclose(-b, fac.factor.unwhitenedError(v))
+    np.testing.assert_allclose(A, _numerical_jacobian(fac, v, X(0)), atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(-b, fac.unwhitenedError(v))
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -78,12 +79,12 @@ def test_scan_to_scan_jacobians(seed):
     Ta, Tb = _random_pose(rng), _random_pose(rng)
     pts_a = _surface_points(field, rng)  # expressed in frame a
     pts_b = np.asarray([Tb.transformTo(Ta.transformFrom(p)) for p in pts_a])
-    fac = ScanToScanFactor3D(X(0), X(1), pts_b, field, sigma=0.15, w_hit=0.8)
+    fac = ScanToScan3D.from_field(field, pts_b, sigma=0.15, w_hit=0.8).factor(X(0), X(1))
     v = gtsam.Values()
     v.insert(X(0), Ta.retract(rng.normal(scale=0.02, size=6)))
     v.insert(X(1), Tb.retract(rng.normal(scale=0.02, size=6)))
-    A, _ = fac.factor.linearize(v).jacobian()
-    num = np.hstack([_numerical_jacobian(fac.factor, v, X(0)), _numerical_jacobian(fac.factor, v, X(1))])
+    A, _ = fac.linearize(v).jacobian()
+    num = np.hstack([_numerical_jacobian(fac, v, X(0)), _numerical_jacobian(fac, v, X(1))])
     np.testing.assert_allclose(A, num, atol=1e-5, rtol=1e-5)
 
 
@@ -91,13 +92,15 @@ def test_error_is_negative_log_likelihood_plus_constant():
     rng = np.random.default_rng(7)
     field = SpheresField()
     pts = _surface_points(field, rng, n=200, noise=0.4)
-    fac = ScanToMapFactor3D(X(0), pts, field, sigma=0.1, w_hit=0.7)
+    core = ScanToMap3D(field, pts, sigma=0.1, w_hit=0.7)
+    fac = core.factor(X(0))
     for _ in range(5):
         T = _random_pose(rng, 0.2)
         v = gtsam.Values()
         v.insert(X(0), T)
-        nll = fac.negative_log_likelihood(fac.world_points(T))
-        assert np.isclose(fac.factor.error(v), nll + fac.constant(), rtol=1e-10, atol=1e-8)
+        nll = -core.likelihood.log_likelihood(core.world_points(T))  # -sum log p, by the density
+        assert np.isclose(core.nll(T), nll, rtol=1e-12)
+        assert np.isclose(fac.error(v), nll + core.constant(), rtol=1e-10, atol=1e-8)
 
 
 def test_whitened_derivative_near_zero():
@@ -140,8 +143,8 @@ def test_align_bad_input():
         align(np.ones((10, 3)), NearestPlaneField(np.random.default_rng(0).normal(size=(50, 3))),
               initial=np.eye(3))
     pts = np.random.default_rng(0).normal(size=(50, 3))
-    with pytest.raises(ValueError, match="key_b"):  # a factor between a pose and itself
-        ScanToScanFactor3D(1, 1, pts, NearestPlaneField(pts))
+    with pytest.raises(ValueError, match="key2"):  # a factor between a pose and itself
+        scan_to_scan_factor_3d(1, 1, pts, pts)
 
 
 def test_align_real_hdl32_pair(shared_data):
@@ -167,7 +170,7 @@ def _room(rng, n=4000):
 
 
 def test_scan_to_scan_factor_in_a_graph():
-    """Prior on X0 + one ScanToScanFactor3D through slam.optimize recovers the relative pose."""
+    """Prior on X0 + one scan-to-scan factor through slam.optimize recovers the relative pose."""
     from slam.optimize import optimize
 
     rng = np.random.default_rng(11)
@@ -177,8 +180,7 @@ def test_scan_to_scan_factor_in_a_graph():
     pts_b = np.asarray([T_ab.transformTo(p) for p in pts[1::2][:800]])
     graph = gtsam.NonlinearFactorGraph()
     graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
-    fac = ScanToScanFactor3D(X(0), X(1), pts_b, field_a, sigma=0.05, w_hit=0.9)
-    graph.add(fac.factor)
+    graph.add(scan_to_scan_factor_3d(X(0), X(1), None, pts_b, field=field_a, sigma=0.05, w_hit=0.9))
     v = gtsam.Values()
     v.insert(X(0), gtsam.Pose3())
     v.insert(X(1), gtsam.Pose3())
