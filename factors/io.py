@@ -523,6 +523,10 @@ def _short(x) -> str:
     if isinstance(x, gtsam.Pose3):
         t = x.translation()
         return f"Pose3(t=[{t[0]:.4g}, {t[1]:.4g}, {t[2]:.4g}], rpy={np.round(x.rotation().rpy(), 4).tolist()})"
+    if isinstance(x, gtsam.Rot3):
+        return f"Rot3(rpy={np.round(x.rpy(), 6).tolist()})"
+    if isinstance(x, _noise.BeamRange):
+        return f"BeamRange(z={x.z:.6g}, z_star={x.z_star:.6g}, {x.beam!r})"
     if isinstance(x, gtsam.Unit3):
         return f"Unit3({np.round(x.point3(), 6).tolist()})"
     if isinstance(x, _NM.Base):

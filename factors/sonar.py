@@ -74,10 +74,12 @@ class IncidenceBeamModel:
 
     @property
     def range_max(self) -> float:
+        """Maximum range z_max shared by every group's beam model."""
         return self.models[0].range_max
 
     @property
     def n_groups(self) -> int:
+        """Number of incidence groups (one BeamMixture each)."""
         return len(self.models)
 
     def group(self, incidence) -> np.ndarray:
@@ -105,9 +107,11 @@ class IncidenceBeamModel:
         return self._per_group(BeamMixture.logpdf, z, z_exp, incidence)
 
     def pdf(self, z, z_exp, incidence) -> np.ndarray:
+        """p(z | z_exp, incidence) = exp(logpdf)."""
         return np.exp(self.logpdf(z, z_exp, incidence))
 
     def cdf(self, z, z_exp, incidence) -> np.ndarray:
+        """P(Z <= z | z_exp, incidence), by the beam model of each reading's incidence group."""
         return self._per_group(BeamMixture.cdf, z, z_exp, incidence)
 
     def rvs(self, z_exp, incidence, random_state=None) -> np.ndarray:
@@ -198,6 +202,7 @@ class SonarRingModel:
 
     @property
     def range_max(self) -> float:
+        """Maximum range z_max of the ring's beam model."""
         return self.model.range_max
 
     def sonar_index(self, angles) -> np.ndarray:
