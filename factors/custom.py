@@ -8,7 +8,7 @@ and neither gtsam's ``serialize()`` nor pickle can store it (the loaded copy rai
 
 ``kind`` names a registered builder and ``args`` are the constructor arguments that rebuild
 the factor (``BUILDERS[kind](keys, noise_model, **args)``). They travel inside the callback
-object gtsam holds (``ErrorFunction``), so they survive ``graph.at(i)``, ``graph.clone()`` and
+gtsam holds (a closure), so they survive ``graph.at(i)``, ``NonlinearFactorGraph(graph)`` copies and
 the Python wrapper being garbage collected; ``spec(factor)`` reads them back by calling the
 callback once in a probe mode (no Values are touched), ``factors.io`` saves them, and
 ``repr(factor)`` / ``factors.io.describe(factor)`` print them. The callback holds the numeric
@@ -16,7 +16,6 @@ core, never the factor itself, so no reference cycle through C++ keeps either al
 """
 from __future__ import annotations
 
-import threading
 from typing import Any, Callable
 
 import gtsam
@@ -26,11 +25,13 @@ Builder = Callable[..., gtsam.NonlinearFactor]
 #: kind -> builder(keys, noise_model, **args) returning the gtsam factor (see ``register``)
 BUILDERS: dict[str, Builder] = {}
 
-_PROBE = threading.local()
+# True only while ``spec`` calls one factor's callback: gtsam holds the GIL through that call
+# (pybind11 does not release it), so no other thread evaluates a factor meanwhile.
+_PROBING = False
 
 
 class _Spec(Exception):
-    """Raised through gtsam by a probed ErrorFunction, carrying its kind and arguments."""
+    """Raised through gtsam by a probed callback, carrying its kind and arguments."""
 
     def __init__(self, kind: str, args: dict[str, Any]) -> None:
         super().__init__(kind)
@@ -38,21 +39,14 @@ class _Spec(Exception):
         self.arguments = args  # (Exception.args would turn a dict into a tuple)
 
 
-class ErrorFunction:
-    """The callable gtsam calls: ``fn(this, values, H)`` plus the (kind, args) that rebuild it."""
-
-    __slots__ = ("kind", "args", "fn")
-
-    def __init__(self, kind: str, args: dict[str, Any], fn: Callable) -> None:
-        self.kind = kind
-        self.args = args
-        self.fn = fn
-
-    def __call__(self, this, values, H):
-        """Evaluate the error (or, in probe mode, report kind and args)."""
-        if getattr(_PROBE, "on", False):
-            raise _Spec(self.kind, self.args)
-        return self.fn(this, values, H)
+def _error_function(kind: str, args: dict[str, Any], fn: Callable) -> Callable:
+    """The callable handed to gtsam: ``fn(this, values, H)``, or, while ``spec`` probes it, a
+    report of (kind, args). A closure rather than a callable object: one plain Python call."""
+    def error(this, values, H):
+        if _PROBING:
+            raise _Spec(kind, args)
+        return fn(this, values, H)
+    return error
 
 
 def register(kind: str, builder: Builder) -> Builder:
@@ -71,7 +65,7 @@ class SensorFactor(gtsam.CustomFactor):
                  error_function: Callable) -> None:
         if kind not in BUILDERS:
             raise ValueError(f"kind: no builder registered for {kind!r}")
-        super().__init__(noise_model, [int(k) for k in keys], ErrorFunction(kind, args, error_function))
+        super().__init__(noise_model, [int(k) for k in keys], _error_function(kind, args, error_function))
 
     def __repr__(self) -> str:
         from factors.io import describe
@@ -83,9 +77,10 @@ class SensorFactor(gtsam.CustomFactor):
 def spec(factor) -> tuple[str, dict[str, Any]] | None:
     """(kind, args) of a CustomFactor built by factors/ (also after ``graph.at(i)``), None for
     any other factor. Calls the factor's callback once in probe mode, with empty Values."""
+    global _PROBING
     if not isinstance(factor, gtsam.CustomFactor):
         return None
-    _PROBE.on = True
+    _PROBING = True
     try:
         factor.unwhitenedError(gtsam.Values())
     except _Spec as s:
@@ -93,5 +88,5 @@ def spec(factor) -> tuple[str, dict[str, Any]] | None:
     except Exception:  # a foreign callback failing on empty Values: not ours
         return None
     finally:
-        _PROBE.on = False
+        _PROBING = False
     return None

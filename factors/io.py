@@ -439,6 +439,8 @@ def save_graph(path: str | os.PathLike, graph: gtsam.NonlinearFactorGraph,
         p = p.with_name(p.name + ".npz")
     if p.is_dir():
         raise ValueError(f"path: {p} is a directory")
+    if not p.parent.is_dir():
+        raise ValueError(f"path: directory {p.parent} does not exist")
     arrays = _Arrays()
     factors = []
     for i in range(graph.size()):
@@ -562,10 +564,15 @@ def _noise_text(m) -> str:
 
 
 def describe(factor) -> str:
-    """One line saying what a factor is: type (or factors/ kind), keys, arguments, noise model.
+    """One line saying what a factor is: type (or factors/ kind), keys, arguments, noise model;
+    for a NonlinearFactorGraph one such line per factor, numbered (gtsam's own print says only
+    "CustomFactor on x0" for our factors).
 
     Works for every factor factors.io can save, also for a plain ``gtsam.CustomFactor`` taken
     back from a graph (``graph.at(i)``) whose Python wrapper is no longer the SensorFactor."""
+    if isinstance(factor, gtsam.NonlinearFactorGraph):
+        return "\n".join(f"{i}: {describe(factor.at(i))}" for i in range(factor.size())
+                         if factor.at(i) is not None)
     keys = ", ".join(_key(k) for k in factor.keys())
     s = spec(factor)
     if s is not None:

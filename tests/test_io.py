@@ -285,6 +285,8 @@ def test_describe_names_the_factor(saved):
         "RangeFactor2D(x0, l0; measured=3, noise=Robust(GaussianUniform(sigma=[0.1], w_inlier=0.9, " \
         "outlier_density=0.05), Isotropic(dim=1, sigma=0.1)))"
     assert spec(gtsam.PriorFactorDouble(1, 0.0, NM.Unit.Create(1))) is None
+    lines = fio.describe(g).splitlines()
+    assert len(lines) == g.size() and lines[i] == f"{i}: {text}"
 
 
 def test_unknown_factor_is_named_with_its_index(tmp_path):
@@ -307,6 +309,10 @@ def test_unknown_factor_is_named_with_its_index(tmp_path):
     with pytest.raises(ValueError, match="values: cannot save the value of key 1"):
         fio.save_graph(tmp_path / "g.npz", gtsam.NonlinearFactorGraph(), v)
     assert not (tmp_path / "g.npz").exists()
+    with pytest.raises(ValueError, match="does not exist"):
+        fio.save_graph(tmp_path / "nowhere" / "g.npz", gtsam.NonlinearFactorGraph())
+    with pytest.raises(TypeError, match="graph"):
+        fio.save_graph(tmp_path / "g.npz", [])
 
 
 def _write_header(src, dst, edit):
