@@ -22,6 +22,8 @@ A factor built by factors/ (a ``factors.custom.SensorFactor``) is saved as its k
 constructor arguments (``factors.custom.spec``) and rebuilt by the registered builder; a
 gtsam factor is read through its accessors (``prior()``, ``measured()``, ``noiseModel()``);
 our noise models through the name of their ``mEstimator.Custom`` (``factors.noise.model_name``).
+Code outside factors/ extends this with ``factors.custom.register`` (a factor kind),
+``register_object`` (the objects its arguments hold) and ``register_noise`` (a noise class).
 Every loaded factor gives the same ``error()`` (tests/test_io.py checks each type).
 """
 from __future__ import annotations
@@ -137,6 +139,27 @@ _OBJECTS: dict[type, tuple[str, Callable, Callable]] = {
 _OBJECTS_BY_TAG = {tag: build for tag, _, build in _OBJECTS.values()}
 
 
+def register_object(cls: type, tag: str, fields: Callable[[Any], dict], build: Callable[..., Any]) -> None:
+    """Let factors.io save objects of ``cls`` (e.g. the core a SensorFactor of your own holds):
+    ``fields(obj)`` -> dict of saveable values (numbers, arrays, gtsam geometry, registered
+    objects), ``build(**fields)`` -> the object. ``tag`` names the type in the file."""
+    if tag in _OBJECTS_BY_TAG and _OBJECTS_BY_TAG[tag] is not build:
+        raise ValueError(f"tag: {tag!r} is already registered")
+    _OBJECTS[cls] = (tag, fields, build)
+    _OBJECTS_BY_TAG[tag] = build
+
+
+def register_noise(cls: type) -> None:
+    """Let factors.io save the gtsam models of a mixture noise class: ``cls(**obj.init_args())``
+    rebuilds the object and its ``model()`` names its mEstimator.Custom ``model_name(obj)``
+    (as the classes of factors.noise do)."""
+    if not (hasattr(cls, "init_args") and hasattr(cls, "model")):
+        raise TypeError(f"cls: {cls.__name__} needs init_args() and model()")
+    if _MIXTURES.get(cls.__name__, cls) is not cls:
+        raise ValueError(f"cls: another noise class named {cls.__name__!r} is already registered")
+    _MIXTURES[cls.__name__] = cls
+
+
 def _encode(x, arrays: _Arrays, where: str):
     """A JSON tree for x: plain JSON, or {"__array__": name}, {"__float__": "nan"|"inf"|"-inf"},
     {"__dict__": {...}}, {"__geometry__": tag, "v": ...}, {"__object__": tag, "fields": {...}}."""
@@ -226,7 +249,8 @@ def _encode_estimator(est, where: str) -> dict:
         cls_name, _, args = label.partition(" ")
         if cls_name not in _MIXTURES or not args:
             raise ValueError(f"{where}: cannot save mEstimator.Custom {label!r}: only the models of "
-                             f"factors.noise ({', '.join(_MIXTURES)}) can be saved")
+                             f"factors.noise ({', '.join(_MIXTURES)}) and those given to "
+                             f"factors.io.register_noise can be saved")
         return {"type": "mixture", "class": cls_name, "args": json.loads(args)}
     if name == "Null":
         return {"type": "Null"}

@@ -395,3 +395,76 @@ def test_scan3d_cores_copy(how):
             np.testing.assert_array_equal(x, y)
     for x, y in zip(cores[2].error_vector(gtsam.Pose3(), T), dup[2].error_vector(gtsam.Pose3(), T)):
         np.testing.assert_array_equal(x, y)
+
+
+def test_register_extends_the_format(tmp_path):
+    """A factor kind of your own (slam/, a user): register its builder, its core and its noise class."""
+    from factors.custom import register
+
+    class Offset:  # a core: e = x - c, c a vector
+        def __init__(self, c):
+            self.c = np.asarray(c, dtype=float)
+
+    class Halved(noise.GaussianUniform):  # a noise class of your own (same constructor)
+        pass
+
+    def offset_factor(key, core, model):
+        def err(this, values, H):
+            if H is not None:
+                H[0] = np.eye(2)
+            return values.atVector(this.keys()[0]) - core.c
+        return SensorFactor(model, [key], "test_offset", {"core": core}, err)
+
+    register("test_offset", lambda keys, noise_model, core: offset_factor(keys[0], core, noise_model))
+    fio.register_object(Offset, "test.Offset", lambda o: {"c": o.c}, Offset)
+    g = gtsam.NonlinearFactorGraph()
+    g.add(offset_factor(L(0), Offset([1.0, 2.0]), Halved([0.1, 0.2], 0.9, 0.05).model()))
+    v = gtsam.Values()
+    v.insert(L(0), np.array([1.3, 1.5]))
+    with pytest.raises(ValueError, match="cannot save mEstimator.Custom 'Halved"):
+        fio.save_graph(tmp_path / "g", g, v)
+    fio.register_noise(Halved)
+    g2, v2 = fio.load_graph(fio.save_graph(tmp_path / "g", g, v))
+    assert g2.error(v2) == g.error(v) > 0
+
+
+def test_real_intel_scan_graph_round_trip(shared_data, tmp_path):
+    """40 Intel scans: odometry chain (BetweenFactorPose2, mixture noise), scan-to-scan factors
+    between neighbours and scan-to-map factors against the map of every scan at its odometry
+    pose; the loaded graph has the same error and the same LM solution."""
+    from slam.datasets.carmen import read_carmen
+    from slam.optimize import optimize
+
+    log = read_carmen(shared_data("intel_lab", "intel.clf.bz2"), max_scans=40)
+    scans = log.scans[::4]
+    odo = np.array([s.odom for s in scans])
+    g = gtsam.NonlinearFactorGraph()
+    v = gtsam.Values()
+    g.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(*odo[0]), NM.Isotropic.Sigma(3, 1e-3)))
+    world = np.vstack([_scan_world(s, p) for s, p in zip(scans, odo)])
+    field = DistanceField.from_points(world, 0.05, max_dist=0.5)
+    mix = noise.GaussianUniform([0.05, 0.05, 0.02], 0.95, 0.01)
+    for k, (s, p) in enumerate(zip(scans, odo)):
+        v.insert(X(k), gtsam.Pose2(*p))
+        g.add(scan_to_map_factor(X(k), field, s.ranges, s.angles, max_range=s.max_range, alpha=0.2, subsample=4))
+        if k:
+            rel = gtsam.Pose2(*odo[k - 1]).between(gtsam.Pose2(*p))
+            g.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), rel, mix.model()))
+            a = scans[k - 1]
+            g.add(scan_to_scan_factor(X(k - 1), X(k), a.ranges, a.angles, s.ranges, s.angles,
+                                      max_range=s.max_range, alpha=0.2, subsample=4, resolution=0.05))
+    g2, v2 = fio.load_graph(fio.save_graph(tmp_path / "intel", g, v))
+    assert g2.size() == g.size() == 1 + len(scans) + 2 * (len(scans) - 1)
+    assert g2.error(v2) == g.error(v) > 0
+    for i in range(g.size()):
+        assert g2.at(i).error(v) == g.at(i).error(v)
+    a = optimize(g, v, method="lm").values
+    b = optimize(g2, v2, method="lm").values
+    assert a.equals(b, 1e-12)
+
+
+def _scan_world(scan, pose) -> np.ndarray:
+    from factors.scan import scan_points
+    p = scan_points(scan.ranges, scan.angles, max_range=scan.max_range)
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    return p @ np.array([[c, s], [-s, c]]) + pose[:2]
