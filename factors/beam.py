@@ -300,6 +300,10 @@ class BeamMixture:
         if (z > R).any():
             i = int(np.flatnonzero(z > R)[0])
             raise ValueError(f"z: value {z[i]} at index {i} exceeds range_max={R}")
+        if (c > R).any():
+            i = int(np.flatnonzero(c > R)[0])
+            raise ValueError(f"z_exp: value {c[i]} at index {i} exceeds range_max={R} (an expected "
+                             f"range beyond the sensor's reach: clip ray casting at range_max)")
         positive_scalar("tol", tol)
         if int(max_iter) < 1:
             raise ValueError(f"max_iter: must be >= 1, got {max_iter}")
@@ -309,7 +313,32 @@ class BeamMixture:
             labels, g = np.unique(groups, return_inverse=True)
             g = g.astype(np.intp).ravel()
             G = len(labels)
-        return _em(z, c, R, width, g, G, labels, init, float(tol), int(max_iter), bool(accelerate))
+        _check_identifiable(z - c, g, labels)
+        res = _em(z, c, R, width, g, G, labels, init, float(tol), int(max_iter), bool(accelerate))
+        models = res.model.items() if isinstance(res.model, dict) else [(None, res.model)]
+        for label, m in models:  # the hit Gaussian shrank onto single readings (likelihood unbounded)
+            if m.sigma_hit < SIGMA_COLLAPSE * R:
+                where = "" if label is None else f" (group {getattr(label, 'item', lambda: label)()!r})"
+                raise ValueError(f"z, z_exp{where}: EM collapsed sigma_hit to {m.sigma_hit:.3g} m on "
+                                 f"{res.n if label is None else int(np.sum(groups == label))} readings: the "
+                                 f"readings do not determine the hit noise (too few distinct z - z_exp)")
+        return res
+
+
+# sigma_hit below this fraction of range_max (8 um at 8 m) is no sensor's noise but EM shrinking
+# the hit Gaussian onto a few readings, where the mixture likelihood grows without bound
+SIGMA_COLLAPSE = 1e-6
+
+
+def _check_identifiable(d: np.ndarray, g: np.ndarray | None, labels) -> None:
+    """Each group needs >= 2 distinct z - z_exp: on one reading, or identical ones, the maximum
+    likelihood sigma_hit is 0 (the textbook EM "converges" onto its numerical floor)."""
+    groups = [(None, d)] if g is None else [(labels[k], d[g == k]) for k in range(len(labels))]
+    for label, dk in groups:
+        if np.ptp(dk) == 0.0:
+            where = "" if label is None else f" (group {getattr(label, 'item', lambda: label)()!r})"
+            raise ValueError(f"z, z_exp{where}: {dk.size} reading(s), all with z - z_exp = {dk[0]:.6g}: "
+                             f"sigma_hit is not identifiable (need readings that differ)")
 
 
 @dataclass

@@ -32,6 +32,28 @@ from factors.validate import as_finite, mixture_weights, positive_scalar, same_l
 _CHUNK = 1 << 16  # points per block in interpolate(): keeps temporaries in cache
 
 
+# bytes per cell while a DistanceField is built: the boolean grid and its complement, the EDT's
+# float64 distances and int index features, the padded copy and 4 bilinear coefficients
+FIELD_BYTES_PER_CELL = 64
+
+
+def _memory_bytes() -> float:
+    """Physical memory of this machine (inf where the OS does not say)."""
+    import os
+    try:
+        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return float("inf")
+
+
+def _human_bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB", "EiB"):
+        if n < 1024 or unit == "EiB":
+            return f"{n:.3g} {unit}"
+        n /= 1024.0
+    return f"{n:.3g} B"
+
+
 class DistanceField:
     """Distance (metres) from each cell centre to the nearest occupied cell centre, clamped.
 
@@ -94,13 +116,23 @@ class DistanceField:
             raise ValueError(f"margin: must be a finite number >= 0, got {margin!r}")
         lo = pts.min(axis=0) - m
         hi = pts.max(axis=0) + m
-        shape_xy = np.maximum(np.ceil((hi - lo) / res).astype(int), 1) + 1
+        cells_xy = np.maximum(np.ceil((hi - lo) / res), 1.0) + 1.0
+        need = float(np.prod(cells_xy)) * FIELD_BYTES_PER_CELL
+        if need > _memory_bytes():
+            raise ValueError(f"points_xy: a {cells_xy[0]:.4g} x {cells_xy[1]:.4g}-cell field ({hi[0] - lo[0]:.4g} x "
+                             f"{hi[1] - lo[1]:.4g} m at resolution {res} m) needs ~{_human_bytes(need)}, more "
+                             f"than this machine's {_human_bytes(_memory_bytes())} of memory (stray points?)")
+        shape_xy = cells_xy.astype(np.int64)
         # snap the origin to the resolution lattice so that fields of nearby scans align
         origin = np.floor(lo / res) * res
         ij = np.floor((pts - origin) / res).astype(np.int64)
-        occ = np.zeros((int(shape_xy[1]), int(shape_xy[0])), dtype=bool)
-        occ[ij[:, 1], ij[:, 0]] = True
-        return cls(occ, res, origin, md)
+        try:
+            occ = np.zeros((int(shape_xy[1]), int(shape_xy[0])), dtype=bool)
+            occ[ij[:, 1], ij[:, 0]] = True
+            return cls(occ, res, origin, md)
+        except MemoryError:
+            raise ValueError(f"points_xy: out of memory building a {shape_xy[0]} x {shape_xy[1]}-cell field "
+                             f"(~{_human_bytes(need)})") from None
 
     def _set_distance(self, dist: np.ndarray) -> None:
         """Store the grid and precompute the per-cell bilinear coefficients of interpolate()."""
@@ -294,6 +326,8 @@ class EndPointModel:
         enforced by the field, which clamps at max_dist).
         """
         d = np.asarray(d, dtype=float)
+        if not np.isfinite(d).all():
+            as_finite("d", d)  # raises naming the first NaN / inf distance
         lw, lc = self._log_parts(d)
         log_p, gamma = log_mixture(lw, lc)
         g = gamma[0]
@@ -474,6 +508,10 @@ class LikelihoodFieldModel:
         if frame not in ("world", "body"):
             raise ValueError(f"frame: must be 'world' or 'body', got {frame!r}")
         x, y, th = _pose3("pose", pose)
+        if scan.local.shape[1] == 0 and not score_max_range:
+            raise ValueError(f"ranges: all {scan.n_max} used beams are max-range readings (>= range_max="
+                             f"{self.model.range_max}): no end point to score (score_max_range=True "
+                             f"scores each as log z_max)")
         total = 0.0
         if score_max_range:
             if self.model.z_max <= 0:

@@ -97,6 +97,9 @@ def _pose(name: str, T, cls):
         return None
     if not isinstance(T, cls):
         raise TypeError(f"{name}: expected gtsam.{cls.__name__}, got {type(T).__name__}")
+    M = T.matrix()
+    if not np.isfinite(M).all():
+        raise ValueError(f"{name}: not finite ({np.round(M, 6).tolist()})")
     return T
 
 

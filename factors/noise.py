@@ -134,11 +134,11 @@ class _MixtureNoise:
 
     def loss(self, s: float) -> float:
         """-log p(r) + log p(0) at whitened norm s (gtsam's NoiseModelFactor error)."""
-        return self._lp0 - self._log_p_scalar(s)
+        return self._lp0 - self._log_p_scalar(_not_nan(s))
 
     def weight(self, s: float) -> float:
         """IRLS weight loss'(s)/s: sum_k gamma_k(s) / c_k^2 (max: 1/c_k*^2 of the winner)."""
-        j = self._joint_logs_scalar(s)
+        j = self._joint_logs_scalar(_not_nan(s))
         m = max(j)
         if self.kind == "max":
             k = j.index(m)
@@ -316,6 +316,14 @@ class ScaleMixture(_MixtureNoise):
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(sigma={self.sigma.tolist()}, scales={self.scales.tolist()}, "
                 f"weights={self.weights.tolist()}, outlier_density={self.outlier_density})")
+
+
+def _not_nan(s: float) -> float:
+    """The whitened norm s, or ValueError if it is NaN (inf is a valid, far outlier)."""
+    s = float(s)
+    if s != s:
+        raise ValueError("s: whitened norm is NaN (a NaN residual or sigma upstream)")
+    return s
 
 
 class GaussianUniform(ScaleMixture):

@@ -272,6 +272,8 @@ class AlignResult:
     seconds: float
     n_points: int
     history: list[float] = dc_field(default_factory=list)
+    conditioning: float = 1.0   # smallest eigenvalue of the Jacobi-scaled information J^T W J
+    degenerate: bool = False    # the inlier points do not fix all 6 DoF (conditioning < DEGENERATE_TOL)
 
     @property
     def matrix(self) -> np.ndarray:
@@ -359,14 +361,35 @@ def align(source: np.ndarray, target: np.ndarray | DistanceField, initial=None, 
     J = pose_jacobian(src, T.rotation().matrix(), g)
     w = gamma / sigmas[-1] ** 2
     H = (J * w[:, None]).T @ J
+    cond = information_conditioning(H)
+    degenerate = not cond >= DEGENERATE_TOL
     try:
         cov = np.linalg.inv(H + 1e-12 * np.eye(6))
     except np.linalg.LinAlgError:
         cov = np.full((6, 6), np.inf)
     return AlignResult(pose=T, covariance=cov, iterations=total_it,
                        inlier_fraction=float(gamma.mean()), mean_log_likelihood=ll / len(src),
-                       converged=converged, seconds=time.perf_counter() - t0, n_points=len(src),
-                       history=history)
+                       converged=converged and not degenerate, seconds=time.perf_counter() - t0,
+                       n_points=len(src), history=history, conditioning=cond, degenerate=degenerate)
+
+
+# below this smallest eigenvalue of the Jacobi-scaled information matrix a direction of the pose is
+# (numerically) unobserved: one point, collinear or planar clouds, no inlier at all. Scale-free
+# (correlation form); the real HDL-32 pair gives 0.5, exact degeneracies 1e-16..1e-10.
+DEGENERATE_TOL = 1e-6
+
+
+def information_conditioning(H: np.ndarray) -> float:
+    """Smallest eigenvalue of D^-1/2 H D^-1/2 (D = diag H): 1 for independent directions, 0 when
+    some combination of rotation / translation is unconstrained; 0 if a diagonal entry is 0."""
+    d = np.diag(H)
+    if not np.all(np.isfinite(H)) or np.any(d <= 1e-300 * max(float(d.max()), 1e-300)) or d.max() <= 0:
+        return 0.0
+    C = H / np.sqrt(np.outer(d, d))
+    try:
+        return float(max(np.linalg.eigvalsh(0.5 * (C + C.T)).min(), 0.0))
+    except np.linalg.LinAlgError:
+        return 0.0
 
 
 def relative_error(T_est, T_ref) -> tuple[float, float]:

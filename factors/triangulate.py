@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from factors.detection import wrap_angle
-from factors.validate import as_finite, same_length
+from factors.validate import as_finite, positive_scalar, same_length
 
 __all__ = ["DegenerateGeometryError", "Triangulation", "two_distances", "two_bearings",
            "trilaterate", "intersect_rays", "invert_range_bearing", "wrap_angle"]
@@ -152,14 +152,16 @@ def _gauss_newton(p: np.ndarray, residuals, max_iterations: int, tol: float) -> 
 
 
 def trilaterate(beacons, ranges, weights=None, *, refine: bool = True, max_iterations: int = 20,
-                tol: float = 1e-10) -> Triangulation:
+                tol: float = 1e-10, max_rms: float | None = None) -> Triangulation:
     """Least-squares point from n >= 3 beacon positions (n, 2) and distances (n,).
 
     Linearised start: 2 b_i . p - s = |b_i|^2 - d_i^2 with s = |p|^2 as a third unknown (exact on
     noise-free data), then Gauss-Newton (step halving: never worse than the start) on
     r_i = ||p - b_i|| - d_i weighted by ``weights``.
     Raises DegenerateGeometryError for fewer than 3 beacons or (near-)collinear beacons, whose
-    mirror image across the line fits equally well.
+    mirror image across the line fits equally well, and for inconsistent ranges: a residual RMS
+    above ``max_rms`` (default: the beacons' RMS distance from their centroid, beyond which no
+    point explains the ranges better than the constellation's own size).
     """
     b = as_finite("beacons", beacons, ndim=2)
     if b.shape[1:] != (2,):
@@ -195,6 +197,12 @@ def trilaterate(beacons, ranges, weights=None, *, refine: bool = True, max_itera
     if not np.all(np.isfinite(p)):
         raise DegenerateGeometryError("trilaterate: no finite solution")
     rms = float(np.sqrt(np.mean((dist - d) ** 2)))
+    limit = float(np.sqrt(np.sum(sv ** 2) / n)) if max_rms is None else positive_scalar("max_rms", max_rms)
+    if rms > limit:
+        raise DegenerateGeometryError(
+            f"trilaterate: inconsistent ranges: residual RMS {rms:.4g} m at the best point "
+            f"{np.round(p, 3).tolist()} exceeds {'max_rms' if max_rms is not None else 'the beacon spread'} "
+            f"{limit:.4g} m")
     return Triangulation(p, gdop, smin, rms, it)
 
 

@@ -143,6 +143,8 @@ class LandmarkResult:
     factors: int
     uninitialised: list[int]
     history: list[dict] = field(default_factory=list)
+    undetermined: list[int] = field(default_factory=list)  # no usable marginal covariance (the graph
+                                                            # does not determine them; see slam.optimize)
 
 
 # ----------------------------------------------------------------------------- noise models
@@ -541,20 +543,23 @@ class LandmarkSLAM:
             final_error = inc.error()
         timings["em" if c.noise == "mixture-adaptive" else "final"] = time.perf_counter() - t1
         covs: dict[int, np.ndarray] = {}
+        undetermined: list[int] = []
         t2 = time.perf_counter()
         if c.marginals and landmarks:                                 # 5. marginal covariances
-            try:
-                marg = gtsam.Marginals(graph, values)
-                covs = {j: np.asarray(marg.marginalCovariance(L(j))) for j in landmarks}
-            except RuntimeError as e:  # indeterminate system: report, keep the estimate
-                print(f"warning: marginals failed ({e})", file=sys.stderr)
+            from slam.optimize import marginal_covariances
+            good, bad = marginal_covariances(graph, values, [L(j) for j in landmarks])
+            covs = {j: good[L(j)] for j in landmarks if L(j) in good}
+            undetermined = sorted(j for j in landmarks if L(j) not in good)
+            if bad:  # reported as LandmarkResult.undetermined (no covariance), estimate kept
+                print(f"warning: the graph does not determine {len(bad)} landmark(s) (no covariance)",
+                      file=sys.stderr)
         timings["marginals"] = time.perf_counter() - t2
         lms = {j: np.asarray(values.atPoint2(L(j))) for j in landmarks}
         return LandmarkResult(
             times=log.times.copy(), poses=_poses_of(values, N), landmarks=lms, covariances=covs,
             noise=replace(self.params), iterations=iterations, final_error=float(final_error),
             seconds=time.perf_counter() - t_start, timings=timings, factors=graph.size(),
-            uninitialised=sorted(queues), history=history)
+            uninitialised=sorted(queues), history=history, undetermined=undetermined)
 
     def _profile_command_delay(self, values, active, N, scaled, cal):
         """Maximum likelihood over the execution delay of velocity commands: re-integrate the

@@ -38,6 +38,7 @@ from factors.fields3d import NearestPlaneField
 from factors.mixture import gaussian_uniform
 from factors.scan3d import AlignResult, align
 from slam.evaluate import align_rigid
+from slam.optimize import checked_marginals
 
 X = gtsam.symbol_shorthand.X
 
@@ -254,7 +255,7 @@ def detect_loops(keyframes: list[Keyframe], odometry_factors: list[AlignResult],
     if not candidates:
         return []
     graph, values = chain_graph(keyframes, odometry_factors, cfg)
-    marginals = gtsam.Marginals(graph, values)
+    marginals = checked_marginals(graph, values)  # an indeterminate chain: IllConditionedError
     loops = []
     for i, j in candidates:
         init = values.atPose3(X(i)).between(values.atPose3(X(j))).matrix()

@@ -375,3 +375,59 @@ class Incremental:
     def error(self) -> float:
         """Nonlinear error of all factors added so far, at the current estimate."""
         return float(self.graph.error(self.estimate()))
+
+
+# ------------------------------------------------------------------ checked marginals
+# A marginal standard deviation above this (in the variable's units: m, rad) is not an uncertainty
+# but numerically zero information: e.g. a landmark whose mixture factors all sit in the outlier
+# tail (weights ~ exp(-s^2 / 2)) gets covariances of 1e288 from gtsam.Marginals without complaint.
+MAX_MARGINAL_STD = 1e6
+
+
+class IllConditionedError(ValueError):
+    """The linearised graph does not determine some variable (marginal covariance unusable)."""
+
+
+def check_covariance(cov: np.ndarray, what: str) -> np.ndarray:
+    """``cov`` if it is a finite, symmetric positive (semi-)definite covariance with every standard
+    deviation <= MAX_MARGINAL_STD; else IllConditionedError naming ``what``."""
+    c = np.asarray(cov, dtype=float)
+    if not np.all(np.isfinite(c)):
+        raise IllConditionedError(f"{what}: marginal covariance is not finite")
+    ev = np.linalg.eigvalsh(0.5 * (c + c.T))
+    top = float(ev.max()) if ev.size else 0.0
+    if ev.size and ev.min() < -1e-9 * max(abs(top), 1e-300):
+        raise IllConditionedError(f"{what}: marginal covariance is not positive semi-definite "
+                                  f"(eigenvalue {ev.min():.3g})")
+    if top > MAX_MARGINAL_STD ** 2:
+        raise IllConditionedError(f"{what}: marginal standard deviation {math.sqrt(top):.3g} > "
+                                  f"{MAX_MARGINAL_STD:g}: the graph does not determine it (a robust or "
+                                  f"mixture factor far in its outlier tail?)")
+    return c
+
+
+def checked_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.Marginals:
+    """``gtsam.Marginals(graph, values)``; an indeterminate system raises IllConditionedError."""
+    try:
+        return gtsam.Marginals(graph, values)
+    except RuntimeError as e:
+        raise IllConditionedError(f"marginals: {' '.join(str(e).split())[:300]}") from None
+
+
+def marginal_covariances(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys,
+                         ) -> tuple[dict[int, np.ndarray], list[int]]:
+    """Checked marginal covariances of ``keys``: ({key: covariance} of the determined ones, [keys
+    the graph does not determine]). A whole indeterminate system flags every key."""
+    keys = [int(k) for k in keys]
+    try:
+        marg = checked_marginals(graph, values)
+    except IllConditionedError:
+        return {}, keys
+    good: dict[int, np.ndarray] = {}
+    bad: list[int] = []
+    for k in keys:
+        try:
+            good[k] = check_covariance(marg.marginalCovariance(k), gtsam.DefaultKeyFormatter(k))
+        except (IllConditionedError, RuntimeError):
+            bad.append(k)
+    return good, bad

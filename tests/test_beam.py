@@ -227,5 +227,5 @@ def test_bad_inputs_raise():
     with pytest.raises(ValueError, match="groups"):
         fit([1.0, 2.0], [1.0, 2.0], 5.0, groups=[0])
     with pytest.raises(ValueError, match="must sum to 1"):
-        fit([1.0, 2.0], [1.0, 2.0], 5.0, init=dict(z_hit=0.5, z_short=0.1, z_max=0.1, z_rand=0.1,
+        fit([1.0, 2.5], [1.0, 2.0], 5.0, init=dict(z_hit=0.5, z_short=0.1, z_max=0.1, z_rand=0.1,
                                                    sigma_hit=0.1, lambda_short=1.0))

@@ -73,6 +73,8 @@ def read_csv(path: Path, z_max: float, group_column: str | None = None
                         raise ValueError(f"{path}:{lineno}: {name} is negative ({v})")
                 if zi > z_max:
                     raise ValueError(f"{path}:{lineno}: z={zi} exceeds --z-max {z_max}")
+                if ci > z_max:
+                    raise ValueError(f"{path}:{lineno}: z_exp={ci} exceeds --z-max {z_max}")
                 z.append(zi)
                 c.append(ci)
                 if ig is not None:

@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     out = {
         "dataset": log.name, "sensor": sensor, "noise": args.noise, "incremental": args.incremental,
         "poses": int(len(res.poses)), "landmarks": int(len(res.landmarks)),
-        "uninitialised_landmarks": res.uninitialised, **flags,
+        "uninitialised_landmarks": res.uninitialised, "undetermined_landmarks": res.undetermined, **flags,
         **ev, **extra,
         "seconds": res.seconds, "iterations": res.iterations, "final_error": res.final_error,
         "factors": res.factors, "timings": res.timings,

@@ -55,7 +55,8 @@ def _pair(args: argparse.Namespace) -> dict:
         t_err, r_err = relative_error(res.pose, ref)
     return {"t_err_m": t_err, "r_err_deg": r_err, "seconds": res.seconds,
             "iterations": res.iterations, "inlier_fraction": res.inlier_fraction,
-            "converged": res.converged, "T_target_source": np.round(res.matrix, 9).tolist()}
+            "converged": res.converged, "degenerate": res.degenerate, "conditioning": res.conditioning,
+            "source_points": res.n_points, "T_target_source": np.round(res.matrix, 9).tolist()}
 
 
 def _write_poses(path: Path, poses) -> Path:
@@ -118,7 +119,10 @@ def run(args: argparse.Namespace) -> int:
         for row in out["T_target_source"]:
             print("  " + " ".join(f"{x: .6f}" for x in row))
         print(f"{out['iterations']} iterations, inlier fraction {out['inlier_fraction']:.3f}, "
-              f"{out['seconds']:.3f} s")
+              f"{out['seconds']:.3f} s, converged {out['converged']}")
+        if out["degenerate"]:
+            print(f"DEGENERATE: the {out['source_points']} source points (inliers) do not fix all 6 DoF "
+                  f"(conditioning {out['conditioning']:.2g}): the pose above is not determined")
         if out["t_err_m"] is not None:
             print(f"vs reference: t_err {out['t_err_m'] * 100:.2f} cm, r_err {out['r_err_deg']:.4f} deg")
     else:
