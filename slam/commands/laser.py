@@ -51,6 +51,9 @@ def run(args: argparse.Namespace) -> int:
     out = {"log": str(args.log), "scans": len(log.scans), "keyframes": len(res.keyframes),
            "loop_closures": res.accepted_closures, "loop_closure_candidates": len(res.loop_closures),
            "optimize_iterations": res.optimize_iterations, "seconds": round(res.seconds, 3)}
+    from slam.consistency import map_inconsistency   # ray-traced contradictions (no ground truth needed)
+    inc = map_inconsistency(log.scans, np.asarray(res.poses).reshape(-1, 3), progress=args.progress)
+    out["map_inconsistency"] = inc if np.isfinite(inc) else None   # None: no place seen twice
     if args.relations is not None:
         with reading(args.relations, "--relations"):
             rel = read_relations(args.relations)
@@ -79,6 +82,8 @@ def run(args: argparse.Namespace) -> int:
                   f"{out['trans_err_std_m']:.4f} m, rotation {out['rot_err_mean_deg']:.3f} +- "
                   f"{out['rot_err_std_deg']:.3f} deg (raw odometry: {out['odometry_trans_err_mean_m']:.3f} m, "
                   f"{out['odometry_rot_err_mean_deg']:.2f} deg)")
+        if out["map_inconsistency"] is not None:
+            print(f"map inconsistency (ray-traced contradictions): {out['map_inconsistency']:.4f}")
         for k in ("trajectory", "map"):
             if k in out:
                 print(f"{k}: {out[k]}")

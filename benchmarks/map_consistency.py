@@ -1,0 +1,123 @@
+"""Benchmark: the ground-truth-free map consistency score (slam.consistency.map_inconsistency)
+on the real CARMEN logs, next to the relations error where the log has relations.
+
+    # 1. the SLAM trajectories (one run per log, the defaults; TUM files)
+    .venv/bin/python -m slam laser --log data/intel_lab/intel.clf.bz2 --relations data/intel_lab/intel.relations --trajectory out/consistency/intel.txt
+    .venv/bin/python -m slam laser --log data/fr079/fr079.clf.bz2 --relations data/fr079/fr079.relations --trajectory out/consistency/fr079.txt
+    .venv/bin/python -m slam laser --log data/mit_csail/mit-csail.clf.bz2 --trajectory out/consistency/mit.txt
+    .venv/bin/python -m slam laser --log data/fr_clinic/fr-clinic_robotlaser.clf.bz2 --trajectory out/consistency/clinic.txt
+    .venv/bin/python -m slam laser --log data/fr101/freiburg-101-corrected.log.gz --odometry odom --trajectory out/consistency/fr101.txt
+    # 2. the table (+ PNGs of the contradicting end points)
+    .venv/bin/python benchmarks/map_consistency.py --trajectories out/consistency --plots out/consistency
+
+Rows per log: the SLAM trajectory; the same with its second half turned by 5 degrees about its
+middle pose (a loop left open: doubled walls); raw odometry; the GMapping-corrected log's own
+poses where the data has one (a reference map; its own scans). The score must rank them as the
+relations do.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from slam.consistency import inconsistency_report   # noqa: E402
+from slam.datasets import data_root                 # noqa: E402
+from slam.datasets.carmen import read_carmen, read_relations   # noqa: E402
+from slam.evaluate import relations_error            # noqa: E402
+from slam.laser2d import odometry_at_scans           # noqa: E402
+from slam.se2 import compose, relative_pose          # noqa: E402
+from slam.trajectory import read_trajectory          # noqa: E402
+
+# name: (log, odometry source, relations, GMapping-corrected log with usable timestamps)
+LOGS = {
+    "intel": ("intel_lab/intel.clf.bz2", "flaser", "intel_lab/intel.relations", "intel_lab/intel-corrected.log.gz"),
+    "fr079": ("fr079/fr079.clf.bz2", "flaser", "fr079/fr079.relations", "fr079/freiburg-079-corrected.log.gz"),
+    "mit": ("mit_csail/mit-csail.clf.bz2", "flaser", None, None),   # corrected log: 6-digit stamps
+    "clinic": ("fr_clinic/fr-clinic_robotlaser.clf.bz2", "flaser", None, None),
+    "fr101": ("fr101/freiburg-101-corrected.log.gz", "odom", None, "fr101/freiburg-101-corrected.log.gz"),
+}
+TURN_DEG = 5.0
+
+
+def turn_second_half(poses: np.ndarray, deg: float) -> np.ndarray:
+    n = len(poses) // 2
+    out = poses.copy()
+    out[n:] = compose(poses[n] + np.array([0.0, 0.0, np.radians(deg)]), relative_pose(poses[n], poses[n:]))
+    return out
+
+
+def plot(report, path: Path, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(9, 9))
+    ok = report.tested_mask & ~report.contradicts
+    ax.scatter(*report.points[~report.tested_mask].T, s=0.02, c="0.7")
+    ax.scatter(*report.points[ok].T, s=0.02, c="k")
+    ax.scatter(*report.points[report.contradicts].T, s=0.2, c="r")
+    ax.set_aspect("equal")
+    ax.set_title(f"{title}: {report.inconsistency:.3f} of tested end points contradicted (red)")
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--trajectories", type=Path, required=True, help="folder with <name>.txt TUM files")
+    ap.add_argument("--plots", type=Path, default=None, help="write <name>_consistency.png here")
+    ap.add_argument("--only", default=",".join(LOGS), help="comma-separated subset of " + ",".join(LOGS))
+    args = ap.parse_args()
+    rows = []
+    for name in args.only.split(","):
+        log_path, odo_src, rel_path, corrected = LOGS[name]
+        log = read_carmen(data_root() / log_path)
+        stamps = log.stamps()
+        rel = read_relations(data_root() / rel_path) if rel_path else None
+        traj = read_trajectory(args.trajectories / f"{name}.txt")
+        slam = traj.pose2()
+        if len(slam) != len(log.scans) or np.abs(traj.times - np.array([s.time for s in log.scans])).max() > 1e-5:
+            raise ValueError(f"{args.trajectories / (name + '.txt')}: not one pose per scan of {log_path}")
+        if odo_src == "odom":
+            odo = odometry_at_scans(log.scans, np.array([o.time for o in log.odometry]),
+                                    np.array([o.pose for o in log.odometry]).reshape(-1, 3), "odom")
+        else:
+            odo = np.array([s.pose for s in log.scans])
+        cases = [("SLAM", log.scans, slam, stamps), (f"SLAM, 2nd half +{TURN_DEG:g} deg", log.scans,
+                                                     turn_second_half(slam, TURN_DEG), stamps),
+                 ("raw odometry", log.scans, odo, stamps)]
+        if corrected:
+            clog = read_carmen(data_root() / corrected)
+            cases.append(("GMapping log (its scans)", clog.scans, np.array([s.pose for s in clog.scans]), None))
+        for label, scans, poses, st in cases:
+            t0 = time.perf_counter()
+            r = inconsistency_report(scans, poses)
+            dt = time.perf_counter() - t0
+            err = None
+            if rel is not None and st is not None:
+                e = relations_error((st, poses), rel)
+                err = (e["trans_mean_m"], e["rot_mean_deg"])
+            rows.append((name, label, r.inconsistency, r.tested, r.end_points, r.scans_used, err, dt))
+            print(f"{name} {label}: {r.inconsistency:.4f} ({dt:.1f} s)", file=sys.stderr)
+            if args.plots is not None and label == "SLAM":
+                args.plots.mkdir(parents=True, exist_ok=True)
+                plot(r, args.plots / f"{name}_consistency.png", f"{name} (sensor-slam laser)")
+            if args.plots is not None and label.startswith("SLAM, 2nd"):
+                plot(r, args.plots / f"{name}_turned_consistency.png", f"{name}, 2nd half turned {TURN_DEG:g} deg")
+    print(f"\nload average {os.getloadavg()[0]:.2f} (2 cores)")
+    print("| log | poses | map_inconsistency | tested end points | of end points | scans used | "
+          "relations error m / deg | seconds |")
+    print("|---|---|---|---|---|---|---|---|")
+    for n, label, inc, nt, ne, ns, err, dt in rows:
+        e = f"{err[0]:.4f} / {err[1]:.3f}" if err else "-"
+        print(f"| {n} | {label} | {inc:.4f} | {nt} | {ne} | {ns} | {e} | {dt:.1f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,76 @@
+"""Map consistency score without ground truth (slam/consistency.py)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from slam.cli import main
+from slam.consistency import ConsistencyConfig, inconsistency_report, map_inconsistency, select_scans
+from slam.datasets.carmen import read_carmen
+from slam.laser2d import simulated_scans
+from slam.se2 import compose, relative_pose
+
+
+def _rotate_second_half(poses: np.ndarray, deg: float) -> np.ndarray:
+    """The trajectory with everything after its middle pose turned by ``deg`` about that pose
+    (a loop left open: the second half's walls double the first half's)."""
+    n = len(poses) // 2
+    out = poses.copy()
+    out[n:] = compose(poses[n] + np.array([0.0, 0.0, np.radians(deg)]), relative_pose(poses[n], poses[n:]))
+    return out
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return simulated_scans(seed=0, laps=2.0)
+
+
+def test_consistent_map_scores_low_rotated_half_high(sim):
+    scans, true = sim
+    good = inconsistency_report(scans, true)
+    # 2 % short + 2 % random readings of the simulated laser fall in free space: a small floor
+    assert good.tested > 0.8 * good.end_points and good.inconsistency < 0.15
+    for deg in (2.0, 10.0):
+        bad = map_inconsistency(scans, _rotate_second_half(true, deg))
+        assert bad > 0.5 and bad > 4 * good.inconsistency
+    odo = map_inconsistency(scans, np.array([s.pose for s in scans]))   # dead reckoning
+    assert odo > 4 * good.inconsistency
+
+
+def test_real_intel_gmapping_map_vs_rotated_half(shared_data):
+    """Intel with the GMapping-corrected poses (a consistent map) and with its second half
+    turned by 5 degrees (doubled walls): the score must separate them clearly."""
+    log = read_carmen(shared_data("intel_lab", "intel-corrected.log.gz"))
+    P = np.array([s.pose for s in log.scans])
+    good = map_inconsistency(log.scans, P)
+    bad = map_inconsistency(log.scans, _rotate_second_half(P, 5.0))
+    assert good < 0.12 and bad > 3 * good
+
+
+def test_nothing_seen_twice_is_nan_and_errors(sim):
+    scans, true = sim
+    few = scans[:50]                     # 10 s of data: no scan is 30 s from another
+    r = inconsistency_report(few, true[:50])
+    assert r.tested == 0 and np.isnan(r.inconsistency) and r.end_points > 0
+    with pytest.raises(ValueError, match="mismatched lengths: scans=50, poses=49"):
+        map_inconsistency(few, true[:49])
+    bad = true[:50].copy()
+    bad[7, 2] = np.nan
+    with pytest.raises(ValueError, match="poses: non-finite value nan at index 23"):
+        map_inconsistency(few, bad)
+    with pytest.raises(ValueError, match="poses: expected shape"):
+        map_inconsistency(few, true[:50, :2])
+    with pytest.raises(ValueError, match="resolution"):
+        map_inconsistency(few, true[:50], ConsistencyConfig(resolution=0.0))
+    np.testing.assert_array_equal(select_scans(np.array([[0, 0, 0], [0.1, 0, 0], [0.25, 0, 0], [0.25, 0, 0.3]]),
+                                               0.2, 0.2), [0, 2, 3])
+
+
+def test_cli_json_has_map_inconsistency(shared_data, capsys):
+    log = shared_data("fr_clinic", "fr-clinic_robotlaser.clf.bz2")
+    assert main(["laser", "--log", str(log), "--max-scans", "60", "--json", "--no-progress"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    v = out["map_inconsistency"]
+    assert v is None or 0.0 <= v <= 1.0
