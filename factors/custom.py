@@ -16,6 +16,7 @@ core, never the factor itself, so no reference cycle through C++ keeps either al
 """
 from __future__ import annotations
 
+import threading
 from typing import Any, Callable
 
 import gtsam
@@ -25,9 +26,10 @@ Builder = Callable[..., gtsam.NonlinearFactor]
 #: kind -> builder(keys, noise_model, **args) returning the gtsam factor (see ``register``)
 BUILDERS: dict[str, Builder] = {}
 
-# True only while ``spec`` calls one factor's callback: gtsam holds the GIL through that call
-# (pybind11 does not release it), so no other thread evaluates a factor meanwhile.
-_PROBING = False
+# .on is True only while ``spec`` calls one factor's callback, in that thread (thread-local: a
+# factor evaluated meanwhile by another thread, e.g. if a binding released the GIL, is unaffected)
+_PROBE = threading.local()
+_PROBE.on = False
 
 
 class _Spec(Exception):
@@ -42,8 +44,10 @@ class _Spec(Exception):
 def _error_function(kind: str, args: dict[str, Any], fn: Callable) -> Callable:
     """The callable handed to gtsam: ``fn(this, values, H)``, or, while ``spec`` probes it, a
     report of (kind, args). A closure rather than a callable object: one plain Python call."""
+    probe = _PROBE
+
     def error(this, values, H):
-        if _PROBING:
+        if getattr(probe, "on", False):
             raise _Spec(kind, args)
         return fn(this, values, H)
     return error
@@ -77,10 +81,9 @@ class SensorFactor(gtsam.CustomFactor):
 def spec(factor) -> tuple[str, dict[str, Any]] | None:
     """(kind, args) of a CustomFactor built by factors/ (also after ``graph.at(i)``), None for
     any other factor. Calls the factor's callback once in probe mode, with empty Values."""
-    global _PROBING
     if not isinstance(factor, gtsam.CustomFactor):
         return None
-    _PROBING = True
+    _PROBE.on = True
     try:
         factor.unwhitenedError(gtsam.Values())
     except _Spec as s:
@@ -88,5 +91,5 @@ def spec(factor) -> tuple[str, dict[str, Any]] | None:
     except Exception:  # a foreign callback failing on empty Values: not ours
         return None
     finally:
-        _PROBING = False
+        _PROBE.on = False
     return None
