@@ -59,6 +59,7 @@ class _Arrays:
 
     def __init__(self, data: dict[str, np.ndarray] | None = None) -> None:
         self.data = {} if data is None else data
+        self.noise: dict[str, Any] = {}  # decoded noise models by their JSON: shared (immutable)
 
     def put(self, a: np.ndarray) -> str:
         name = f"a{len(self.data)}"
@@ -301,7 +302,13 @@ def _encode_noise(m, arrays: _Arrays, where: str) -> dict:
 
 
 def _decode_noise(j, arrays: _Arrays):
-    j = _as_dict(j, "noise")
+    key = json.dumps(j, sort_keys=True)
+    if key not in arrays.noise:
+        arrays.noise[key] = _decode_noise_model(_as_dict(j, "noise"), arrays)
+    return arrays.noise[key]
+
+
+def _decode_noise_model(j: dict, arrays: _Arrays):
     t = j.get("type")
     if t == "Robust":
         return _NM.Robust.Create(_decode_estimator(j["estimator"]), _decode_noise(j["base"], arrays))
