@@ -170,3 +170,15 @@ def test_unexpected_exception_is_one_line(monkeypatch, capsys):
     monkeypatch.setattr(fit, "run", broken)
     monkeypatch.setattr(fit, "register", lambda sub: sub.add_parser("fit").set_defaults(func=broken))
     fails(capsys, ["fit"], "internal error (RuntimeError)", "something broke")
+
+
+def test_truncated_gz_measurement_file(shared_data, tmp_path, capsys, never_run):
+    src = shared_data("utias_mrclam", "MRCLAM_Dataset7")
+    dst = tmp_path / "MRCLAM_Dataset7"
+    dst.mkdir()
+    for f in src.iterdir():
+        (dst / f.name).symlink_to(f)
+    odo = dst / "Robot1_Odometry.dat.gz"
+    odo.unlink()
+    odo.write_bytes((src / "Robot1_Odometry.dat.gz").read_bytes()[:5000])
+    fails(capsys, ["landmarks", "--dataset", dst, "--no-progress"], "Robot1_Odometry.dat.gz", "EOFError")

@@ -61,9 +61,10 @@ def _pair(args: argparse.Namespace) -> dict:
 
 def _write_poses(path: Path, poses) -> Path:
     """Smoothed T_world_sensor per frame, KITTI odometry format (12 numbers: rows of [R | t])."""
+    from slam.trajectory import write_trajectory
+
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savetxt(path, np.array([p.matrix()[:3].ravel() for p in poses]), fmt="%.9f")
-    return path
+    return write_trajectory(path, None, poses, "kitti")
 
 
 def _config(args: argparse.Namespace):

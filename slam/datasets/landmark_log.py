@@ -8,6 +8,7 @@ ground truth where the dataset has it. The pipeline (slam/landmarks.py) consumes
 from __future__ import annotations
 
 import gzip
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -42,6 +43,19 @@ def read_numeric_table(path, ncols: int, *, comment: str = "#", min_cols: int | 
     rows: list[list[float]] = []
     lines: list[int] = []
     need = ncols if min_cols is None else min_cols
+    if path.is_dir():
+        raise ParseError(f"{path}: is a directory (expected a data file)")
+    try:
+        _read_rows(path, ncols, comment, min_cols, need, nonnegative, integer, increasing, rows, lines)
+    except (EOFError, OSError, zlib.error) as e:  # a truncated / fake .gz
+        raise ParseError(f"{path}: {type(e).__name__}: {e} (truncated or corrupt file?)") from None
+    if not rows:
+        raise ParseError(f"{path}:1: no data rows")
+    return np.asarray(rows, dtype=float).reshape(-1, ncols), np.asarray(lines, dtype=int)
+
+
+def _read_rows(path, ncols, comment, min_cols, need, nonnegative, integer, increasing, rows, lines) -> None:
+    """The line loop of read_numeric_table: appends each checked row and its line number."""
     prev = -np.inf
     with _open_text(path) as f:
         for lineno, raw in enumerate(f, 1):
@@ -69,9 +83,6 @@ def read_numeric_table(path, ncols: int, *, comment: str = "#", min_cols: int | 
                 prev = t
             rows.append(vals)
             lines.append(lineno)
-    if not rows:
-        raise ParseError(f"{path}:1: no data rows")
-    return np.asarray(rows, dtype=float).reshape(-1, ncols), np.asarray(lines, dtype=int)
 
 
 @dataclass
