@@ -75,6 +75,13 @@ class SensorFactor(gtsam.CustomFactor):
         from factors.io import describe
         return describe(self)
 
+    def __reduce__(self):
+        """pickle / copy.deepcopy through factors.io (a one-factor graph file in memory)."""
+        from factors import io
+        g = gtsam.NonlinearFactorGraph()
+        g.add(self)
+        return io._factor_from_bytes, (io.to_bytes(g),)
+
     __str__ = __repr__
 
 

@@ -1,7 +1,8 @@
 """Save and load factor graphs holding our factors and gtsam's own: a plain, versioned file.
 
 ``save_graph(path, graph, values=None)`` and ``load_graph(path) -> (graph, values)``;
-``describe(factor)`` prints a factor as its type, keys and arguments.
+``to_bytes`` / ``from_bytes`` the same in memory; ``describe(factor)`` prints a factor as its
+type, keys and arguments.
 
 Why not gtsam's ``serialize()`` / pickle: our mixture noise models are
 ``Robust(mEstimator.Custom(...))`` and our scan / landmark factors ``CustomFactor``s; both hold
@@ -28,6 +29,7 @@ Every loaded factor gives the same ``error()`` (tests/test_io.py checks each typ
 """
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -455,23 +457,15 @@ def _insert_value(values: gtsam.Values, r, arrays: _Arrays) -> None:
 
 
 # ------------------------------------------------------------------------------ front door
-def save_graph(path: str | os.PathLike, graph: gtsam.NonlinearFactorGraph,
-               values: gtsam.Values | None = None) -> Path:
-    """Write ``graph`` (and ``values``) to ``path`` (.npz; the suffix is added if missing).
-
-    Raises ValueError naming the index and type of a factor (or the key of a value) that
-    cannot be saved; nothing is written then. Returns the path written."""
+def _check_inputs(graph, values) -> None:
     if not isinstance(graph, gtsam.NonlinearFactorGraph):
         raise TypeError(f"graph: expected gtsam.NonlinearFactorGraph, got {type(graph).__name__}")
     if values is not None and not isinstance(values, gtsam.Values):
         raise TypeError(f"values: expected gtsam.Values or None, got {type(values).__name__}")
-    p = Path(path)
-    if p.suffix != ".npz":
-        p = p.with_name(p.name + ".npz")
-    if p.is_dir():
-        raise ValueError(f"path: {p} is a directory")
-    if not p.parent.is_dir():
-        raise ValueError(f"path: directory {p.parent} does not exist")
+
+
+def _write(fh, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values | None) -> None:
+    """Encode everything first (a factor that cannot be saved raises before a byte is written)."""
     arrays = _Arrays()
     factors = []
     for i in range(graph.size()):
@@ -480,11 +474,44 @@ def save_graph(path: str | os.PathLike, graph: gtsam.NonlinearFactorGraph,
     vals = None if values is None else [_value_record(values, int(k), arrays) for k in values.keys()]
     header = {"format": FORMAT, "version": VERSION, "factors": factors, "values": vals}
     text = json.dumps(header, allow_nan=False)
+    np.savez_compressed(fh, graph=np.frombuffer(text.encode("utf-8"), dtype=np.uint8), **arrays.data)
+
+
+def save_graph(path: str | os.PathLike, graph: gtsam.NonlinearFactorGraph,
+               values: gtsam.Values | None = None) -> Path:
+    """Write ``graph`` (and ``values``) to ``path`` (.npz; the suffix is added if missing).
+
+    Raises ValueError naming the index and type of a factor (or the key of a value) that
+    cannot be saved; nothing is written then. Returns the path written."""
+    _check_inputs(graph, values)
+    p = Path(path)
+    if p.suffix != ".npz":
+        p = p.with_name(p.name + ".npz")
+    if p.is_dir():
+        raise ValueError(f"path: {p} is a directory")
+    if not p.parent.is_dir():
+        raise ValueError(f"path: directory {p.parent} does not exist")
+    buf = io.BytesIO()
+    _write(buf, graph, values)
     tmp = p.with_name(p.name + ".part")
-    with open(tmp, "wb") as fh:
-        np.savez_compressed(fh, graph=np.frombuffer(text.encode("utf-8"), dtype=np.uint8), **arrays.data)
+    tmp.write_bytes(buf.getvalue())
     os.replace(tmp, p)
     return p
+
+
+def to_bytes(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values | None = None) -> bytes:
+    """The bytes ``save_graph`` would write (to send a graph through a socket or a queue)."""
+    _check_inputs(graph, values)
+    buf = io.BytesIO()
+    _write(buf, graph, values)
+    return buf.getvalue()
+
+
+def from_bytes(data: bytes, name: str = "<bytes>") -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values | None]:
+    """Inverse of ``to_bytes``; errors name ``name`` as load_graph names its file."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise TypeError(f"data: expected bytes, got {type(data).__name__}")
+    return _read(io.BytesIO(bytes(data)), name)
 
 
 def load_graph(path: str | os.PathLike) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values | None]:
@@ -493,8 +520,13 @@ def load_graph(path: str | os.PathLike) -> tuple[gtsam.NonlinearFactorGraph, gts
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"{p}: no such file" if not p.exists() else f"{p}: not a regular file")
+    return _read(p, str(p))
+
+
+def _read(source, p: str, built: list | None = None) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values | None]:
+    """Parse and check one file; ``built`` (if given) receives the factor objects as built."""
     try:
-        with np.load(p, allow_pickle=False) as z:
+        with np.load(source, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
     except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as e:
         raise ValueError(f"{p}: not a readable graph file (.npz): {e}") from None
@@ -522,7 +554,10 @@ def load_graph(path: str | os.PathLike) -> tuple[gtsam.NonlinearFactorGraph, gts
         if r is None:
             continue
         try:
-            graph.add(_build_factor(r, arrays))
+            f = _build_factor(r, arrays)
+            graph.add(f)
+            if built is not None:
+                built.append(f)
         except (ValueError, TypeError, KeyError, IndexError, AttributeError, RuntimeError) as e:
             what = r.get("kind", r.get("type")) if isinstance(r, dict) else None
             raise ValueError(f"{p}: factor {i} ({what}): {type(e).__name__}: {e}") from None
@@ -619,3 +654,10 @@ def describe(factor) -> str:
     if not (s is not None and isinstance(noise, _NM.Unit)):
         parts.append(f"noise={_noise_text(noise)}")
     return f"{name}({keys}; {', '.join(parts)})"
+
+
+def _factor_from_bytes(data: bytes):
+    """Unpickling helper of factors.custom.SensorFactor (pickle / deepcopy go through to_bytes)."""
+    built: list = []
+    _read(io.BytesIO(bytes(data)), "<pickled SensorFactor>", built)
+    return built[0]

@@ -468,3 +468,24 @@ def _scan_world(scan, pose) -> np.ndarray:
     p = scan_points(scan.ranges, scan.angles, max_range=scan.max_range)
     c, s = np.cos(pose[2]), np.sin(pose[2])
     return p @ np.array([[c, s], [-s, c]]) + pose[:2]
+
+
+def test_bytes_and_sensor_factor_pickle():
+    """to_bytes / from_bytes round trip; a SensorFactor pickles and deep-copies (through
+    factors.io), giving the same error; a plain gtsam.CustomFactor still refuses clearly."""
+    facs = _factors()
+    v = _values()
+    g = gtsam.NonlinearFactorGraph()
+    for name in ("scan_to_map_2d", "scan_to_scan_3d", "beam_range_factor_2d", "BearingRangeFactor2D"):
+        g.add(facs[name])
+    g2, v2 = fio.from_bytes(fio.to_bytes(g, v))
+    assert g2.error(v2) == g.error(v) and v2.equals(v, 1e-15)
+    with pytest.raises(ValueError, match="<bytes>: not a readable graph file"):
+        fio.from_bytes(b"garbage")
+    for name in ("scan_to_map_2d", "scan_to_scan_3d", "bearing_range_factor_3d", "beam_range_factor_3d"):
+        f = facs[name]
+        for dup in (pickle.loads(pickle.dumps(f)), copy.deepcopy(f)):
+            assert isinstance(dup, SensorFactor) and dup is not f
+            assert dup.error(v) == f.error(v) and repr(dup) == repr(f)
+    with pytest.raises(TypeError, match="pickle"):
+        pickle.dumps(gtsam.CustomFactor(NM.Unit.Create(1), [1], lambda this, vals, H: np.zeros(1)))
