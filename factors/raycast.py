@@ -488,8 +488,8 @@ def cast_cones(grid, x, y, theta, opening: float, range_max: float, *,
     :func:`cast_rays`) or is a cell's own nearest point to the apex (the box point clamp(apex))
     lying inside the cone: the distance to a box is convex, so its minimum over box ∩ cone is
     the unconstrained one unless that falls outside the cone, and then it lies on an edge ray.
-    Only cells on the boundary of the occupied region can hold it, and only those within the
-    edge/axis rays' range bound are tested (a k-d tree ball query per cone). An apex inside an
+    Only cells on the boundary of the occupied region can hold it, and only those near the
+    sector bounded by the edge/axis rays' ranges are tested (a k-d tree ball query per cone). An apex inside an
     occupied cell has range 0.
 
     ``return_incidence=True`` also returns the incidence angle in [0, pi/2] between the cone's
@@ -535,9 +535,12 @@ def _cones(g: GridView, x, y, th, half, R, want_incidence):
     hy = y + best * np.sin(th + (k - 1) * half)
     if tree is not None:
         live = np.flatnonzero(best > 0)
-        # boundary cells whose box can lie within the bound: centre within best + res / sqrt 2
-        lists = tree.query_ball_point(np.c_[x[live], y[live]], best[live] + 0.7072 * res,
-                                      return_sorted=False)
+        # the sector of radius b = best lies in the circle through the apex and the arc's two
+        # ends (centre on the axis at m = b / (2 cos half), radius m): boundary cells whose box
+        # can reach the sector have their centre within m + res / sqrt 2 of that centre
+        m = best[live] / (2.0 * np.cos(half))
+        cx, cy = x[live] + m * np.cos(th[live]), y[live] + m * np.sin(th[live])
+        lists = tree.query_ball_point(np.c_[cx, cy], m + 0.7072 * res, return_sorted=False)
         lens = np.fromiter(map(len, lists), np.int64, live.size)
         if lens.sum():
             from itertools import chain

@@ -1,0 +1,255 @@
+"""Benchmark: a simulated sonar ring (issue 12.4): EM per incidence group, and MCL with the
+sonar ring alone, against one beam model for every incidence angle (the peer).
+
+    .venv/bin/python benchmarks/sonar.py [--seed 0] [--laps 2] [--sweeps 40] [--particles 500]
+                                         [--mcl-laps 1] [--mcl-seeds 3] [--plot out/sonar]
+
+World, ring and readings: ``slam.datasets.simulated_sonar`` (16 sonars, 25 deg cones, 6 m, a
+12 x 9 m room world at 0.1 m; readings drawn from its per-incidence beam model).
+
+1. EM: ``--sweeps`` sweeps at every pose of ``--laps`` laps (training), fitted per incidence
+   group (``IncidenceBeamModel.fit``) and, as the peer, one ``BeamMixture.fit`` for all
+   readings. Table: truth, fit and relative error per group and parameter; held-out
+   log-likelihood per reading of both models on one more set of sweeps.
+2. MCL, tracking from the known start along ``--mcl-laps`` laps of ``--mcl-seeds`` new runs
+   (other seeds, so other worlds, odometry and readings): the
+   ring's likelihood ``SonarRingModel.loglik`` with the fitted per-incidence model (ours) and
+   with the peer's single model, same particles budget, same odometry, same seed; and dead
+   reckoning. Position RMSE, max error, share of sweeps more than 0.5 m off, time per update.
+The particle filter is ``slam.localize`` when present, else the minimal one below (see
+:func:`track`). ``--plot P`` writes P_em.png (fitted densities per group over histograms) and
+P_mcl.png (trajectories over the map, first MCL seed).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+from factors.beam import BeamMixture
+from factors.sonar import IncidenceBeamModel, SonarRingModel
+from slam.datasets.simulated import dead_reckoning
+from slam.datasets.simulated_sonar import SONAR_EDGES_DEG, draw_sweeps, simulate_sonar
+from slam.se2 import compose
+
+PARAMS = ("z_hit", "z_short", "z_max", "z_rand", "sigma_hit", "lambda_short")
+GROUP_NAMES = ("head-on", "oblique", "grazing")
+ODOMETRY_SIGMA = (0.02, 0.01, 0.01)  # simulate_sonar's odometry noise per step (dx, dy, dtheta)
+
+
+class OneModel:
+    """The peer: one beam mixture whatever the incidence (an IncidenceBeamModel with one bin)."""
+
+    @staticmethod
+    def make(model: BeamMixture) -> IncidenceBeamModel:
+        return IncidenceBeamModel((0.0, np.pi / 2), (model,))
+
+
+# ------------------------------------------------------------------------------ EM
+def em_part(sim, sweeps: int, seed: int):
+    z = draw_sweeps(sim, sweeps, seed=seed)
+    c = np.broadcast_to(sim.expected, z.shape)
+    phi = np.broadcast_to(sim.incidence, z.shape)
+    edges = np.radians(SONAR_EDGES_DEG)
+    R = sim.ring.range_max
+    t0 = time.perf_counter()
+    ours = IncidenceBeamModel.fit(z, c, phi, edges, R)
+    t_ours = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    peer = BeamMixture.fit(z.ravel(), c.ravel(), R)
+    t_peer = time.perf_counter() - t0
+    held = draw_sweeps(sim, max(1, sweeps // 4), seed=seed + 1000)
+    hc = np.broadcast_to(sim.expected, held.shape)
+    hp = np.broadcast_to(sim.incidence, held.shape)
+    ll_true = sim.model.logpdf(held, hc, hp).mean()
+    ll_ours = ours.model.logpdf(held, hc, hp).mean()
+    ll_peer = peer.model.logpdf(held, hc).mean()
+    print(f"\n## EM per incidence group: {z.size} training readings ({sweeps} sweeps x "
+          f"{len(sim.poses)} poses x {sim.ranges.shape[1]} sonars)\n")
+    print("| group | incidence | readings | | " + " | ".join(PARAMS) + " |")
+    print("|---|---|---:|---|" + "---:|" * len(PARAMS))
+    worst = 0.0
+    for k in range(ours.model.n_groups):
+        lo, hi = SONAR_EDGES_DEG[k], SONAR_EDGES_DEG[k + 1]
+        t, f = sim.model.models[k].params(), ours.model.models[k].params()
+        rel = [f[p] / t[p] - 1 for p in PARAMS]
+        worst = max(worst, max(abs(r) for r in rel))
+        head = f"| {GROUP_NAMES[k]} | {lo:g}-{hi:g} deg | {ours.counts[k]} |"
+        print(head + " truth | " + " | ".join(f"{t[p]:.4f}" for p in PARAMS) + " |")
+        print("| | | | EM | " + " | ".join(f"{f[p]:.4f}" for p in PARAMS) + " |")
+        print("| | | | error | " + " | ".join(f"{100 * r:+.2f} %" for r in rel) + " |")
+    pp = peer.model.params()
+    print("| peer: one model | all | " + f"{z.size} | EM | "
+          + " | ".join(f"{pp[p]:.4f}" for p in PARAMS) + " |")
+    print(f"\nlargest relative error of any group's parameter: {100 * worst:.2f} % (target 5 %)")
+    print(f"EM time: per group {t_ours:.2f} s ({ours.fit.n_iter} E-steps), one model "
+          f"{t_peer:.2f} s ({peer.n_iter} E-steps)")
+    print(f"held-out log-likelihood per reading ({held.size} readings): truth {ll_true:.4f}, "
+          f"per group {ll_ours:.4f}, one model {ll_peer:.4f} (per group - one model = "
+          f"{ll_ours - ll_peer:+.4f} nats/reading)")
+    return ours.model, OneModel.make(peer.model), (z, c, phi)
+
+
+# ------------------------------------------------------------------------------ MCL
+def _low_variance_resample(w: np.ndarray, rng) -> np.ndarray:
+    """Thrun et al. table 4.4: one random offset, N equally spaced pointers into the cdf."""
+    n = w.size
+    u = (rng.random() + np.arange(n)) / n
+    return np.minimum(np.searchsorted(np.cumsum(w), u), n - 1)
+
+
+def track(model: SonarRingModel, start, odometry, ranges, angles, n: int, seed: int,
+          progress: bool = True):
+    """Minimal MCL (Thrun et al. table 8.2) used while ``slam.localize`` is not on main: the
+    sample motion model adds the simulator's odometry noise (ODOMETRY_SIGMA, the noise
+    ``simulate_sonar`` draws) to each particle's odometry increment; importance weights from
+    ``model.loglik``; low-variance resampling when the effective sample size drops below n/2.
+    Returns the weighted-mean poses (T, 3) and seconds per update."""
+    rng = np.random.default_rng(seed)
+    sig = np.asarray(ODOMETRY_SIGMA)
+    p = np.tile(np.asarray(start, float), (n, 1))
+    logw = np.zeros(n)
+    est = [np.asarray(start, float)]
+    it = range(len(odometry))
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(it, desc="mcl", unit="sweep", leave=False, file=sys.stderr)
+    t0 = time.perf_counter()
+    for t in it:
+        # 1. sample the motion model
+        p = compose(p, odometry[t] + rng.normal(size=(n, 3)) * sig)
+        # 2. importance weights from the ring's likelihood
+        logw = logw + model.loglik(p, ranges[t + 1], angles)
+        w = np.exp(logw - logw.max())
+        w /= w.sum()
+        # 3. estimate: weighted mean (circular in theta)
+        th = np.arctan2(w @ np.sin(p[:, 2]), w @ np.cos(p[:, 2]))
+        est.append(np.r_[w @ p[:, :2], th])
+        # 4. resample when the weights degenerate
+        if 1.0 / np.sum(w * w) < 0.5 * n:
+            p = p[_low_variance_resample(w, rng)]
+            logw = np.zeros(n)
+        else:
+            logw = np.log(w)
+    per = (time.perf_counter() - t0) / max(len(odometry), 1)
+    return np.array(est), per
+
+
+def _errors(est, truth):
+    d = np.hypot(est[:, 0] - truth[:, 0], est[:, 1] - truth[:, 1])
+    return float(np.sqrt(np.mean(d ** 2))), float(d.max()), float(np.mean(d > 0.5))
+
+
+def mcl_part(seeds, laps: float, n: int, ours: IncidenceBeamModel, peer: IncidenceBeamModel):
+    """MCL along ``laps`` laps of a new simulated run per seed (a new world too: sonar_world(seed))."""
+    rows, first = [], None
+    for seed in seeds:
+        run = simulate_sonar(seed, laps=laps, odometry_sigma=ODOMETRY_SIGMA)
+        ring = run.ring
+        results = {}
+        for name, m in (("per-incidence model (ours)", ours), ("one beam model (peer)", peer)):
+            lik = SonarRingModel(run.grid, ring.poses, ring.opening, m)
+            est, per = track(lik, run.poses[0], run.odometry, run.ranges, ring.angles, n, seed)
+            rows.append((seed, name, *_errors(est, run.poses), per))
+            results[name] = est
+        dr = dead_reckoning(run.poses[0], run.odometry)
+        rows.append((seed, "dead reckoning", *_errors(dr, run.poses), float("nan")))
+        results["dead reckoning"] = dr
+        if first is None:
+            first = (run, results)
+    print(f"\n## MCL with the sonar ring alone: {len(first[0].poses)} sweeps per run ({laps:g} "
+          f"lap(s), 16 sonars), {n} particles, known start, seeds {list(seeds)}\n")
+    print("| seed | likelihood | position RMSE | max error | sweeps > 0.5 m off | time / update | RMSE vs ours |")
+    print("|---:|---|---:|---:|---:|---:|---:|")
+    for k, (seed, name, rmse, mx, lost, per) in enumerate(rows):
+        base = rows[k - k % 3][2]
+        t = f"{1e3 * per:.0f} ms" if np.isfinite(per) else ""
+        print(f"| {seed} | {name} | {rmse:.3f} m | {mx:.3f} m | {100 * lost:.1f} % | {t} | {rmse / base:.2f}x |")
+    for j, name in enumerate(("per-incidence model (ours)", "one beam model (peer)", "dead reckoning")):
+        r = np.array([row[2:5] for row in rows[j::3]])
+        print(f"| mean | {name} | {r[:, 0].mean():.3f} m | {r[:, 1].mean():.3f} m | "
+              f"{100 * r[:, 2].mean():.1f} % | | |")
+    return first
+
+
+def plot_em(path, sim, fitted, data):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    z, c, phi = (a.ravel() for a in data)
+    g = sim.model.group(phi)
+    R = sim.ring.range_max
+    fig, axes = plt.subplots(1, fitted.n_groups, figsize=(5 * fitted.n_groups, 3.8))
+    for k, ax in enumerate(axes):
+        # readings whose z* lies in a 5 cm band at the group's median z*
+        band = np.floor(np.median(c[g == k]) / 0.05) * 0.05
+        sel = (g == k) & (c >= band) & (c < band + 0.05)
+        mid = band + 0.025
+        ax.hist(z[sel], bins=np.linspace(0, R, 241), density=True, color="0.75",
+                label=f"{sel.sum()} readings, z* in [{band:.2f}, {band + 0.05:.2f}) m")
+        zz = np.linspace(0, R, 3001)
+        phi_k = np.radians(0.5 * (SONAR_EDGES_DEG[k] + SONAR_EDGES_DEG[k + 1]))
+        ax.plot(zz, fitted.pdf(zz, mid, phi_k), "C0", lw=1.5, label="EM fit (this group)")
+        ax.plot(zz, sim.model.pdf(zz, mid, phi_k), "C3--", lw=1, label="truth")
+        ax.set_yscale("log")
+        ax.set_ylim(1e-3, None)
+        ax.set_title(f"{GROUP_NAMES[k]}: incidence {SONAR_EDGES_DEG[k]:g}-{SONAR_EDGES_DEG[k + 1]:g} deg")
+        ax.set_xlabel("range z (m)")
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("density p(z | z*, incidence)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_mcl(path, run, results):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    w = run.world
+    fig, ax = plt.subplots(figsize=(8, 6.2))
+    ax.imshow(w.occupied, origin="lower", cmap="Greys", extent=w.extent)
+    ax.plot(run.poses[:, 0], run.poses[:, 1], "k-", lw=1.2, label="truth")
+    for (name, est), col in zip(results.items(), ("C0", "C1", "C3")):
+        ax.plot(est[:, 0], est[:, 1], color=col, lw=1, label=name)
+    ax.set_aspect("equal")
+    ax.legend(fontsize=8, loc="center")
+    ax.set_title("MCL with a 16-sonar ring (simulated world)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--laps", type=float, default=2.0, help="laps of the training run")
+    ap.add_argument("--sweeps", type=int, default=40, help="sweeps per training pose")
+    ap.add_argument("--particles", type=int, default=500)
+    ap.add_argument("--mcl-laps", type=float, default=1.0)
+    ap.add_argument("--mcl-seeds", type=int, default=3, help="MCL runs (seeds seed+1 ...)")
+    ap.add_argument("--plot", default=None, help="prefix of the PNG plots (P_em.png, P_mcl.png)")
+    a = ap.parse_args(argv)
+    if a.plot:
+        d = os.path.dirname(a.plot) or "."
+        if not os.path.isdir(d):
+            print(f"error: --plot: directory {d} does not exist", file=sys.stderr)
+            return 2
+    print(f"load average at start: {os.getloadavg()[0]:.1f} (2 shared cores)")
+    sim = simulate_sonar(a.seed, laps=a.laps)
+    fitted, peer, data = em_part(sim, a.sweeps, a.seed)
+    seeds = range(a.seed + 1, a.seed + 1 + a.mcl_seeds)
+    run, results = mcl_part(seeds, a.mcl_laps, a.particles, fitted, peer)
+    if a.plot:
+        plot_em(a.plot + "_em.png", sim, fitted, data)
+        plot_mcl(a.plot + "_mcl.png", run, results)
+        print(f"\nplots: {a.plot}_em.png, {a.plot}_mcl.png")
+    print(f"load average at end: {os.getloadavg()[0]:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
