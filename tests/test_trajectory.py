@@ -89,3 +89,17 @@ def test_landmarks_cli_tum_trajectory_keeps_mrclam_stamps(tmp_path, capsys):
     times = load_dataset("mrclam7").times
     assert len(np.unique(evo_traj.timestamps)) == len(times) == 2570
     assert np.array_equal(evo_traj.timestamps, times)
+
+
+def test_lidar_cli_tum_trajectory_matches_its_kitti_poses(tmp_path, capsys):
+    """lidar --trajectory (TUM, frame-number stamps) and the KITTI lidar3d_poses.txt of the same
+    run hold the same Pose3s as evo reads them."""
+    traj = tmp_path / "t.tum"
+    assert main(["lidar", "--simulate", "--max-frames", "6", "--no-progress", "--json", "--out", str(tmp_path),
+                 "--trajectory", str(traj)]) == 0
+    capsys.readouterr()
+    tum = file_interface.read_tum_trajectory_file(str(traj))
+    kitti = file_interface.read_kitti_poses_file(str(tmp_path / "lidar3d_poses.txt"))
+    assert np.array_equal(tum.timestamps, np.arange(6.0))
+    np.testing.assert_allclose(np.array(tum.poses_se3), np.array(kitti.poses_se3), atol=1e-8)
+    assert np.abs(np.array(tum.poses_se3)[:, :3, 3]).max() > 1.0   # the sensor moved

@@ -182,6 +182,7 @@ def demo(out_dir: Path) -> None:
     from slam.datasets.pointclouds import read_cloud, read_matrix4
     from slam.datasets.simulated3d import simulate_sequence
 
+    quiet_open3d()  # open3d's warnings would land in the demo's stdout
     try:
         d = dataset_path("lidar3d_hdl32_pair")
     except FileNotFoundError as e:
