@@ -17,7 +17,7 @@ from the file. The JSON::
 
     {"format": "gtsam-sensor-models graph", "version": 1,
      "factors": [{"type": "BetweenFactorPose2", "keys": [k1, k2], "noise": {...}, "args": {...}}, ...],
-     "values": [{"key": k, "value": {...}}, ...] or null}
+     "values": [{"key": k, "type": "Pose2", "value": ...}, ...] or null}
 
 A factor built by factors/ (a ``factors.custom.SensorFactor``) is saved as its kind and
 constructor arguments (``factors.custom.spec``) and rebuilt by the registered builder; a
@@ -57,7 +57,8 @@ _ME = gtsam.noiseModel.mEstimator
 
 
 class _Arrays:
-    """The arrays of one file: numbered members a0, a1, ... of the .npz."""
+    """The arrays of one file (numbered members a0, a1, ... of the .npz) and, while loading, the
+    noise models decoded so far."""
 
     def __init__(self, data: dict[str, np.ndarray] | None = None) -> None:
         self.data = {} if data is None else data
@@ -81,6 +82,8 @@ def _rot2(r: gtsam.Rot2) -> list[float]:
 
 def _make_rot2(cs) -> gtsam.Rot2:
     c, s = (float(x) for x in cs)
+    if not abs(math.hypot(c, s) - 1.0) < 1e-9:
+        raise ValueError(f"Rot2: (cos, sin) = ({c}, {s}) is not a unit vector")
     return gtsam.Rot2.fromCosSin(c, s)
 
 
@@ -91,12 +94,24 @@ def _matrix(m, shape) -> np.ndarray:
     return a
 
 
+def _rotation(m) -> np.ndarray:
+    R = _matrix(m, (3, 3))
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0:
+        raise ValueError("not a rotation matrix")
+    return R
+
+
+def _make_pose3(v) -> gtsam.Pose3:
+    T = _matrix(v, (4, 4))
+    return gtsam.Pose3(gtsam.Rot3(_rotation(T[:3, :3])), T[:3, 3].copy())
+
+
 _GEOMETRY: dict[type, tuple[str, Callable, Callable]] = {
     gtsam.Pose2: ("Pose2", lambda p: [p.x(), p.y()] + _rot2(p.rotation()),
                   lambda v: gtsam.Pose2(_make_rot2(v[2:4]), np.array(v[:2], dtype=float))),
-    gtsam.Pose3: ("Pose3", lambda p: p.matrix().tolist(), lambda v: gtsam.Pose3(_matrix(v, (4, 4)))),
+    gtsam.Pose3: ("Pose3", lambda p: p.matrix().tolist(), _make_pose3),
     gtsam.Rot2: ("Rot2", _rot2, _make_rot2),
-    gtsam.Rot3: ("Rot3", lambda r: r.matrix().tolist(), lambda v: gtsam.Rot3(_matrix(v, (3, 3)))),
+    gtsam.Rot3: ("Rot3", lambda r: r.matrix().tolist(), lambda v: gtsam.Rot3(_rotation(v))),
     gtsam.Unit3: ("Unit3", lambda u: u.point3().tolist(),
                   lambda v: gtsam.Unit3(np.asarray(v, dtype=float).reshape(3))),
 }

@@ -354,6 +354,9 @@ def test_bad_files_give_a_clear_error(saved, tmp_path):
     cases["noise.npz"] = r"factor 0 \(PriorFactorPose2\): KeyError"
     _write_header(path, tmp_path / "sigma.npz", lambda h: h["factors"][0]["noise"].update(sigmas=[-1.0, 0.1, 0.1]))
     cases["sigma.npz"] = r"factor 0 \(PriorFactorPose2\)"
+    _write_header(path, tmp_path / "rot.npz", lambda h: h["factors"][1]["args"]["prior"].update(
+        v=[[2.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]))
+    cases["rot.npz"] = r"factor 1 \(PriorFactorPose3\): ValueError: not a rotation matrix"
     for name, msg in cases.items():
         with pytest.raises(ValueError, match=msg) as ei:
             fio.load_graph(tmp_path / name)
