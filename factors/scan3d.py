@@ -79,7 +79,7 @@ def whiten(model: EndPointModel3D, r: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 def _check_jacobian(J: np.ndarray, n: int) -> None:
-    """A CustomFactor Jacobian of the wrong shape segfaults or builds a wrong system (DESIGN.md)."""
+    """A CustomFactor Jacobian of the wrong shape segfaults or builds a wrong system (DEVELOPERS.md)."""
     if J.shape != (n, 6) or not np.isfinite(J).all():
         raise RuntimeError(f"internal: Jacobian of shape {J.shape} (expected ({n}, 6)) or non-finite")
 

@@ -1,6 +1,7 @@
 """Every public name of factors/ has a docstring, and no docstring points at a missing file."""
 from __future__ import annotations
 
+import ast
 import importlib
 import inspect
 import pkgutil
@@ -52,15 +53,20 @@ def test_every_public_name_has_a_docstring():
 
 
 def test_docstrings_point_at_files_that_exist():
-    """Paths like tests/test_noise.py or slam/optimize.py quoted in factors/ docstrings exist."""
-    pat = re.compile(r"\b((?:factors|slam|tests|examples|benchmarks|data)/[\w./-]*\w)")
+    """Paths quoted in any docstring of factors/ (tests/test_noise.py, slam/optimize.py,
+    DEVELOPERS.md, ...; private functions included) exist in the repository."""
+    pat = re.compile(r"(?<![\w./])((?:(?:factors|slam|tests|examples|benchmarks|data)/[\w./-]*\w)|[\w-]+\.md)\b")
     seen, bad = 0, []
-    for mod in _modules():
-        docs = [mod.__doc__ or ""] + [inspect.getdoc(o) or "" for _, o in _public(mod)]
-        for text in docs:
-            for path in pat.findall(text):
+    for f in sorted((ROOT / "factors").glob("*.py")):
+        tree = ast.parse(f.read_text())
+        nodes = [tree] + [n for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef,
+                                                                        ast.ClassDef))]
+        for node in nodes:
+            doc = ast.get_docstring(node) or ""
+            for path in pat.findall(doc):
                 seen += 1
                 if not (ROOT / path).exists():
-                    bad.append(f"{mod.__name__}: {path}")
-    assert seen > 0
+                    bad.append(f"factors/{f.name}: {path}")
+            bad += [f"factors/{f.name}: {p} (outside the repository)" for p in re.findall(r"\.\./[\w./-]+", doc)]
+    assert seen >= 5  # the pattern finds the references there are (a broken one would pass trivially)
     assert bad == [], bad

@@ -1,4 +1,4 @@
-"""Saving and copying what factors/ builds: pickle / deepcopy of the noise and scan-core objects."""
+"""Saving and copying what factors/ builds: pickle / deepcopy of the Python objects, factors.io round trips (same error() for every factor type), bad graph files, describe()."""
 from __future__ import annotations
 
 import copy
