@@ -1,4 +1,5 @@
-"""Saving and copying what factors/ builds: pickle / deepcopy of the Python objects, factors.io round trips (same error() for every factor type), bad graph files, describe()."""
+"""Saving and copying what factors/ builds: pickle / deepcopy of the Python objects, factors.io
+round trips (the same error() for every factor type), bad graph files, describe()."""
 from __future__ import annotations
 
 import copy
