@@ -156,11 +156,22 @@ class _MixtureNoise:
         """(weight, loss) scalar callables handed to gtsam (overridden by fast closed forms)."""
         return self.weight, self.loss
 
-    def model(self) -> gtsam.noiseModel.Robust:
+    def model(self, base: gtsam.noiseModel.Gaussian | None = None) -> gtsam.noiseModel.Robust:
         """The gtsam noise model: Robust(mEstimator.Custom(weight, loss, Block), Diagonal(sigma)).
 
         The estimator's name is ``model_name(self)``: the class and its constructor arguments, so
-        the model says what it is when printed and factors.io can save it."""
+        the model says what it is when printed and factors.io can save it.
+        ``base``: a Gaussian noise model (e.g. a full covariance) whose whitening replaces
+        Diagonal(sigma); the mixture is then on that base's whitened norm (use sigma = 1 and an
+        outlier density in whitened units)."""
+        if base is not None:
+            if base.dim() != self.dim or not np.all(self.sigma == 1.0):
+                raise ValueError(f"base: needs dim {self.dim} and a mixture with sigma = 1, "
+                                 f"got dim {base.dim()}, sigma {self.sigma.tolist()}")
+            weight, loss = self._callbacks()
+            est = gtsam.noiseModel.mEstimator.Custom.Create(weight, loss, None, None, _BLOCK,
+                                                            model_name(self))
+            return gtsam.noiseModel.Robust.Create(est, base)
         if self._model is None:
             weight, loss = self._callbacks()
             est = gtsam.noiseModel.mEstimator.Custom.Create(weight, loss, None, None, _BLOCK,

@@ -116,3 +116,77 @@ def beam_em(out: Path, seed: int = 0, n_beams: int = 361) -> dict:
     print(format_table(rows, ["group", "readings", "true sigma", "fitted sigma", "z_hit",
                               "z_short", "z_max", "z_rand", "lambda_short"]))
     return {"true": true, "fit": fit, "result": res, "png": png, "groups": gres}
+
+
+# ---------------------------------------------------------------------- laser SLAM 2D
+def simulated_scans(seed: int = 0, laps: float = 1.5, step: float = 0.1, n_beams: int = 181,
+                    range_max: float = 15.0):
+    """A simulated run in ``slam.datasets.simulated.room_world`` as LaserScan objects.
+
+    Readings are drawn from the beam mixture (Thrun table 6.1) with z_hit = 0.94, sigma = 2 cm
+    and 2 % each of short / max / random readings (a SICK-like laser; the default 10 % short
+    readings are robot-relative clutter that a two-scan likelihood field matches to itself).
+
+    Returns (scans, true poses (N, 3)); each scan's ``pose`` field is the dead-reckoned noisy
+    odometry, as in a raw CARMEN log; stamps are "%.6f" strings of t = 0.2 s per scan.
+    """
+    from slam.datasets.carmen import LaserScan
+    from slam.datasets.simulated import dead_reckoning, simulate_laser
+    model = BeamMixture(z_hit=0.94, z_short=0.02, z_max=0.02, z_rand=0.02, sigma_hit=0.02, lambda_short=0.5,
+                        range_max=range_max)
+    sim = simulate_laser(seed=seed, laps=laps, step=step, n_beams=n_beams, range_max=range_max, model=model,
+                         odometry_sigma=(0.01, 0.005, 0.01))
+    odo = dead_reckoning(sim.poses[0], sim.odometry)
+    scans = []
+    for i in range(len(sim.poses)):
+        stamp = f"{1000.0 + 0.2 * i:.6f}"
+        scans.append(LaserScan(stamp=stamp, time=float(stamp), ranges=sim.ranges[i], angles=sim.angles,
+                               max_range=sim.range_max, pose=odo[i], odom=odo[i], kind="SIM", line=i + 1))
+    return scans, sim.poses
+
+
+def laser_slam(out: Path) -> None:
+    """Laser SLAM in a simulated room: likelihood-field matching + robust pose graph vs odometry."""
+    from factors.detection import wrap_angle
+    from slam.evaluate import relations_error
+    from slam.frontend2d import FrontEndConfig
+    from slam.laser2d import LaserConfig, build_map, run_laser_slam
+    from slam.loops2d import LoopConfig
+    out = Path(out)
+    scans, truth = simulated_scans(seed=0)
+    # relations from the truth: every scan paired with the scans 1, 10 and 100 steps later
+    n = len(scans)
+    rows = []
+    for lag in (1, 10, 100):
+        for i in range(0, n - lag):
+            a, b = truth[i], truth[i + lag]
+            c, s = np.cos(a[2]), np.sin(a[2])
+            d = b[:2] - a[:2]
+            rows.append([scans[i].time, scans[i + lag].time, c * d[0] + s * d[1], -s * d[0] + c * d[1],
+                         wrap_angle(b[2] - a[2])])
+    rel = np.array(rows)
+    cfg = LaserConfig(progress=False, front_end=FrontEndConfig(resolution=0.03), loops=LoopConfig(min_gap=20))
+    res = run_laser_slam(scans, cfg)
+    e = relations_error((res.stamps, res.poses), rel)
+    o = relations_error((res.stamps, res.odometry), rel)
+    print(f"{n} simulated scans (181 beams, beam-mixture readings), {len(res.keyframes)} keyframes, "
+          f"{res.accepted_closures} loop closures, {res.seconds:.1f} s")
+    print(f"{'relations error (n=%d)' % e['n']:<26}{'translation m':>16}{'rotation deg':>16}")
+    print(f"{'raw odometry':<26}{o['trans_mean_m']:>9.3f} ± {o['trans_std_m']:<5.3f}{o['rot_mean_deg']:>9.2f} ± {o['rot_std_deg']:.2f}")
+    print(f"{'laser SLAM':<26}{e['trans_mean_m']:>9.3f} ± {e['trans_std_m']:<5.3f}{e['rot_mean_deg']:>9.2f} ± {e['rot_std_deg']:.2f}")
+    grid = build_map(res, scans, 0.05, progress=False)
+    files = grid.save(out / "laser_sim_map")
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 5))
+    x0, x1, y0, y1 = grid.extent
+    ax.imshow(1.0 - grid.probability(), cmap="gray", origin="lower", extent=(x0, x1, y0, y1), vmin=0, vmax=1)
+    ax.plot(truth[:, 0], truth[:, 1], "g-", lw=1, label="truth")
+    ax.plot(res.odometry[:, 0], res.odometry[:, 1], "r-", lw=0.8, label="odometry")
+    ax.plot(res.poses[:, 0], res.poses[:, 1], "b-", lw=0.8, label="laser SLAM")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title("Laser SLAM in a simulated room")
+    fig.savefig(out / "laser_sim.png", dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    print(f"map: {files['pgm']}, {files['yaml']}, {files['png']}; trajectories: {out / 'laser_sim.png'}")

@@ -39,6 +39,7 @@ from factors.mixture import gaussian_uniform
 from factors.scan3d import AlignResult, align
 from slam.evaluate import align_rigid
 from slam.optimize import checked_marginals
+from slam.posegraph import LoopClosure, edge_noise
 
 X = gtsam.symbol_shorthand.X
 
@@ -80,15 +81,6 @@ class Keyframe:
     cloud: np.ndarray          # map_voxel-downsampled, for the global map
     field: NearestPlaneField   # likelihood field in the sensor frame
     path_length: float         # odometry path length at this keyframe
-
-
-@dataclass
-class LoopClosure:
-    i: int                     # keyframe indices (i < j)
-    j: int
-    result: AlignResult
-    gamma: float               # mixture responsibility of the loop (inlier probability)
-    mahalanobis: float         # innovation distance against the odometry chain
 
 
 @dataclass
@@ -176,9 +168,11 @@ def make_keyframe(index: int, field_points: np.ndarray, points: np.ndarray, pose
 
 def between_noise(res: AlignResult, cfg: LidarConfig) -> gtsam.noiseModel.Base:
     """Gaussian noise from the alignment's inverse Hessian plus a floor (rot rad, trans m)."""
-    floor = np.r_[np.full(3, cfg.sigma_floor[0] ** 2), np.full(3, cfg.sigma_floor[1] ** 2)]
-    cov = 0.5 * (res.covariance + res.covariance.T) + np.diag(floor)
-    return gtsam.noiseModel.Gaussian.Covariance(cov)
+    return edge_noise(res.covariance, _floor(cfg))
+
+
+def _floor(cfg: LidarConfig) -> np.ndarray:
+    return np.r_[np.full(3, cfg.sigma_floor[0]), np.full(3, cfg.sigma_floor[1])]
 
 
 def register_keyframes(a: Keyframe, b: Keyframe, sigmas: Sequence[float], cfg: LidarConfig,
@@ -264,7 +258,7 @@ def detect_loops(keyframes: list[Keyframe], odometry_factors: list[AlignResult],
             continue
         gamma, d = loop_responsibility(res, i, j, marginals, values, cfg)
         if gamma >= 0.5:
-            loops.append(LoopClosure(i, j, res, gamma, d))
+            loops.append(LoopClosure(i, j, res.pose, res.covariance, gamma, d, res.inlier_fraction))
     return loops
 
 
@@ -275,7 +269,7 @@ def smooth(keyframes: list[Keyframe], odometry_factors: list[AlignResult], loops
 
     graph, initial = chain_graph(keyframes, odometry_factors, cfg)
     for lc in loops:
-        graph.add(gtsam.BetweenFactorPose3(X(lc.i), X(lc.j), lc.result.pose, between_noise(lc.result, cfg)))
+        graph.add(gtsam.BetweenFactorPose3(X(lc.i), X(lc.j), lc.relative, edge_noise(lc.covariance, _floor(cfg))))
     return optimize(graph, initial, method=cfg.optimizer)
 
 

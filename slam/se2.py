@@ -22,3 +22,13 @@ def compose(a: np.ndarray, d: np.ndarray) -> np.ndarray:
     c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
     return np.stack([a[:, 0] + c * d[:, 0] - s * d[:, 1], a[:, 1] + s * d[:, 0] + c * d[:, 1],
                      wrap_angle(a[:, 2] + d[:, 2])], axis=1)
+
+
+def logmap(d: np.ndarray) -> np.ndarray:
+    """Tangent (v_x, v_y, omega) of (N, 3) relative poses: gtsam's Pose2.Logmap, vectorised."""
+    d = np.atleast_2d(d)
+    th = wrap_angle(d[:, 2])
+    ht = 0.5 * th
+    small = np.abs(th) < 1e-9
+    t = np.where(small, 1.0, ht / np.tan(np.where(small, 1.0, ht)))
+    return np.stack([t * d[:, 0] + ht * d[:, 1], -ht * d[:, 0] + t * d[:, 1], th], axis=1)

@@ -10,8 +10,9 @@ import pytest
 from slam.cli import main
 from slam.datasets.carmen import read_carmen, read_relations
 from slam.evaluate import relations_error
-from slam.laser2d import (LaserConfig, LaserSLAM, LoopClosure, mixture_noise, odometry_at_scans,
-                          run_laser_slam)
+from slam.laser2d import LaserConfig, LaserSLAM, odometry_at_scans, run_laser_slam
+from slam.posegraph import LoopClosure
+from slam.se2 import compose, relative_pose
 
 
 def test_intel_subset_accuracy(shared_data):
@@ -30,47 +31,37 @@ def test_intel_subset_accuracy(shared_data):
 
 
 def test_false_loop_closure_is_switched_off():
-    """A chain of poses, accurate odometry, one true and one false (2 m off) closure: the mixture
-    noise gives the false closure ~zero responsibility and the map stays right."""
+    """A chain of poses, accurate odometry, one true and one false (2 m off) closure that both
+    entered the graph: the mixture noise gives the false closure ~zero responsibility and the map
+    stays right."""
     rng = np.random.default_rng(0)
     n = 40
     t = np.linspace(0, 2 * np.pi, n, endpoint=False)
     truth = np.c_[5 * np.cos(t), 5 * np.sin(t), t + np.pi / 2]
     slam = LaserSLAM(LaserConfig(progress=False))
-    slam._closure_cov = []
-    from slam.laser2d import between1 as _between, compose1 as _compose
     est = truth[0].copy()
     for k in range(n):
         if k:
-            est = _compose(est, _between(truth[k - 1], truth[k]) + rng.normal(0, [0.01, 0.01, 0.005]))
-        slam.add_keyframe(k, est, np.zeros((1, 2)), np.diag([1e-4, 1e-4, 2.5e-5]))
+            est = compose(est, relative_pose(truth[k - 1], truth[k])[0] + rng.normal(0, [0.01, 0.01, 0.005]))[0]
+        slam.add_keyframe(k, est, _scan(), np.zeros((1, 2)), np.diag([1e-4, 1e-4, 2.5e-5]))
     cov = np.diag([1e-4, 1e-4, 1e-5])
-    slam.closures.append(LoopClosure(0, n - 1, _between(truth[0], truth[n - 1]), 0.9))
-    slam._closure_cov.append(cov)
-    wrong = _between(truth[10], truth[30]) + np.array([2.0, -1.0, 0.3])
-    slam.closures.append(LoopClosure(10, 30, wrong, 0.9))
-    slam._closure_cov.append(cov)
-    slam.optimise(final=True)
+    # a false match uniform over a 1.2 m / 0.35 rad search window, in whitened units
+    u = np.sqrt(np.linalg.det(cov + np.diag(np.asarray(slam.cfg.loops.floor) ** 2))) / ((2 * 1.2) ** 2 * 0.7)
+    slam.closures.append(LoopClosure(0, n - 1, relative_pose(truth[0], truth[n - 1])[0], cov, outlier_density=u))
+    wrong = relative_pose(truth[10], truth[30])[0] + np.array([2.0, -1.0, 0.3])
+    slam.closures.append(LoopClosure(10, 30, wrong, cov, outlier_density=u))
+    slam.smooth(final=True)
     good, bad = slam.closures
-    assert good.weight > 0.9 and bad.weight < 0.01
+    assert good.gamma > 0.9 and bad.gamma < 0.01
     err = np.hypot(*(np.array(slam.kf_pose)[:, :2] - truth[:, :2]).T)
     assert err.max() < 0.1
 
 
-def test_mixture_noise_weight_is_the_inlier_responsibility():
-    from factors.mixture import gaussian_uniform
-    base = gtsam.noiseModel.Isotropic.Sigma(3, 0.1)
-    m = mixture_noise(base, 0.8, 1e-3)
-    # tabulated at 1e-3 steps and linearly interpolated: within 1e-6 of the exact mixture
-    for r in (0.0, 0.5, 1.0, 2.2345, 3.0, 4.1, 10.0, 100.0):
-        gamma = gaussian_uniform(np.array([r]), 1.0, 0.8, 1e-3)[1][0]
-        assert abs(m.robust().weight(r) - gamma) < 1e-6
-        lp0, lp = (gaussian_uniform(np.array([x]), 1.0, 0.8, 1e-3)[0][0] for x in (0.0, r))
-        assert abs(m.robust().loss(r) - (lp0 - lp)) < 1e-6
-    m3 = mixture_noise(base, 0.8, 1e-3, scale=3.0)
-    for r in (0.7, 6.0, 12.5):
-        gamma = gaussian_uniform(np.array([r]), 3.0, 0.8, 1e-3)[1][0]
-        assert abs(m3.robust().weight(r) - gamma / 9.0) < 1e-6
+def _scan(n: int = 181, start: float = -np.pi / 2, fov: float = np.pi, r: float = 3.0):
+    from slam.datasets.carmen import LaserScan
+    a = start + fov * np.arange(n) / (n - 1)
+    return LaserScan(stamp="0.000000", time=0.0, ranges=np.full(n, r), angles=a, max_range=80.0,
+                     pose=np.zeros(3), odom=np.zeros(3))
 
 
 def test_odometry_from_odom_lines_is_interpolated():
@@ -120,3 +111,156 @@ def test_cli_bad_log_is_a_clean_error(tmp_path, capsys):
     p.write_text("FLASER 2 1.0 oops 0 0 0 0 0 0 1.0 h 1.0\n")
     assert main(["laser", "--log", str(p), "--no-progress"]) == 2
     assert "bad.clf:1:" in capsys.readouterr().err
+
+
+def _corridor_scan(y0: float = 0.0, half_width: float = 1.0125, n: int = 181, max_range: float = 20.0):
+    """A laser in an endless straight corridor along x (walls at y = +-half_width: on likelihood-
+    field cell centres, where the rasterised field of a wall has no offset)."""
+    from slam.datasets.carmen import LaserScan
+    a = -np.pi / 2 + np.pi * np.arange(n) / (n - 1)
+    with np.errstate(divide="ignore"):
+        r = np.where(np.sin(a) > 0, (half_width - y0) / np.sin(a), (-half_width - y0) / np.sin(a))
+    r = np.where(np.isfinite(r) & (r > 0) & (r < max_range), r, max_range + 1.0)
+    return LaserScan(stamp="0.000000", time=0.0, ranges=r, angles=a, max_range=max_range + 1.0,
+                     pose=np.zeros(3), odom=np.zeros(3))
+
+
+def test_match_covariance_is_elongated_along_a_corridor():
+    """In a corridor the scan fixes y and theta, not x: the match covariance says so."""
+    from slam.frontend2d import FrontEndConfig, LocalMap, scan_end_points
+    fe = FrontEndConfig()
+    lm = LocalMap(fe)
+    scan = _corridor_scan()
+    xs = np.arange(-25.0, 25.0, 0.01)                              # the map: both walls, densely
+    walls = np.r_[np.c_[xs, np.full_like(xs, 1.0125)], np.c_[xs, np.full_like(xs, -1.0125)]]
+    lm.rebuild([np.zeros(3)], [walls], np.zeros(3))
+    pose, cov = lm.match(scan_end_points(scan, fe), np.array([0.1, 0.05, 0.02]))
+    assert abs(pose[1]) < 0.005 and abs(pose[2]) < 0.002          # across: fixed
+    sd = np.sqrt(np.diag(cov))
+    assert sd[0] > 100 * sd[1] and sd[0] > 1.0                     # along: free
+    w, V = np.linalg.eigh(cov[:2, :2])
+    assert abs(V[0, 1]) > 0.99                                     # major axis = x, the corridor
+
+
+def test_relative_bound_equals_the_chain_marginal():
+    """On a chain (no loop) the propagated bound is the exact first-order marginal of the last
+    pose relative to the first: gtsam.Marginals on the same graph agrees."""
+    from slam.loops2d import relative_bound
+    from slam.posegraph import edge_noise
+    rng = np.random.default_rng(1)
+    n = 25
+    rel = np.c_[rng.uniform(0.2, 0.5, n - 1), rng.normal(0, 0.05, n - 1), rng.normal(0, 0.2, n - 1)]
+    poses = [np.zeros(3)]
+    for d in rel:
+        poses.append(compose(poses[-1], d)[0])
+    poses = np.array(poses)
+    covs = []
+    g = gtsam.NonlinearFactorGraph()
+    v = gtsam.Values()
+    X = gtsam.symbol_shorthand.X
+    g.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 1e-9)))
+    for k in range(n):
+        v.insert(X(k), gtsam.Pose2(*poses[k]))
+    for k in range(1, n):
+        A = rng.normal(0, 1, (3, 3)) * [0.02, 0.02, 0.01]
+        c = A @ A.T + np.diag([1e-4, 1e-4, 1e-5])
+        covs.append(c)
+        g.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), gtsam.Pose2(*rel[k - 1]), edge_noise(c, np.zeros(3))))
+    b = relative_bound(poses, np.c_[np.arange(n - 1), np.arange(1, n)], np.array(covs), n - 1)
+    want = gtsam.Marginals(g, v).marginalCovariance(X(n - 1))      # body frame of X(n-1)
+    np.testing.assert_allclose(b.body(0, poses[-1, 2]), want, rtol=1e-5, atol=1e-9)
+    assert b.reached.all() and np.allclose(b.heading[-1], 0)
+
+
+def test_loop_candidates_come_from_the_covariance_not_a_radius():
+    """Keyframe 0 is 9 m from the current estimate: a candidate when the relative pose is
+    uncertain (long loop, 2 m sigma), not when it is certain; the window follows the sigma."""
+    from slam.loops2d import LoopConfig, RelativeBound, select_candidates
+    cfg = LoopConfig()
+    n = 80
+    poses = np.zeros((n, 3))
+    poses[:, 0] = np.linspace(0, 40, n)
+    poses[1:, 1] = 50.0                    # the loop between: far from everything
+    poses[-1] = [9.0, 0.0, 0.0]
+
+    def bound(sigma):
+        return RelativeBound(pos=np.tile(np.eye(2) * sigma ** 2, (n, 1, 1)), cross=np.zeros((n, 2)),
+                             heading=np.full(n, (sigma / 10) ** 2), reached=np.ones(n, bool))
+    far = select_candidates(poses, bound(2.0), n - 1, cfg)
+    assert [c.j for c in far] == [0] and far[0].window_xy == min(cfg.k_sigma * 2.0, cfg.max_window_xy)
+    assert select_candidates(poses, bound(0.1), n - 1, cfg) == []
+    near = select_candidates(poses, bound(0.05), n - 1, LoopConfig(overlap_radius=10.0))
+    assert [c.j for c in near] == [0] and near[0].window_xy == cfg.min_window_xy   # small sigma -> small window
+
+
+def test_wrong_closure_is_rejected_by_pairwise_consistency():
+    """Two closures that each move the map: both accepted when their cycle is consistent; a
+    closure off by 0.8 m along a corridor (symmetric geometry) waits alone and is dropped."""
+    from slam.loops2d import ClosureVerifier, LoopConfig, RelativeBound
+    cfg = LoopConfig()
+    n = 200
+    truth = np.c_[np.linspace(0, 40, n), np.zeros(n), np.zeros(n)]
+    est = truth.copy()
+    est[60:, 0] += 0.5                                             # 0.5 m drift after keyframe 60
+    b = RelativeBound(pos=np.tile(np.eye(2) * 0.5 ** 2, (n, 1, 1)), cross=np.zeros((n, 2)),
+                      heading=np.full(n, 0.05 ** 2), reached=np.ones(n, bool))
+    seg = lambda a, c: np.diag([1e-4, 1e-4, 1e-6])
+    cov = np.diag([1e-4, 1e-4, 1e-5])
+
+    def closure(i, j, off=0.0):
+        z = relative_pose(truth[i], truth[j])[0] + [off, 0.0, 0.0]
+        return LoopClosure(i, j, z, cov, outlier_density=1e-3)
+    v = ClosureVerifier(cfg)
+    assert v.verify([closure(10, 70)], list(est), b, seg) == []    # alone: pending
+    got = v.verify([closure(12, 72)], list(est), b, seg)
+    assert sorted((c.i, c.j) for c in got) == [(10, 70), (12, 72)]
+    v = ClosureVerifier(cfg)
+    assert v.verify([closure(10, 70)], list(est), b, seg) == []
+    assert v.verify([closure(12, 72, off=0.8)], list(est), b, seg) == []   # inconsistent pair
+    for k in range(74, 74 + cfg.confirm_within + 2, 2):
+        v.verify([closure(k - 50, k, off=float(3 * (k % 4) - 3))], list(est), b, seg)
+    assert not any(p.j in (70, 72) for p in v.pending)            # never confirmed: dropped
+
+
+def test_closure_noise_is_the_gaussian_uniform_density():
+    """The closure's noise model is factors.noise.GaussianUniform on the full covariance's
+    whitened residual: error = -log p + const, IRLS weight = inlier responsibility."""
+    from factors.noise import GaussianUniform
+    slam = LaserSLAM(LaserConfig(progress=False))
+    cov = np.array([[4e-4, 1e-4, 0.0], [1e-4, 1e-4, 0.0], [0.0, 0.0, 1e-5]])
+    lc = LoopClosure(0, 1, np.array([1.0, 0.0, 0.0]), cov, outlier_density=1e-3)
+    model = slam._closure_noise(lc, 1.0)
+    S = cov + np.diag(np.asarray(slam.cfg.loops.floor) ** 2)
+    gu = GaussianUniform(1.0, slam.cfg.loops.w_inlier, 1e-3, dim=3)
+    L = np.linalg.cholesky(np.linalg.inv(S))
+    for r in (np.zeros(3), np.array([0.01, -0.02, 0.003]), np.array([0.3, 0.1, 0.05])):
+        s = float(np.linalg.norm(L.T @ r))
+        f = gtsam.BetweenFactorPose2(0, 1, gtsam.Pose2(), model)
+        vals = gtsam.Values()
+        vals.insert(0, gtsam.Pose2())
+        vals.insert(1, gtsam.Pose2.Expmap(r))
+        lp = gu.logpdf(np.array([[s, 0.0, 0.0]]))[0]
+        assert abs(f.error(vals) - (gu.logpdf(np.zeros((1, 3)))[0] - lp)) < 1e-6
+        assert abs(model.robust().weight(s) - gu.responsibilities(np.array([[s, 0.0, 0.0]]))[0, 0]) < 1e-9
+
+
+def test_scans_of_varying_beam_count_and_start_angle_flow_through():
+    """ROBOTLASER1-like input: 180 / 181 beams and shifted start angles alternating (fr-clinic):
+    the pipeline and the map take every scan as it is (nothing stacks scans)."""
+    from slam.datasets.carmen import LaserScan
+    from slam.demos import simulated_scans
+    from slam.laser2d import build_map
+    scans, truth = simulated_scans(seed=0, laps=0.3)
+    mixed = []
+    for i, s in enumerate(scans):
+        if i % 2:
+            s = LaserScan(stamp=s.stamp, time=s.time, ranges=s.ranges[1:], angles=s.angles[1:], max_range=s.max_range,
+                          pose=s.pose, odom=s.odom, kind="ROBOTLASER1", line=s.line)
+        mixed.append(s)
+    assert {m.ranges.size for m in mixed} == {180, 181}
+    res = run_laser_slam(mixed, LaserConfig(progress=False))
+    assert res.poses.shape == (len(mixed), 3) and np.isfinite(res.poses).all()
+    err = np.hypot(*(res.poses[:, :2] - truth[:, :2]).T)
+    assert err.max() < 0.3
+    grid = build_map(res, mixed, 0.05, progress=False)
+    assert grid.occupied().any()

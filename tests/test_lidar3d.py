@@ -119,6 +119,6 @@ def test_simulated_loop_smoothing_beats_kiss_icp():
     seq = simulate_sequence(seed=1, n_azimuth=512, progress=False)
     res = lidar3d.run_pipeline(seq.frames, progress=False)
     assert len(res.loops) >= 3
-    assert all(lc.gamma >= 0.5 and lc.result.inlier_fraction >= 0.6 for lc in res.loops)
+    assert all(lc.gamma >= 0.5 and lc.quality >= 0.6 for lc in res.loops)
     ours, kiss = lidar3d.ate_rmse(res.poses, seq.poses), lidar3d.ate_rmse(res.odometry, seq.poses)
     assert ours <= 0.5 * kiss, (ours, kiss)

@@ -13,7 +13,7 @@ SECTIONS: list[tuple[str, str]] = [
     ("Plaza 2 range-only SLAM from the gtsam wheel: ours vs gtsam's example practice", "slam.landmarks:demo"),
     ("Beam model: EM recovers the mixture parameters of a simulated laser", "slam.demos:beam_em"),
     ("Occupancy grid mapping + likelihood field of a simulated room (map_server PGM/YAML)", "slam.grid_demo:occupancy_demo"),
-    ("Laser SLAM in a simulated room", "slam.laser2d:demo"),
+    ("Laser SLAM in a simulated room", "slam.demos:laser_slam"),
     ("LiDAR 3D: real HDL-32 pair alignment + simulated drive (kiss-icp vs our Pose3 smoothing)", "slam.commands.lidar:demo"),
     ("Landmark factors: self-tuned mixture noise in gtsam's own factors vs gtsam's robust losses", "slam.selftune:demo"),
 ]

@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     if write_trajectory_arg(args, res.stamps, np.asarray(res.poses).reshape(-1, 3)):
         out["trajectory"] = str(args.trajectory)
     if args.map_prefix is not None:
-        grid = build_map(res, log.scans, cfg.map_resolution, progress=args.progress)
+        grid = build_map(res, log.scans, cfg.map.resolution, progress=args.progress, usable_range=cfg.map.usable_range)
         files = grid.save(args.map_prefix)
         out["map"] = {k: str(v) for k, v in files.items()}
     if args.json:

@@ -1,0 +1,165 @@
+"""Front end of the 2D laser pipeline: scan-to-local-map matching with an honest covariance.
+
+A match maximises the tempered end-point likelihood (Thrun et al. table 6.3, ``factors.scan``)
+of the scan against the likelihood field of the last keyframes. Its covariance is the inverse
+Gauss-Newton Hessian of that tempered negative log-likelihood, Sigma = (J^T J)^-1: in a
+corridor the beams constrain the pose across the corridor, not along it, J^T J is nearly
+singular along it, and Sigma says so (tests/test_laser2d.py, simulated corridor). The edge
+noise adds a floor (``slam.posegraph.edge_noise``). Every scan keeps its own beam angles,
+count and maximum range (ROBOTLASER1 logs change them from line to line): nothing here
+stacks scans into one array.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from factors.detection import wrap_angle
+from factors.fields import DistanceField
+from factors.noise import GaussianUniform
+from factors.scan import EndPointResidual, ScanToMap, ScoreGrid, correlative_search, refine, scan_points
+from slam.datasets.carmen import LaserScan
+from slam.se2 import compose, logmap, relative_pose
+
+
+@dataclass
+class FrontEndConfig:
+    kf_distance: float = 0.25         # new keyframe after this translation (m) ...
+    kf_angle: float = 0.25            # ... or this rotation (rad)
+    resolution: float = 0.025         # likelihood-field cell (m)
+    sigma: float = 0.05               # end-point hit sigma (m)
+    z_hit: float = 0.9
+    max_dist: float = 0.5             # distance field clamp (m)
+    usable_range: float = 20.0        # beams beyond this are ignored (m)
+    beams: int = 180                  # beams per scan used for matching (subsampled to this)
+    alpha: float = 0.1                # tempering of the beam product for the covariances
+    info_beams: int = 180             # a match's information is capped at that of this many beams
+    local_keyframes: int = 12         # local map = last N keyframes
+    local_radius: float = 12.0        # ... cropped to this radius around the robot (m)
+    recover_below: float = 0.5        # inlier fraction below which a correlative search re-matches
+    recover_window_xy: float = 0.3    # (m, half width)
+    recover_window_th: float = 0.4    # (rad, half width)
+    floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # edge sigma floor (m, m, rad)
+    odometry_factors: bool = True     # odometry increments in the graph, noise learned by EM
+
+
+def transform(pose: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Points (n, 2) of a frame at ``pose`` in the world: pose (+) p (slam.se2.compose)."""
+    if pts.shape[0] == 0:
+        return np.zeros((0, 2))
+    return compose(np.broadcast_to(pose, (pts.shape[0], 3)), np.c_[pts, np.zeros(pts.shape[0])])[:, :2]
+
+
+def scan_end_points(scan: LaserScan, cfg: FrontEndConfig, dense: bool = False) -> np.ndarray:
+    """Robot-frame end points of one scan (its own angles / beam count / max range), every
+    k-th beam so that about ``cfg.beams`` remain (all of them if ``dense``)."""
+    sub = 1 if dense else max(1, scan.ranges.size // cfg.beams)
+    return scan_points(scan.ranges, scan.angles, max_range=min(scan.max_range, cfg.usable_range),
+                       min_range=0.05, subsample=sub)
+
+
+def moved_enough(pose: np.ndarray, last: np.ndarray | None, cfg: FrontEndConfig) -> bool:
+    return last is None or bool(np.hypot(*(pose[:2] - last[:2])) > cfg.kf_distance
+                                or abs(wrap_angle(pose[2] - last[2])) > cfg.kf_angle)
+
+
+class LocalMap:
+    """Likelihood field of the last keyframes around the robot; ``match`` registers a scan to it."""
+
+    def __init__(self, cfg: FrontEndConfig) -> None:
+        self.cfg = cfg
+        self.residual = EndPointResidual.make(cfg.sigma, cfg.z_hit, cfg.max_dist, 1e3, cfg.alpha)
+        self.coarse = EndPointResidual.make(0.12, cfg.z_hit, cfg.max_dist, 1e3, 1.0)
+        self.field: DistanceField | None = None
+        self._grid: ScoreGrid | None = None
+        self.stats = {"match_s": 0.0, "local_map_s": 0.0, "recoveries": 0}
+
+    @property
+    def ready(self) -> bool:
+        return self.field is not None
+
+    def rebuild(self, kf_poses: list[np.ndarray], kf_points: list[np.ndarray], around: np.ndarray) -> None:
+        t0 = time.perf_counter()
+        c = self.cfg
+        k0 = max(0, len(kf_poses) - c.local_keyframes)
+        pts = np.concatenate([transform(kf_poses[k], kf_points[k]) for k in range(k0, len(kf_poses))])
+        near = np.hypot(pts[:, 0] - around[0], pts[:, 1] - around[1]) < c.local_radius
+        if near.sum() >= 10:
+            pts = pts[near]
+        self.field = DistanceField.from_points(pts, c.resolution, margin=c.max_dist, max_dist=c.max_dist)
+        self._grid = None
+        self.stats["local_map_s"] += time.perf_counter() - t0
+
+    def info_scale(self, n_points: int) -> float:
+        """Covariance inflation n / info_beams (>= 1): the information of one match is capped at
+        that of ``info_beams`` beams, since neighbouring beams of a dense scan are correlated."""
+        return max(1.0, n_points / self.cfg.info_beams)
+
+    def match(self, pts: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(pose, covariance): LM on the tempered NLL from ``guess``; a correlative search around
+        it first when the match is poor (fast turn, slip). Covariance = (J^T J)^-1 * info_scale."""
+        t0 = time.perf_counter()
+        core = ScanToMap(self.field, pts, self.residual)
+        m = refine(core, guess, iterations=15)
+        if m.inlier_fraction < self.cfg.recover_below:
+            m = self._recover(core, pts, guess, m)
+        self.stats["match_s"] += time.perf_counter() - t0
+        return m.pose, m.covariance * self.info_scale(pts.shape[0])
+
+    def _recover(self, core: ScanToMap, pts: np.ndarray, guess: np.ndarray, m):
+        c = self.cfg
+        self.stats["recoveries"] += 1
+        if self._grid is None:
+            pad = int(np.ceil(c.recover_window_xy / c.resolution)) + 2
+            self._grid = ScoreGrid(self.field, self.coarse.model, pad=pad)
+        cands, _ = correlative_search(self._grid, pts[:: max(1, pts.shape[0] // 60)], guess,
+                                      window_xy=c.recover_window_xy, window_th=c.recover_window_th,
+                                      step_th=0.01, step_cells=2, top=3)
+        for cand in cands:
+            m2 = refine(core, cand, iterations=20)
+            if m2.nll < m.nll:
+                m = m2
+        return m
+
+
+class OdometryNoise:
+    """Noise of the odometry increment between consecutive keyframes, learned from the log.
+
+    Residual of keyframe step k: r_k = Logmap(odo_k^-1 (+) match_k) (the matched increment seen
+    from the odometry's), kept where the match is well constrained (largest standard deviation
+    below the median of all matches so far: a corridor match says nothing about the odometry
+    along the corridor). Model: ``factors.noise.GaussianUniform`` with one sigma per tangent
+    axis, fitted by EM; the uniform part (slip, bumps) has the density of a residual spread over
+    the recovery search window. Its ``model()`` is the odometry factor's noise in the graph.
+    """
+
+    def __init__(self, cfg: FrontEndConfig, fit_after: int = 50) -> None:
+        self.cfg = cfg
+        self.fit_after = fit_after
+        self.residuals: list[np.ndarray] = []
+        self.spread: list[float] = []
+        self.model: GaussianUniform | None = None
+        self._fitted_at = 0
+
+    def add(self, odo_rel: np.ndarray, match_rel: np.ndarray, match_cov: np.ndarray | None) -> None:
+        if match_cov is None:
+            return
+        self.residuals.append(logmap(relative_pose(odo_rel, match_rel))[0])
+        self.spread.append(float(np.sqrt(np.linalg.eigvalsh(0.5 * (match_cov + match_cov.T))[-1])))
+
+    def fit_if_due(self) -> bool:
+        """(Re)fit when the number of residuals doubled since the last fit; True if refitted."""
+        n = len(self.residuals)
+        if n < self.fit_after or n < 2 * self._fitted_at:
+            return False
+        sp = np.array(self.spread)
+        r = np.array(self.residuals)[sp <= np.median(sp)]
+        c = self.cfg
+        u = 1.0 / ((2 * c.recover_window_xy) ** 2 * 2 * c.recover_window_th)
+        start = GaussianUniform(np.maximum(r.std(axis=0), 1e-4), 0.9, u, dim=3)
+        self.model = start.fit(r)
+        self._fitted_at = n
+        return True
+

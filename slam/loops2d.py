@@ -1,0 +1,313 @@
+"""Loop closing of the 2D laser pipeline, driven by the pose uncertainty.
+
+1. ``relative_bound``: covariance of keyframe k's pose relative to every older keyframe j,
+   propagated to first order along the fewest-edge path of the pose graph (odometry chain plus
+   accepted closures). Perturbing edge a->b by delta (body frame of b) moves every pose beyond it
+   rigidly about b, so keyframe k's world position moves by R_b v + omega J (p_k - p_b) and its
+   heading by omega (J = 90 degree rotation). Summed over the path, these contributions are a
+   quadratic polynomial in p_k, whose coefficients add up along the path: one breadth-first
+   tree from k and pointer jumping give all of them at once (numpy, no loop over keyframes).
+   One path instead of all of them: an upper bound on the marginal (information only adds).
+2. ``select_candidates``: the older keyframes whose position can be within ``overlap_radius``
+   of k at ``k_sigma`` standard deviations of that bound; the search window of each is
+   ``k_sigma`` standard deviations (position: largest eigenvalue; heading).
+3. ``LoopSearch.search``: correlative search (``factors.scan.correlative_search``) of k's scan
+   in the submap of the candidate over that window, refined by LM on the likelihood field;
+   kept if its inlier fraction is high and its score surface is no ridge (lattice posterior
+   std, Olson 2009).
+4. ``ClosureVerifier``: innovation gate against the bound (chi-square, ``k_sigma`` probability),
+   then closures that would move the map by more than their own uncertainty wait until a second
+   closure confirms them: pairwise cycle consistency (z_a^-1 (+) T_ia^-1 T_ib (+) z_b against
+   T_ka^-1 T_kb). One closure alone, e.g. in a symmetric corridor, never bends the map.
+In the smoother every closure carries the Gaussian-uniform mixture of ``factors.noise``.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse.csgraph import breadth_first_order
+from scipy.stats import chi2
+
+from factors.fields import DistanceField
+from factors.scan import EndPointResidual, ScanToMap, ScoreGrid, correlative_search, lattice_covariance, refine
+from slam.posegraph import LoopClosure
+from slam.se2 import compose, logmap, relative_pose
+from slam.frontend2d import FrontEndConfig, transform
+
+_J = np.array([[0.0, -1.0], [1.0, 0.0]])
+
+
+@dataclass
+class LoopConfig:
+    min_gap: int = 30                 # candidates at least this many keyframes older
+    every: int = 2                    # try closing every k-th keyframe
+    candidates: int = 2               # at most this many candidate submaps per try
+    submap: int = 4                   # submap = candidate keyframe +- this many keyframes
+    k_sigma: float = 3.0              # candidate region and search window, in standard deviations
+    overlap_radius: float = 4.0       # scans of keyframes this close overlap enough to match (m)
+    min_window_xy: float = 0.3        # smallest search window (m, rad half widths)
+    min_window_th: float = 0.1
+    max_window_xy: float = 3.0        # largest search window of the exhaustive search
+    max_window_th: float = 0.6
+    step_th: float = 0.015
+    coarse_res: float = 0.08          # coarse score grid cell (m)
+    coarse_sigma: float = 0.12
+    min_inliers: float = 0.75         # accept a match if its mean inlier responsibility >= this
+    max_sigma: float = 0.08           # reject a match whose lattice posterior std (m) exceeds this
+    cov_window_xy: float = 0.4        # lattice around the match for that test (m, rad)
+    cov_window_th: float = 0.1
+    w_inlier: float = 0.8             # prior probability of a verified closure (mixture weight)
+    floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # closure sigma floor (m, m, rad)
+    confirm_within: int = 60          # a pending closure waits this many keyframes for a partner
+
+
+# ---------------------------------------------------------------------- 1. uncertainty bound
+@dataclass
+class RelativeBound:
+    """World-frame covariance of keyframe k's pose relative to each keyframe j (j held fixed)."""
+    pos: np.ndarray        # (N, 2, 2)
+    cross: np.ndarray      # (N, 2) position-heading
+    heading: np.ndarray    # (N,)
+    reached: np.ndarray    # (N,) bool: j is connected to k
+
+    def body(self, j: int, theta_k: float) -> np.ndarray:
+        """(3, 3) covariance at j in k's body frame (v_x, v_y, omega)."""
+        c, s = math.cos(theta_k), math.sin(theta_k)
+        R = np.array([[c, s], [-s, c]])                     # R_k^T
+        out = np.empty((3, 3))
+        out[:2, :2] = R @ self.pos[j] @ R.T
+        out[:2, 2] = out[2, :2] = R @ self.cross[j]
+        out[2, 2] = self.heading[j]
+        return out
+
+
+def relative_bound(poses: np.ndarray, edges: np.ndarray, edge_cov: np.ndarray, root: int) -> RelativeBound:
+    """First-order covariance of pose ``root`` relative to every pose, along the fewest-edge path.
+
+    ``edges`` (E, 2) = (a, b) of BetweenFactorPose2(a, b) with covariance ``edge_cov`` (E, 3, 3)
+    in b's body frame. Contribution of an edge, with u = J p_root, m = J p_b, W = R_b S_vv R_b^T,
+    c = R_b S_vw, q = S_ww:  position  W + c (u-m)^T + (u-m) c^T + q (u-m)(u-m)^T,
+    cross c + q (u-m), heading q; the u-free parts are summed along the path.
+    """
+    n = poses.shape[0]
+    a, b = edges[:, 0], edges[:, 1]
+    th = poses[b, 2]
+    cs, sn = np.cos(th), np.sin(th)
+    R = np.stack([np.stack([cs, -sn], -1), np.stack([sn, cs], -1)], -2)      # (E, 2, 2)
+    W = R @ edge_cov[:, :2, :2] @ R.transpose(0, 2, 1)
+    c = (R @ edge_cov[:, :2, 2:3])[:, :, 0]
+    q = edge_cov[:, 2, 2]
+    m = poses[b, :2] @ _J.T
+    A = W - c[:, :, None] * m[:, None, :] - m[:, :, None] * c[:, None, :] + q[:, None, None] * m[:, :, None] * m[:, None, :]
+    coef = np.concatenate([A.reshape(-1, 4), c, q[:, None] * m, q[:, None]], axis=1)   # (E, 9)
+    # breadth-first tree from root over the undirected graph
+    G = sparse.coo_matrix((np.arange(1, len(a) + 1, dtype=float), (a, b)), shape=(n, n)).tocsr()
+    G = G + G.T
+    order, pred = breadth_first_order(G, root, directed=False, return_predecessors=True)
+    reached = np.zeros(n, bool)
+    reached[order] = True
+    ptr = np.where(pred >= 0, pred, np.arange(n))
+    S = np.zeros((n, coef.shape[1]))
+    kids = np.flatnonzero(pred >= 0)
+    # the edge id joining each node to its parent (either direction)
+    eid = np.asarray(G[kids, pred[kids]]).ravel().astype(int) - 1
+    S[kids] = coef[eid]
+    ptr[root] = root
+    while True:                                            # pointer jumping: S[j] = sum to root
+        nxt = ptr[ptr]
+        S = S + S[ptr] * (ptr != np.arange(n))[:, None]
+        if np.array_equal(nxt, ptr):
+            break
+        ptr = nxt
+    u = _J @ poses[root, :2]
+    A = S[:, :4].reshape(-1, 2, 2)
+    Bc, Bm, Q = S[:, 4:6], S[:, 6:8], S[:, 8]
+    d = Bc - Bm
+    pos = A + d[:, :, None] * u[None, None, :] + u[None, :, None] * d[:, None, :] + Q[:, None, None] * np.outer(u, u)
+    return RelativeBound(pos=pos, cross=Bc + Q[:, None] * u - Bm, heading=Q, reached=reached)
+
+
+# ---------------------------------------------------------------------- 2. candidates
+@dataclass
+class Candidate:
+    j: int               # submap centre keyframe
+    window_xy: float
+    window_th: float
+
+
+def select_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopConfig) -> list[Candidate]:
+    """Older keyframes inside the k-sigma region (see the module docstring): the ``cfg.candidates``
+    nearest submap centres in the estimate, plus the one of the most uncertain relative pose."""
+    last = k - cfg.min_gap
+    if last < 0:
+        return []
+    j = np.arange(last + 1)
+    d = poses[j, :2] - poses[k, :2]
+    dist = np.hypot(d[:, 0], d[:, 1])
+    u = d / np.maximum(dist, 1e-9)[:, None]
+    var_u = np.einsum("ni,nij,nj->n", u, bound.pos[j], u)
+    eff = np.maximum(dist - cfg.overlap_radius, 0.0)
+    inside = (eff <= cfg.k_sigma * np.sqrt(np.maximum(var_u, 1e-12))) & bound.reached[j]
+    if not inside.any():
+        return []
+    j, dist = j[inside], dist[inside]
+    lam = np.linalg.eigvalsh(bound.pos[j])[:, -1]
+    centres = np.minimum(np.round(j / cfg.submap).astype(int) * cfg.submap, last)
+    picks: list[int] = []
+    for idx in np.argsort(dist, kind="stable"):             # the nearest submaps (local consistency)
+        if len(picks) >= cfg.candidates:
+            break
+        if centres[idx] not in picks:
+            picks.append(int(centres[idx]))
+    far = int(centres[int(np.argmax(lam))])                 # + the most uncertain: the big loop
+    if far not in picks:
+        picks.append(far)
+    out = []
+    for jc in picks:
+        sxy = math.sqrt(max(float(np.linalg.eigvalsh(bound.pos[jc])[-1]), 0.0))
+        sth = math.sqrt(max(float(bound.heading[jc]), 0.0))
+        out.append(Candidate(jc, float(np.clip(cfg.k_sigma * sxy, cfg.min_window_xy, cfg.max_window_xy)),
+                             float(np.clip(cfg.k_sigma * sth, cfg.min_window_th, cfg.max_window_th))))
+    return out
+
+
+# ---------------------------------------------------------------------- 3. search
+class LoopSearch:
+    """Submaps of older keyframes (cached) and the correlative + LM match of a scan in them."""
+
+    def __init__(self, cfg: LoopConfig, fe: FrontEndConfig) -> None:
+        self.cfg, self.fe = cfg, fe
+        self.fine = EndPointResidual.make(fe.sigma, fe.z_hit, fe.max_dist, 1e3, fe.alpha)
+        self.coarse = EndPointResidual.make(cfg.coarse_sigma, fe.z_hit, fe.max_dist, 1e3, 1.0)
+        self._submaps: dict[int, tuple[DistanceField, ScoreGrid]] = {}
+        self.stats = {"loop_s": 0.0, "loop_tries": 0, "loop_ambiguous": 0, "loop_weak": 0}
+
+    def submap(self, j: int, kf_pose: list[np.ndarray], kf_points: list[np.ndarray], newest: int):
+        """Likelihood field (fine) and score grid (coarse) of keyframes j +- submap, in j's frame."""
+        if j in self._submaps:
+            return self._submaps[j]
+        c, fe = self.cfg, self.fe
+        lo, hi = max(0, j - c.submap), max(j + 1, min(newest - c.min_gap // 2, j + c.submap + 1))
+        rel = relative_pose(np.broadcast_to(kf_pose[j], (hi - lo, 3)), np.array(kf_pose[lo:hi]))
+        pts = np.concatenate([transform(rel[i - lo], kf_points[i]) for i in range(lo, hi)])
+        fine = DistanceField.from_points(pts, fe.resolution, margin=fe.max_dist, max_dist=fe.max_dist)
+        pad = int(np.ceil(c.max_window_xy / c.coarse_res)) + 2
+        coarse_field = DistanceField.from_points(pts, c.coarse_res, margin=fe.max_dist, max_dist=fe.max_dist)
+        grid = ScoreGrid(coarse_field, self.coarse.model, pad=pad)
+        if len(self._submaps) > 400:
+            self._submaps.pop(next(iter(self._submaps)))
+        self._submaps[j] = (fine, grid)
+        return fine, grid
+
+    def search(self, k: int, pts: np.ndarray, cands: list[Candidate], kf_pose: list[np.ndarray],
+               kf_points: list[np.ndarray], info_scale: float) -> list[LoopClosure]:
+        c = self.cfg
+        t0 = time.perf_counter()
+        found = []
+        coarse_pts = pts[:: max(1, pts.shape[0] // 60)]
+        for cand in cands:
+            self.stats["loop_tries"] += 1
+            fine, grid = self.submap(cand.j, kf_pose, kf_points, k)
+            guess = relative_pose(kf_pose[cand.j], kf_pose[k])[0]
+            poses, _ = correlative_search(grid, coarse_pts, guess, window_xy=cand.window_xy,
+                                          window_th=cand.window_th, step_th=c.step_th, top=3)
+            core = ScanToMap(fine, pts, self.fine)
+            best = min((refine(core, p, iterations=20) for p in poses), key=lambda m: m.nll)
+            if best.inlier_fraction < c.min_inliers:
+                self.stats["loop_weak"] += 1
+                continue
+            # ambiguity: the score surface around the match is a ridge (corridor), Olson 2009
+            lat = lattice_covariance(grid, coarse_pts, best.pose, window_xy=c.cov_window_xy,
+                                     window_th=c.cov_window_th, step_th=0.5 * c.step_th)
+            if math.sqrt(float(np.linalg.eigvalsh(lat[:2, :2]).max())) > c.max_sigma:
+                self.stats["loop_ambiguous"] += 1
+                continue
+            cov = best.covariance * info_scale
+            # a false match lands anywhere in the window: uniform density there, in whitened units
+            volume = (2 * cand.window_xy) ** 2 * 2 * cand.window_th
+            whitened = math.sqrt(max(np.linalg.det(_with_floor(cov, c.floor)), 1e-300)) / volume
+            found.append(LoopClosure(cand.j, k, best.pose, cov, quality=best.inlier_fraction,
+                                     outlier_density=whitened))
+        self.stats["loop_s"] += time.perf_counter() - t0
+        return found
+
+
+def _with_floor(cov: np.ndarray, floor) -> np.ndarray:
+    return 0.5 * (cov + cov.T) + np.diag(np.asarray(floor) ** 2)
+
+
+# ---------------------------------------------------------------------- 4. verification
+def _iso(cov: np.ndarray) -> np.ndarray:
+    """Rotation-invariant bound of a Pose2 covariance: translation -> largest eigenvalue * I."""
+    lam = float(np.linalg.eigvalsh(cov[:2, :2])[-1])
+    return np.diag([lam, lam, cov[2, 2]])
+
+
+class ClosureVerifier:
+    """Gate against the estimate, then pairwise (cycle) consistency for closures that would move it."""
+
+    def __init__(self, cfg: LoopConfig) -> None:
+        self.cfg = cfg
+        self.gate = float(chi2.ppf(math.erf(cfg.k_sigma / math.sqrt(2.0)), 3))
+        self.pending: list[LoopClosure] = []
+        self.stats = {"gated_out": 0, "pending_dropped": 0, "confirmed_pairs": 0}
+
+    def verify(self, found: list[LoopClosure], kf_pose: list[np.ndarray], bound: RelativeBound,
+               segment_bound) -> list[LoopClosure]:
+        """Accepted closures among ``found`` and the pending ones; ``segment_bound(a, b)`` = (3, 3)
+        covariance of b relative to a along the graph."""
+        c = self.cfg
+        accepted: list[LoopClosure] = []
+        fresh = []
+        for lc in found:
+            est = relative_pose(kf_pose[lc.i], kf_pose[lc.j])[0]
+            r = logmap(relative_pose(lc.relative, est))[0]
+            S_z = _with_floor(lc.covariance, c.floor)
+            S = S_z + bound.body(lc.i, kf_pose[lc.j][2])
+            lc.mahalanobis = float(math.sqrt(r @ np.linalg.solve(S, r)))
+            if lc.mahalanobis ** 2 > self.gate:
+                self.stats["gated_out"] += 1
+                continue
+            if r @ np.linalg.solve(S_z, r) <= self.gate:   # agrees with the map already
+                accepted.append(lc)
+            else:
+                fresh.append(lc)
+        for lc in fresh:
+            partner = next((p for p in self.pending + accepted + [f for f in fresh if f is not lc]
+                            if self._consistent(lc, p, kf_pose, segment_bound)), None)
+            if partner is not None:
+                self.stats["confirmed_pairs"] += 1
+                accepted.append(lc)
+                if partner in self.pending:
+                    self.pending.remove(partner)
+                    accepted.append(partner)
+            else:
+                self.pending.append(lc)
+        newest = max((lc.j for lc in found), default=None)
+        if newest is not None:
+            keep = [p for p in self.pending if newest - p.j <= c.confirm_within]
+            self.stats["pending_dropped"] += len(self.pending) - len(keep)
+            self.pending = keep
+        seen, out = set(), []
+        for lc in accepted:
+            if id(lc) not in seen:
+                seen.add(id(lc))
+                out.append(lc)
+        return out
+
+    def _consistent(self, a: LoopClosure, b: LoopClosure, kf_pose, segment_bound) -> bool:
+        """Cycle i_a -> k_a -> k_b -> i_b -> i_a: z_a^-1 (+) T_ia^-1 T_ib (+) z_b vs T_ka^-1 T_kb."""
+        if a.i == b.i and a.j == b.j:
+            return False
+        t_i = relative_pose(kf_pose[a.i], kf_pose[b.i])[0]
+        t_k = relative_pose(kf_pose[a.j], kf_pose[b.j])[0]
+        zi = relative_pose(a.relative, np.zeros(3))[0]                 # z_a^-1
+        pred = compose(compose(zi, t_i), b.relative)[0]
+        r = logmap(relative_pose(t_k, pred))[0]
+        S = (_iso(_with_floor(a.covariance, self.cfg.floor)) + _iso(_with_floor(b.covariance, self.cfg.floor))
+             + _iso(segment_bound(a.i, b.i)) + _iso(segment_bound(a.j, b.j)))
+        return float(r @ np.linalg.solve(S, r)) <= self.gate
