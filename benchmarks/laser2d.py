@@ -1,9 +1,13 @@
-"""Laser SLAM 2D benchmark: Kümmerle relations error on Intel and FR079 (ours vs raw odometry in
-the same run), maps of MIT CSAIL and FR101, cost per pose-graph iteration at four sizes, and the
-scan factor's evaluation rate (error + Jacobian) vs a per-beam loop.
+"""Laser SLAM 2D benchmark: Kümmerle relations error on Intel and FR079, split into short
+(< 30 s) and long (> 120 s) relations, for ours (defaults) and three peers run on the same input
+in the same run: our front end alone (no loop closing), the previous front end alone (scan
+matches only, no odometry factors) and the raw odometry; runs to the end with PNG maps on
+MIT CSAIL, fr-clinic (ROBOTLASER1, 180/181 beams) and FR101; cost per pose-graph iteration at
+four sizes; the scan factor's evaluation rate (error + Jacobian) vs a per-beam loop.
+One set of defaults for every log (no per-log override).
 
-    .venv/bin/python benchmarks/laser2d.py [--out out/bench_laser] [--only intel,fr079,maps,graph,factor]
-                                           [--max-scans N]
+    .venv/bin/python benchmarks/laser2d.py [--out out/bench_laser] [--figures benchmarks/figures]
+        [--only intel,fr079,maps,graph,factor] [--max-scans N] [--no-peers]
 
 Prints markdown tables (for BENCHMARKS.md, section "Laser SLAM 2D") and writes PNG maps.
 """
@@ -11,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -20,49 +25,101 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from slam.datasets import dataset_path  # noqa: E402
-from slam.datasets.carmen import read_carmen, read_relations  # noqa: E402
+from slam.datasets.carmen import Relations, read_carmen, read_relations  # noqa: E402
 from slam.evaluate import relations_error  # noqa: E402
+from slam.frontend2d import FrontEndConfig  # noqa: E402
 from slam.laser2d import LaserConfig, build_map, odometry_at_scans, run_laser_slam  # noqa: E402
 
 RUNS = {
     "intel": ("intel_lab/intel.clf.bz2", "intel_lab/intel.relations", "flaser"),
     "fr079": ("fr079/fr079.clf.bz2", "fr079/fr079.relations", "flaser"),
     "mit_csail": ("mit_csail/mit-csail.clf.bz2", None, "flaser"),
+    "fr_clinic": ("fr_clinic/fr-clinic_robotlaser.clf.bz2", None, "flaser"),
     "fr101": ("fr101/freiburg-101-corrected.log.gz", None, "odom"),
 }
-# Per-log settings that differ from LaserConfig's defaults (printed with the results).
-# MIT CSAIL drifts more before its big loops close (no ODOM lines; FLASER odometry only):
-# candidates within 6 m instead of 4 m close the central hall cleanly. With 6 m on Intel the
-# error measured here was 0.024 +- 0.047 m instead of 0.021 +- 0.024 m, so the default stays 4 m.
-OVERRIDES = {"mit_csail": {"loop_radius": 6.0}}
 PUBLISHED = {"intel": "graph mapping 0.031 ± 0.026, GMapping 0.070 ± 0.083, scan matching 0.220 ± 0.296",
              "fr079": "graph mapping 0.056 ± 0.042, GMapping 0.061 ± 0.044"}
+METHODS = {  # name -> LaserConfig changes (the same for every log)
+    "ours": {},
+    "ours, front end only": {"loop_closing": False},
+    "previous front end only (matches, no odometry)": {"loop_closing": False,
+                                                       "front_end": FrontEndConfig(odometry_factors=False)},
+}
 
 
-def run_dataset(name: str, out: Path, max_scans: int | None, progress: bool) -> dict:
+def split_relations(rel: Relations) -> dict[str, Relations]:
+    """all / short (< 30 s between the two scans) / long (> 120 s), as in issue 9."""
+    dt = np.abs(np.array([float(t) for t in rel.t2]) - np.array([float(t) for t in rel.t1]))
+    out = {"all": rel}
+    for name, sel in (("short", dt < 30.0), ("long", dt > 120.0)):
+        idx = np.flatnonzero(sel)
+        out[name] = Relations([rel.t1[i] for i in idx], [rel.t2[i] for i in idx], rel.rel[idx].reshape(-1, 3))
+    return out
+
+
+def load(name: str, max_scans: int | None):
     log_file, rel_file, odo_mode = RUNS[name]
     log = read_carmen(dataset_path(*log_file.split("/")), max_scans=max_scans)
     odo = None
     if odo_mode == "odom":
         odo = odometry_at_scans(log.scans, np.array([o.time for o in log.odometry]),
                                 np.array([o.pose for o in log.odometry]), "odom")
-    cfg = LaserConfig(progress=progress, odometry=odo_mode, **OVERRIDES.get(name, {}))
-    res = run_laser_slam(log.scans, cfg, odometry=odo)
-    row = {"name": name, "settings": OVERRIDES.get(name, {}) or "defaults", "scans": len(log.scans), "keyframes": len(res.keyframes),
-           "loop_closures": res.accepted_closures, "candidates": len(res.loop_closures),
-           "seconds": res.seconds, "stats": res.stats, "result": res}
+    rel = None
     if rel_file:
         rel = read_relations(dataset_path(*rel_file.split("/")))
         if max_scans is not None:
-            rel = rel.within(res.stamps)
-        row["ours"] = relations_error((res.stamps, res.poses), rel)
-        row["odometry"] = relations_error((res.stamps, res.odometry), rel)
-    t0 = time.perf_counter()
-    grid = build_map(res, log.scans, 0.05, progress=False)
-    files = grid.save(out / f"{name}_map")
-    row["map"] = str(files["png"])
-    row["map_seconds"] = time.perf_counter() - t0
+            rel = rel.within(log.stamps())
+    return log, odo, odo_mode, rel
+
+
+def run_dataset(name: str, out: Path, figures: Path | None, max_scans: int | None, progress: bool,
+                methods=("ours",)) -> dict:
+    log, odo, odo_mode, rel = load(name, max_scans)
+    row = {"name": name, "scans": len(log.scans), "methods": {}}
+    for m in methods:
+        cfg = LaserConfig(progress=progress, odometry=odo_mode, **METHODS[m])
+        load0 = os.getloadavg()[0]
+        res = run_laser_slam(log.scans, cfg, odometry=odo)
+        r = {"keyframes": len(res.keyframes), "loop_closures": res.accepted_closures,
+             "candidates": len(res.loop_closures), "seconds": res.seconds, "load": load0,
+             "stats": res.stats}
+        if rel is not None:
+            r["errors"] = {k: relations_error((res.stamps, res.poses), v) for k, v in split_relations(rel).items()
+                           if len(v)}
+        if m == "ours":
+            row["result"] = res
+            if rel is not None:
+                row["odometry"] = {k: relations_error((res.stamps, res.odometry), v)
+                                   for k, v in split_relations(rel).items() if len(v)}
+            t0 = time.perf_counter()
+            grid = build_map(res, log.scans, 0.05, progress=False)
+            files = grid.save(out / f"{name}_map")
+            row["map"] = str(files["png"])
+            if figures is not None:
+                figures.mkdir(parents=True, exist_ok=True)
+                row["figure"] = str(save_figure(grid, figures / f"laser2d_{name}.png", name))
+            row["map_seconds"] = time.perf_counter() - t0
+        row["methods"][m] = r
     return row
+
+
+def save_figure(grid, path: Path, title: str) -> Path:
+    """A small grey-level PNG of the occupancy map (for BENCHMARKS.md; < 1 MB)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    p = grid.probability()
+    h, w = p.shape
+    fig, ax = plt.subplots(figsize=(min(12, max(4, w / 150)), min(12, max(4, h / 150))))
+    x0, x1, y0, y1 = grid.extent
+    ax.imshow(1.0 - p, cmap="gray", origin="lower", extent=(x0, x1, y0, y1), vmin=0, vmax=1,
+              interpolation="nearest")
+    ax.set_title(f"{title}: occupancy map, default settings")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    fig.savefig(path, dpi=90, bbox_inches="tight")
+    plt.close(fig)
+    return path
 
 
 def graph_cost(res, sizes_frac=(0.25, 0.5, 0.75, 1.0), repeats: int = 7) -> list[dict]:
@@ -163,45 +220,68 @@ def fmt_err(e: dict) -> str:
     return f"{e['trans_mean_m']:.4f} ± {e['trans_std_m']:.4f} | {e['rot_mean_deg']:.3f} ± {e['rot_std_deg']:.3f}"
 
 
+def fmt_split(errs: dict) -> str:
+    cells = []
+    for k in ("all", "short", "long"):
+        e = errs.get(k)
+        cells.append(f"{e['trans_mean_m']:.4f} ± {e['trans_std_m']:.4f} ({e['n']})" if e else "-")
+    return " | ".join(cells)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("out/bench_laser"))
+    ap.add_argument("--figures", type=Path, default=None, help="also write small PNG maps here")
     ap.add_argument("--only", default="intel,fr079,maps,graph,factor")
     ap.add_argument("--max-scans", type=int, default=None)
+    ap.add_argument("--no-peers", action="store_true", help="ours only (no front-end-only peers)")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers as JSON")
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     only = set(a.only.split(","))
+    methods = ("ours",) if a.no_peers else tuple(METHODS)
     results: dict = {}
     rows = []
     for name in ("intel", "fr079"):
         if name in only:
-            rows.append(run_dataset(name, a.out, a.max_scans, not a.no_progress))
+            rows.append(run_dataset(name, a.out, a.figures, a.max_scans, not a.no_progress, methods))
     if rows:
-        print("\n| log | scans | keyframes | loop closures (accepted/found) | method | trans err m (mean ± std) | rot err deg (mean ± std) | relations | seconds |")
+        print("\n| log | method | keyframes | closures (accepted/verified) | trans err m, all relations (n) "
+              "| short < 30 s (n) | long > 120 s (n) | rot err deg, all | seconds (load) |")
         print("|---|---|---|---|---|---|---|---|---|")
         for r in rows:
-            print(f"| {r['name']} | {r['scans']} | {r['keyframes']} | {r['loop_closures']}/{r['candidates']} | ours | "
-                  f"{fmt_err(r['ours'])} | {r['ours']['n']} | {r['seconds']:.1f} |")
-            print(f"| {r['name']} | | | | raw odometry | {fmt_err(r['odometry'])} | {r['odometry']['n']} | |")
-            ratio = r["odometry"]["trans_mean_m"] / r["ours"]["trans_mean_m"]
-            print(f"| {r['name']} | | | | ratio odometry/ours (trans) | {ratio:.0f}x | | | |")
+            for m, v in r["methods"].items():
+                e = v["errors"]
+                print(f"| {r['name']} | {m} | {v['keyframes']} | {v['loop_closures']}/{v['candidates']} | "
+                      f"{fmt_split(e)} | {e['all']['rot_mean_deg']:.3f} ± {e['all']['rot_std_deg']:.3f} | "
+                      f"{v['seconds']:.1f} ({v['load']:.1f}) |")
+            o = r["odometry"]
+            print(f"| {r['name']} | raw odometry | | | {fmt_split(o)} | {o['all']['rot_mean_deg']:.3f} ± "
+                  f"{o['all']['rot_std_deg']:.3f} | |")
+            ours = r["methods"]["ours"]["errors"]["all"]["trans_mean_m"]
+            ratios = ", ".join(f"{m}: {v['errors']['all']['trans_mean_m'] / ours:.2f}x" for m, v in r["methods"].items()
+                               if m != "ours")
+            print(f"| {r['name']} | ratio peer / ours (trans, all) | | | {ratios}; raw odometry: "
+                  f"{o['all']['trans_mean_m'] / ours:.0f}x | | | | |")
         for r in rows:
-            st = {k: (round(v, 1) if isinstance(v, float) else v) for k, v in r["stats"].items()}
-            print(f"\n{r['name']}: published (Kümmerle et al. 2009, trans m): {PUBLISHED[r['name']]}; time split {st}; map {r['map']}")
+            st = {k: (round(v, 1) if isinstance(v, float) else v) for k, v in r["methods"]["ours"]["stats"].items()}
+            print(f"\n{r['name']}: published (Kümmerle et al. 2009, trans m): {PUBLISHED[r['name']]}; "
+                  f"time split {st}; map {r['map']}")
         results["relations"] = [{k: v for k, v in r.items() if k != "result"} for r in rows]
     if "maps" in only:
-        print("\n| log | settings | scans | keyframes | loop closures | seconds | map |")
+        print("\n| log | settings | scans | keyframes | loop closures (accepted/verified) | seconds (load) | map |")
         print("|---|---|---|---|---|---|---|")
-        for name in ("mit_csail", "fr101"):
-            r = run_dataset(name, a.out, a.max_scans, not a.no_progress)
-            print(f"| {name} | {r['settings']} | {r['scans']} | {r['keyframes']} | {r['loop_closures']}/{r['candidates']} | {r['seconds']:.1f} | {r['map']} |")
+        for name in ("mit_csail", "fr_clinic", "fr101"):
+            r = run_dataset(name, a.out, a.figures, a.max_scans, not a.no_progress)
+            v = r["methods"]["ours"]
+            print(f"| {name} | defaults | {r['scans']} | {v['keyframes']} | {v['loop_closures']}/{v['candidates']} | "
+                  f"{v['seconds']:.1f} ({v['load']:.1f}) | {r.get('figure', r['map'])} |")
             results.setdefault("maps", []).append({k: v for k, v in r.items() if k != "result"})
     if "graph" in only:
         base = next((r["result"] for r in rows if r["name"] == "intel"), None)
         if base is None:
-            base = run_dataset("intel", a.out, a.max_scans, not a.no_progress)["result"]
+            base = run_dataset("intel", a.out, None, a.max_scans, not a.no_progress)["result"]
         g = graph_cost(base)
         print("\n| keyframes | factors | ms per iteration (linearize + solve + retract) | µs per keyframe |")
         print("|---|---|---|---|")

@@ -140,7 +140,8 @@ class OdometryNoise:
         self.fit_after = fit_after
         self.residuals: list[np.ndarray] = []
         self.spread: list[float] = []
-        self.model: GaussianUniform | None = None
+        self.model: GaussianUniform | None = None     # the factor's noise (tempered)
+        self.fitted: GaussianUniform | None = None    # the EM fit itself
         self._fitted_at = 0
 
     def add(self, odo_rel: np.ndarray, match_rel: np.ndarray, match_cov: np.ndarray | None) -> None:
@@ -158,8 +159,12 @@ class OdometryNoise:
         r = np.array(self.residuals)[sp <= np.median(sp)]
         c = self.cfg
         u = 1.0 / ((2 * c.recover_window_xy) ** 2 * 2 * c.recover_window_th)
-        start = GaussianUniform(np.maximum(r.std(axis=0), 1e-4), 0.9, u, dim=3)
-        self.model = start.fit(r)
+        fit = GaussianUniform(np.maximum(r.std(axis=0), 1e-4), 0.9, u, dim=3).fit(r)
+        # odometry errors are correlated from step to step like neighbouring beams: the same
+        # tempering alpha as the scan likelihood (information x alpha, sigma / sqrt(alpha))
+        a = c.alpha
+        self.fitted = fit
+        self.model = GaussianUniform(fit.sigma / np.sqrt(a), fit.w_inlier, u * a ** 1.5, dim=3)
         self._fitted_at = n
         return True
 

@@ -39,6 +39,11 @@ from slam.se2 import compose, logmap, relative_pose
 from slam.frontend2d import FrontEndConfig, transform
 
 _J = np.array([[0.0, -1.0], [1.0, 0.0]])
+try:   # the multi-resolution branch-and-bound matcher (factors/correlative.py), once on main
+    from factors.correlative import MultiResolutionGrid, branch_and_bound_search
+    _BNB = (MultiResolutionGrid, branch_and_bound_search)
+except ImportError:   # pragma: no cover
+    _BNB = None
 
 
 @dataclass
@@ -184,6 +189,9 @@ class LoopSearch:
         self.fine = EndPointResidual.make(fe.sigma, fe.z_hit, fe.max_dist, 1e3, fe.alpha)
         self.coarse = EndPointResidual.make(cfg.coarse_sigma, fe.z_hit, fe.max_dist, 1e3, 1.0)
         self._submaps: dict[int, tuple[DistanceField, ScoreGrid]] = {}
+        self._multires: dict[int, object] = {}
+        # exhaustive search while the lattice is at most that of a 1.2 m / 0.35 rad window
+        self._exhaustive_budget = (2 * 1.2 / cfg.coarse_res + 1) ** 2 * (2 * 0.35 / cfg.step_th + 1)
         self.stats = {"loop_s": 0.0, "loop_tries": 0, "loop_ambiguous": 0, "loop_weak": 0}
 
     def submap(self, j: int, kf_pose: list[np.ndarray], kf_points: list[np.ndarray], newest: int):
@@ -199,9 +207,26 @@ class LoopSearch:
         coarse_field = DistanceField.from_points(pts, c.coarse_res, margin=fe.max_dist, max_dist=fe.max_dist)
         grid = ScoreGrid(coarse_field, self.coarse.model, pad=pad)
         if len(self._submaps) > 400:
-            self._submaps.pop(next(iter(self._submaps)))
+            _, old_grid = self._submaps.pop(next(iter(self._submaps)))
+            self._multires.pop(id(old_grid), None)
         self._submaps[j] = (fine, grid)
         return fine, grid
+
+    def _coarse(self, cand: Candidate, grid: ScoreGrid, pts: np.ndarray, guess: np.ndarray) -> np.ndarray:
+        """Best lattice poses of the window: exhaustive (top 3) while the lattice is no larger than
+        that of the smallest-window search budget, else branch and bound (same optimum)."""
+        c = self.cfg
+        n_lat = (2 * cand.window_xy / c.coarse_res + 1) ** 2 * (2 * cand.window_th / c.step_th + 1)
+        if _BNB is None or n_lat <= self._exhaustive_budget:
+            return correlative_search(grid, pts, guess, window_xy=cand.window_xy, window_th=cand.window_th,
+                                      step_th=c.step_th, top=3)[0]
+        self.stats["loop_bnb"] = self.stats.get("loop_bnb", 0) + 1
+        mr = self._multires.get(id(grid))
+        if mr is None:
+            levels = max(1, int(np.ceil(np.log2(2 * c.max_window_xy / c.coarse_res + 1))))
+            mr = self._multires[id(grid)] = _BNB[0](grid, levels)
+        pose, _ = _BNB[1](mr, pts, guess, window_xy=cand.window_xy, window_th=cand.window_th, step_th=c.step_th)
+        return pose[None]
 
     def search(self, k: int, pts: np.ndarray, cands: list[Candidate], kf_pose: list[np.ndarray],
                kf_points: list[np.ndarray], info_scale: float) -> list[LoopClosure]:
@@ -213,8 +238,7 @@ class LoopSearch:
             self.stats["loop_tries"] += 1
             fine, grid = self.submap(cand.j, kf_pose, kf_points, k)
             guess = relative_pose(kf_pose[cand.j], kf_pose[k])[0]
-            poses, _ = correlative_search(grid, coarse_pts, guess, window_xy=cand.window_xy,
-                                          window_th=cand.window_th, step_th=c.step_th, top=3)
+            poses = self._coarse(cand, grid, coarse_pts, guess)
             core = ScanToMap(fine, pts, self.fine)
             best = min((refine(core, p, iterations=20) for p in poses), key=lambda m: m.nll)
             if best.inlier_fraction < c.min_inliers:
