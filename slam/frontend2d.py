@@ -5,7 +5,9 @@ of the scan against the likelihood field of the last keyframes. Its covariance i
 Gauss-Newton Hessian of that tempered negative log-likelihood, Sigma = (J^T J)^-1: in a
 corridor the beams constrain the pose across the corridor, not along it, J^T J is nearly
 singular along it, and Sigma says so (tests/test_laser2d.py, simulated corridor). The edge
-noise adds a floor (``slam.posegraph.edge_noise``). Every scan keeps its own beam angles,
+noise adds a floor (``slam.posegraph.edge_noise``). Next to each match edge the graph holds the
+odometry increment with a noise learned from the log (``OdometryNoise``, EM): where the match
+is weak, the odometry carries the step. Every scan keeps its own beam angles,
 count and maximum range (ROBOTLASER1 logs change them from line to line): nothing here
 stacks scans into one array.
 """
@@ -132,7 +134,9 @@ class OdometryNoise:
     below the median of all matches so far: a corridor match says nothing about the odometry
     along the corridor). Model: ``factors.noise.GaussianUniform`` with one sigma per tangent
     axis, fitted by EM; the uniform part (slip, bumps) has the density of a residual spread over
-    the recovery search window. Its ``model()`` is the odometry factor's noise in the graph.
+    the recovery search window. The factor's noise is that fit tempered by the scan model's
+    ``alpha`` (errors of consecutive steps are correlated, as neighbouring beams are):
+    sigma / sqrt(alpha). Refitted whenever the number of residuals doubles.
     """
 
     def __init__(self, cfg: FrontEndConfig, fit_after: int = 50) -> None:

@@ -233,8 +233,12 @@ class LaserSLAM:
         self.closures += self.verifier.verify(found, self.kf_pose, self._bound, segment)
 
     def smooth_if_due(self, k: int) -> np.ndarray:
-        if len(self.closures) > self._n_optimised_closures and self._since_smooth >= self.cfg.smoother.every:
+        """Smooth every ``smoother.every`` keyframes with new closures, and at once when a confirmed
+        closure disagrees with the estimate (the uncertainty bound then assumes the corrected map)."""
+        new = len(self.closures) > self._n_optimised_closures
+        if new and (self._since_smooth >= self.cfg.smoother.every or self.verifier.moves_map):
             self.smooth()
+            self.verifier.moves_map = False
         return self.kf_pose[k].copy()
 
     def attach_scan(self, pose: np.ndarray) -> None:

@@ -11,8 +11,10 @@
 2. ``select_candidates``: the older keyframes whose position can be within ``overlap_radius``
    of k at ``k_sigma`` standard deviations of that bound; the search window of each is
    ``k_sigma`` standard deviations (position: largest eigenvalue; heading).
-3. ``LoopSearch.search``: correlative search (``factors.scan.correlative_search``) of k's scan
-   in the submap of the candidate over that window, refined by LM on the likelihood field;
+3. ``LoopSearch.search``: correlative search of k's scan in the submap of the candidate over
+   that window (exhaustive ``factors.scan.correlative_search`` up to the lattice of a 1.2 m /
+   0.35 rad window, beyond it the multi-resolution branch and bound of
+   ``factors.correlative``, same optimum), refined by LM on the likelihood field;
    kept if its inlier fraction is high and its score surface is no ridge (lattice posterior
    std, Olson 2009).
 4. ``ClosureVerifier``: innovation gate against the bound (chi-square, ``k_sigma`` probability),
@@ -32,6 +34,7 @@ from scipy import sparse
 from scipy.sparse.csgraph import breadth_first_order
 from scipy.stats import chi2
 
+from factors.correlative import MultiResolutionGrid, branch_and_bound_search
 from factors.fields import DistanceField
 from factors.scan import EndPointResidual, ScanToMap, ScoreGrid, correlative_search, lattice_covariance, refine
 from slam.posegraph import LoopClosure
@@ -39,11 +42,7 @@ from slam.se2 import compose, logmap, relative_pose
 from slam.frontend2d import FrontEndConfig, transform
 
 _J = np.array([[0.0, -1.0], [1.0, 0.0]])
-try:   # the multi-resolution branch-and-bound matcher (factors/correlative.py), once on main
-    from factors.correlative import MultiResolutionGrid, branch_and_bound_search
-    _BNB = (MultiResolutionGrid, branch_and_bound_search)
-except ImportError:   # pragma: no cover
-    _BNB = None
+
 
 
 @dataclass
@@ -56,7 +55,7 @@ class LoopConfig:
     overlap_radius: float = 4.0       # scans of keyframes this close overlap enough to match (m)
     min_window_xy: float = 0.3        # smallest search window (m, rad half widths)
     min_window_th: float = 0.1
-    max_window_xy: float = 3.0        # largest search window of the exhaustive search
+    max_window_xy: float = 6.0        # largest search window (branch and bound beyond 1.2 m / 0.35 rad)
     max_window_th: float = 0.6
     step_th: float = 0.015
     coarse_res: float = 0.08          # coarse score grid cell (m)
@@ -217,15 +216,15 @@ class LoopSearch:
         that of the smallest-window search budget, else branch and bound (same optimum)."""
         c = self.cfg
         n_lat = (2 * cand.window_xy / c.coarse_res + 1) ** 2 * (2 * cand.window_th / c.step_th + 1)
-        if _BNB is None or n_lat <= self._exhaustive_budget:
+        if n_lat <= self._exhaustive_budget:
             return correlative_search(grid, pts, guess, window_xy=cand.window_xy, window_th=cand.window_th,
                                       step_th=c.step_th, top=3)[0]
         self.stats["loop_bnb"] = self.stats.get("loop_bnb", 0) + 1
         mr = self._multires.get(id(grid))
         if mr is None:
             levels = max(1, int(np.ceil(np.log2(2 * c.max_window_xy / c.coarse_res + 1))))
-            mr = self._multires[id(grid)] = _BNB[0](grid, levels)
-        pose, _ = _BNB[1](mr, pts, guess, window_xy=cand.window_xy, window_th=cand.window_th, step_th=c.step_th)
+            mr = self._multires[id(grid)] = MultiResolutionGrid(grid, levels)
+        pose, _ = branch_and_bound_search(mr, pts, guess, window_xy=cand.window_xy, window_th=cand.window_th, step_th=c.step_th)
         return pose[None]
 
     def search(self, k: int, pts: np.ndarray, cands: list[Candidate], kf_pose: list[np.ndarray],
@@ -278,6 +277,7 @@ class ClosureVerifier:
         self.cfg = cfg
         self.gate = float(chi2.ppf(math.erf(cfg.k_sigma / math.sqrt(2.0)), 3))
         self.pending: list[LoopClosure] = []
+        self.moves_map = False      # a confirmed closure disagrees with the estimate: smooth now
         self.stats = {"gated_out": 0, "pending_dropped": 0, "confirmed_pairs": 0}
 
     def verify(self, found: list[LoopClosure], kf_pose: list[np.ndarray], bound: RelativeBound,
@@ -305,6 +305,7 @@ class ClosureVerifier:
                             if self._consistent(lc, p, kf_pose, segment_bound)), None)
             if partner is not None:
                 self.stats["confirmed_pairs"] += 1
+                self.moves_map = True
                 accepted.append(lc)
                 if partner in self.pending:
                     self.pending.remove(partner)

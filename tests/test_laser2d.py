@@ -264,3 +264,23 @@ def test_scans_of_varying_beam_count_and_start_angle_flow_through():
     assert err.max() < 0.3
     grid = build_map(res, mixed, 0.05, progress=False)
     assert grid.occupied().any()
+
+
+def test_odometry_noise_is_learned_by_em():
+    """Residuals odometry vs match: Gaussian (2 cm, 1 cm, 0.01 rad) + 5 % slips; EM on the
+    well-constrained half recovers the sigmas; the factor's noise is tempered by alpha."""
+    from slam.frontend2d import FrontEndConfig, OdometryNoise
+    rng = np.random.default_rng(3)
+    fe = FrontEndConfig()
+    on = OdometryNoise(fe)
+    sig = np.array([0.02, 0.01, 0.01])
+    for k in range(600):
+        odo = np.array([0.25, 0.0, 0.05])
+        r = rng.normal(0, sig) if rng.random() > 0.05 else rng.uniform(-0.3, 0.3, 3)
+        match = compose(odo, r)[0]
+        cov = np.eye(3) * (1e-4 if k % 2 else 1.0)                 # every other match is degenerate
+        on.add(odo, match, cov)
+    assert on.fit_if_due()
+    np.testing.assert_allclose(on.fitted.sigma, sig, rtol=0.15)
+    np.testing.assert_allclose(on.model.sigma, on.fitted.sigma / np.sqrt(fe.alpha))
+    assert not on.fit_if_due()                                     # refits only when doubled
