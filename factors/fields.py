@@ -32,9 +32,10 @@ from factors.validate import as_finite, mixture_weights, positive_scalar, same_l
 _CHUNK = 1 << 16  # points per block in interpolate(): keeps temporaries in cache
 
 
-# bytes per cell while a DistanceField is built: the boolean grid and its complement, the EDT's
-# float64 distances and int index features, the padded copy and 4 bilinear coefficients
-FIELD_BYTES_PER_CELL = 64
+# peak bytes per cell while a DistanceField is built (the boolean grid, the EDT's float64
+# distances, the padded copy and 4 bilinear coefficients): 82, measured with tracemalloc on a
+# 2000 x 2000 field from_points
+FIELD_BYTES_PER_CELL = 82
 
 
 def _memory_bytes() -> float:

@@ -182,3 +182,20 @@ def test_truncated_gz_measurement_file(shared_data, tmp_path, capsys, never_run)
     odo.unlink()
     odo.write_bytes((src / "Robot1_Odometry.dat.gz").read_bytes()[:5000])
     fails(capsys, ["landmarks", "--dataset", dst, "--no-progress"], "Robot1_Odometry.dat.gz", "EOFError")
+
+
+def test_native_reader_messages_join_the_one_error_line(tmp_path):
+    """open3d's RPly prints its own complaint from C; it ends up inside our one stderr line."""
+    (tmp_path / "f").mkdir()
+    (tmp_path / "f" / "000000.ply").write_text("1 2 3\n")
+    r = subprocess.run([sys.executable, "-m", "slam", "lidar", "--frames", str(tmp_path / "f"), "--out",
+                        str(tmp_path / "o"), "--no-progress"], cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 2 and r.stdout == ""
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "000000.ply" in lines[0] and "RPly" in lines[0], r.stderr
+
+
+def test_binary_garbage_csv(tmp_path, capsys):
+    p = tmp_path / "junk.csv"
+    p.write_bytes(bytes(range(128, 256)) * 20)
+    fails(capsys, ["fit", "--csv", p, "--z-max", "8"], "--csv", "junk.csv", "UnicodeDecodeError")

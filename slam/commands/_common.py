@@ -136,3 +136,42 @@ def reading(path: Path | None, flag: str) -> Iterator[None]:
             raise
         raise ValueError(f"{flag} {path}: {type(e).__name__}: {e} (truncated, corrupt or not "
                          f"compressed as its name says?)") from None
+
+
+@contextlib.contextmanager
+def native_output_in_errors() -> Iterator[None]:
+    """Collect what native code (open3d's RPly / PCD readers) prints on fd 1 / fd 2 while the
+    block runs; an exception of the block gets it appended (one line, ``native: ...``), and on
+    success it is passed on to stderr. Python-level streams that are not real files: no-op."""
+    import tempfile
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    try:
+        fds = (sys.stdout.fileno(), sys.stderr.fileno())
+    except (AttributeError, OSError, ValueError):
+        yield
+        return
+    saved = [os.dup(fd) for fd in fds]
+    with tempfile.TemporaryFile() as tmp:
+        for fd in fds:
+            os.dup2(tmp.fileno(), fd)
+        failure: BaseException | None = None
+        try:
+            yield
+        except Exception as e:  # noqa: BLE001  (re-raised below with the native text)
+            failure = e
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            for fd, s in zip(fds, saved):
+                os.dup2(s, fd)
+                os.close(s)
+        tmp.seek(0)
+        text = " ".join(tmp.read().decode("utf-8", "replace").split())
+    if failure is not None:
+        if text and isinstance(failure, ValueError):
+            raise ValueError(f"{failure} (native: {text[:300]})") from None
+        raise failure
+    if text:
+        print(text, file=sys.stderr)

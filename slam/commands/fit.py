@@ -174,11 +174,11 @@ def format_table(rows: list[tuple[str, list]], header: list[str]) -> str:
 def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.z_max) and args.z_max > 0):
         raise ValueError(f"--z-max: must be a finite number > 0, got {args.z_max}")
-    from slam.commands._common import check_input_file, check_output_file
+    from slam.commands._common import check_output_file, reading
 
-    check_input_file(args.csv, "--csv")
     check_output_file(args.plot, "--plot")
-    z, c, g = read_csv(args.csv, args.z_max, args.groups)
+    with reading(args.csv, "--csv"):
+        z, c, g = read_csv(args.csv, args.z_max, args.groups)
     fit = BeamMixture.fit(z, c, args.z_max, groups=g, tol=args.tol, max_iter=args.max_iter,
                           max_width=args.max_width)
     summary = _summary(fit)

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from slam.commands._common import (add_progress_arg, add_trajectory_args, check_input_file, check_output_dir,
-                                   check_outputs, native_stdout_to_stderr, quiet_open3d, write_trajectory_arg)
+                                   check_outputs, native_output_in_errors, native_stdout_to_stderr, quiet_open3d,
+                                   write_trajectory_arg)
 from slam.commands._validity import check_frames
 
 
@@ -47,7 +48,8 @@ def _pair(args: argparse.Namespace) -> dict:
     from factors.scan3d import align, relative_error
     from slam.datasets.pointclouds import read_cloud, read_matrix4
 
-    source, target = read_cloud(args.pair[0]), read_cloud(args.pair[1])
+    with native_output_in_errors():
+        source, target = read_cloud(args.pair[0]), read_cloud(args.pair[1])
     ref = read_matrix4(args.reference) if args.reference else None
     res = align(source, target)
     t_err = r_err = None
@@ -161,7 +163,8 @@ def _run(args: argparse.Namespace) -> dict:
         from slam.datasets.pointclouds import FolderReader
 
         reader = FolderReader(args.frames)
-        frames = [reader[i] for i in range(min(len(reader), args.max_frames or len(reader)))]
+        with native_output_in_errors():
+            frames = [reader[i] for i in range(min(len(reader), args.max_frames or len(reader)))]
         check_frames(frames, _config(args), reader.files)
         result = lidar3d.run_pipeline(frames, _config(args), out_dir=args.out, progress=args.progress)
         out = {"frames": len(frames), "keyframes": len(result.keyframes),
