@@ -1,10 +1,13 @@
 """Landmark SLAM benchmark: each dataset x sensor x noise, ours beside plain gtsam in the same run.
 
     .venv/bin/python benchmarks/landmark_slam.py [--datasets plaza1,plaza2,mrclam7,victoria] [--markdown]
+    .venv/bin/python benchmarks/landmark_slam.py --mrclam-robots 1,2,3,4,5 [--noises cauchy,mixture-adaptive]
+        MR.CLAM 7, every robot x sensor with one configuration (slam.landmarks.suggested_config),
+        ours beside the plain-gtsam peer of each robot, and the mean over robots per sensor.
 
 Peers (plain gtsam, no ground truth used):
 - Plaza: gtsam's RangeISAMExample_plaza2 practice (sigma 100 m + Tukey 15, beacons started at
-  N(0, 100^2), LM on the first 150 ranges then iSAM2 every 25) — slam.landmarks.gtsam_plaza_practice.
+  N(0, 100^2), LM on the first 150 ranges then iSAM2 every 25) — slam.landmark_peers.gtsam_plaza_practice.
 - MR.CLAM: one gtsam LM batch over the same built-in factors with the same noise model, started
   from dead reckoning; each landmark started at its first sighting seen from the dead-reckoned
   pose (range-bearing inversion; range-only: the range along the heading; bearing-only: the
@@ -28,8 +31,10 @@ from gtsam.symbol_shorthand import L, X
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from slam.evaluate import ate, landmark_errors  # noqa: E402
-from slam.landmarks import (LandmarkSLAM, evaluate, gtsam_plaza_practice, load_dataset,  # noqa: E402
-                            run_landmark_slam, suggested_config)
+from slam.datasets.registry import load_dataset  # noqa: E402
+from slam.landmark_peers import gtsam_plaza_practice  # noqa: E402
+from slam.landmark_report import evaluate  # noqa: E402
+from slam.landmarks import LandmarkSLAM, run_landmark_slam, suggested_config  # noqa: E402
 
 NOISES = ("gaussian", "huber", "cauchy", "mixture", "mixture-adaptive")
 
@@ -123,12 +128,40 @@ def victoria_peers(log):
     return out
 
 
+def mrclam_robots(robots: list[int], noises: list[str]) -> int:
+    """Every robot x sensor x noise of MR.CLAM 7 with one configuration; Markdown tables."""
+    from tqdm import tqdm
+    sensors = ("range-bearing", "bearing", "range")
+    res: dict = {}
+    jobs = [(r, s_, n) for r in robots for s_ in sensors for n in noises]
+    for robot, sensor, n in tqdm(jobs, desc="mrclam7 robots", file=sys.stderr):
+        log = load_dataset("mrclam7", robot=robot)
+        out = run_landmark_slam(log, suggested_config(log, sensor=sensor, noise=n, marginals=False))
+        ev = evaluate(log, out)
+        peer, sec_p = mrclam_peer(log, sensor, n)
+        res[robot, sensor, n] = (ev["ate_rmse_aligned_m"], ev["landmark_mean_error_aligned_m"], out.seconds,
+                                 peer["ate_rmse_aligned_m"], sec_p, ev["dead_reckoning_ate_rmse_aligned_m"])
+        print((robot, sensor, n) + res[robot, sensor, n], file=sys.stderr)
+    print("| sensor | noise | " + " | ".join(f"robot {r}" for r in robots) + " | mean ours | mean gtsam LM from DR (peer) | mean dead reckoning | ours s (mean) |")
+    print("|" + "---|" * (len(robots) + 6))
+    for sensor in sensors:
+        for n in noises:
+            v = [res[r, sensor, n] for r in robots]
+            cells = [f"{x[0]:.3f} ({x[3]:.3f})" for x in v]
+            print(f"| {sensor} | {n} | " + " | ".join(cells) + f" | **{np.mean([x[0] for x in v]):.3f}** | "
+                  f"{np.mean([x[3] for x in v]):.3f} | {np.mean([x[5] for x in v]):.3f} | {np.mean([x[2] for x in v]):.1f} |")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--datasets", default="plaza1,plaza2,mrclam7,victoria")
     ap.add_argument("--noises", default=",".join(NOISES))
     ap.add_argument("--markdown", action="store_true", help="print the table as Markdown")
+    ap.add_argument("--mrclam-robots", default=None, help="e.g. 1,2,3,4,5: the per-robot MR.CLAM 7 table")
     args = ap.parse_args(argv)
+    if args.mrclam_robots:
+        return mrclam_robots([int(r) for r in args.mrclam_robots.split(",")], args.noises.split(","))
     rows = []
     noises = args.noises.split(",")
     for ds in args.datasets.split(","):

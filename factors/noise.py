@@ -79,6 +79,33 @@ def _sigma_vector(sigma, dim: int | None) -> np.ndarray:
     return s
 
 
+@dataclass(frozen=True)
+class SigmaPrior:
+    """Conjugate (scaled inverse-chi^2) prior on each inlier variance, for MAP-EM:
+    p(sigma^2) ∝ (sigma^2)^-(nu/2 + 1) exp(-nu s0^2 / (2 sigma^2)), i.e. ``nu`` pseudo-residuals
+    of spread ``s0`` (a scalar or one per dimension). The M-step becomes
+        sigma^2 = (sum_i g_i r_i^2 + nu s0^2) / (sum_i g_i + nu + 2)
+    (the posterior mode), so sigma cannot collapse onto the few residuals an estimate fits
+    exactly: with sum g -> 0 it tends to s0 nu / (nu + 2), not to 0."""
+    s0: object
+    nu: float = 2.0
+
+    def __post_init__(self):
+        s = as_finite("s0", self.s0, positive=True)
+        object.__setattr__(self, "s0", s)
+        if not (math.isfinite(self.nu) and self.nu > 0):
+            raise ValueError(f"nu: must be a finite number > 0, got {self.nu!r}")
+
+    def map_terms(self, num: np.ndarray, den: float) -> tuple[np.ndarray, float]:
+        """(numerator, denominator) of the MAP variance from the ML ones (per dimension)."""
+        return num + self.nu * np.asarray(self.s0) ** 2, den + self.nu + 2.0
+
+    def log_density(self, sigma) -> float:
+        """log p(sigma^2) up to a constant, summed over the dimensions."""
+        v = np.asarray(sigma, dtype=float) ** 2
+        return float(np.sum(-(0.5 * self.nu + 1.0) * np.log(v) - 0.5 * self.nu * np.asarray(self.s0) ** 2 / v))
+
+
 class _MixtureNoise:
     """Common machinery: isotropic-in-whitened-units mixtures of Gaussians (+ uniform)."""
 
@@ -245,15 +272,21 @@ class _MixtureNoise:
 
     # ------------------------------------------------------------------ EM
     def _em(self, r, *, fit_sigma: bool, fit_scales: bool, fit_weights: bool, max_iter: int,
-            tol: float):
-        """EM over the residuals r (n, dim): E-step gamma by log_mixture, M-step closed forms.
-        Returns (sigma, scales, weights, loglik history)."""
+            tol: float, prior: "SigmaPrior | None" = None, variance=None):
+        """EM over the residuals r (n, dim): E-step gamma by log_mixture, M-step closed forms
+        (MAP under ``prior`` when given, see SigmaPrior; ``variance`` (n, dim): extra variance of
+        each residual, added to r^2 in the sigma update: E[r^2] = r^2 + var when r is itself
+        uncertain). Returns (sigma, scales, weights, loglik history)."""
         r = as_finite("residuals", r, nonempty=True)
         if self.dim == 1 and r.ndim == 1:
             r = r[:, None]
         if r.ndim != 2 or r.shape[1] != self.dim:
             raise ValueError(f"residuals: expected shape (n, {self.dim}), got {r.shape}")
         n = r.shape[0]
+        r2 = r ** 2
+        if variance is not None:
+            v = as_finite("variance", variance, nonnegative=True)
+            r2 = r2 + v.reshape(r.shape)
         sigma = self.sigma.copy()
         scales = self.scales.copy()
         weights = self.weights.copy()
@@ -278,8 +311,10 @@ class _MixtureNoise:
             if fit_sigma:
                 # per-dimension inlier variance, component k scaled by c_k
                 gk = g[:K] / scales[:, None] ** 2               # (K, n)
-                num = (gk.sum(axis=0)[:, None] * r ** 2).sum(axis=0)
+                num = (gk.sum(axis=0)[:, None] * r2).sum(axis=0)
                 den = g[:K].sum()
+                if prior is not None:
+                    num, den = prior.map_terms(num, den)
                 sigma = np.sqrt(np.maximum(num / max(den, 1e-300), 1e-24))
             if fit_scales and K > 1:
                 s_base = np.linalg.norm(r / sigma, axis=1) ** 2
@@ -293,12 +328,16 @@ class _MixtureNoise:
 
     _fit_scales = True  # GaussianUniform: a single Gaussian, no scales to learn
 
-    def fit(self, residuals, *, max_iter: int = 100, tol: float = 1e-8):
+    def fit(self, residuals, *, max_iter: int = 100, tol: float = 1e-8, prior: "SigmaPrior | None" = None,
+            variance=None):
         """EM refit (soft E-step via log_mixture) of weights, base sigma and, unless the model has
         a single Gaussian, the other scales; the outlier density stays (it is the measurement
-        support, not a learnable shape). Returns a new model with ``loglik_history``."""
+        support, not a learnable shape). ``prior``: MAP-EM with a conjugate prior on each sigma
+        (SigmaPrior), the guard against variance collapse; ``variance``: see ``_em``. Returns a new
+        model with ``loglik_history``."""
         sigma, scales, weights, hist = self._em(residuals, fit_sigma=True, fit_scales=self._fit_scales,
-                                                fit_weights=True, max_iter=max_iter, tol=tol)
+                                                fit_weights=True, max_iter=max_iter, tol=tol, prior=prior,
+                                                variance=variance)
         out = self._replace(sigma, scales, weights)
         out.loglik_history = hist
         return out

@@ -29,7 +29,8 @@ way (``calibrated_odometry_factor``: scales k_t, k_r as a variable; bearing-only
 bearings carry no metric scale) and the command execution delay is chosen by the lowest graph
 error over ``command_delays``.
 
-Noise models (``noise``): gaussian, huber (k = 1.345), cauchy (k = 1), mixture (Gaussian + uniform
+Noise models (``noise``): gaussian, huber, cauchy (gtsam's, with factors.noise.robust_model's
+documented constants: Huber 1.345, Cauchy 2.3849, Zhang 1997), mixture (Gaussian + uniform
 outliers, factors.noise.GaussianUniform, fixed weight), mixture-adaptive (the same, EM-tuned).
 All are gtsam.noiseModel.Robust wrappers of gtsam's built-in range / bearing / bearing-range
 factors (mixture: loss = -log p + const, IRLS weight = inlier responsibility). The redescending
@@ -43,18 +44,18 @@ from __future__ import annotations
 import sys
 import time
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from factors.mixture import log_mixture
-from factors.noise import GaussianUniform
+from factors.noise import GaussianUniform, robust_model
 from factors.triangulate import (DegenerateGeometryError, intersect_rays, invert_range_bearing,
                                  trilaterate, wrap_angle)
 from slam.datasets.landmark_log import LandmarkLog
 from slam.optimize import Incremental, optimize
+from slam.se2 import relative_pose
 
 SENSORS = ("range", "bearing", "range-bearing")
 NOISES = ("gaussian", "huber", "cauchy", "mixture", "mixture-adaptive")
@@ -162,15 +163,10 @@ def _measurement_noise(cfg: LandmarkConfig, p: NoiseParams, range_span: float, r
     else:
         sig = np.array([p.bearing_sigma, p.range_sigma / b])
         dens = 1.0 / (2 * np.pi * range_span)
-    base = gtsam.noiseModel.Diagonal.Sigmas(sig)
     kind = cfg.noise if noise is None else noise
-    if kind == "gaussian":
-        return base
-    if kind == "huber":
-        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345), base)
-    if kind == "cauchy":
-        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(1.0), base)
-    # Gaussian + uniform outliers (H3's factors.noise): loss = -log p + const, weight = gamma_inlier
+    if kind in ("gaussian", "huber", "cauchy"):
+        return robust_model(kind, sig)  # gtsam's losses, one set of documented constants
+    # Gaussian + uniform outliers (factors.noise): loss = -log p + const, weight = gamma_inlier
     return GaussianUniform(sig, p.inlier_weight, dens).model()
 
 
@@ -251,6 +247,26 @@ def calibrated_odometry_factor(key1: int, key2: int, odo, model, cal_key: int = 
     return gtsam.CustomFactor(model, [key1, key2, cal_key], err)
 
 
+@dataclass
+class _Walk:
+    """State of the walk over the log (steps 1-3)."""
+    poses: np.ndarray                                   # (N, 3) current pose estimates
+    values: gtsam.Values                                # batch estimate (or iSAM2's latest)
+    inc: Incremental | None = None                      # the iSAM2 front end, when used
+    model: object = None                                # measurement noise of the front end
+    queues: dict = field(default_factory=dict)          # landmark -> queued measurement indices
+    landmarks: dict = field(default_factory=dict)       # landmark -> current position
+    active: list = field(default_factory=list)          # measurement indices in the graph
+    n_done: int = 1                                     # poses walked so far
+    mk: int = 0                                         # next measurement index
+    iterations: int = 0
+    history: list = field(default_factory=list)
+    bar: object = None
+
+    def done(self, n_poses: int, n_meas: int) -> bool:
+        return self.n_done >= n_poses and self.mk >= n_meas
+
+
 # ----------------------------------------------------------------------------- the problem
 class LandmarkSLAM:
     """Builds and solves the landmark-SLAM graph of a LandmarkLog (see the module docstring)."""
@@ -299,12 +315,8 @@ class LandmarkSLAM:
                           ) -> gtsam.NonlinearFactorGraph:
         g = gtsam.NonlinearFactorGraph()
         od = self.raw_odometry if calibrated else self.odometry()
-        robust = {"huber": lambda: gtsam.noiseModel.mEstimator.Huber.Create(1.345),
-                  "cauchy": lambda: gtsam.noiseModel.mEstimator.Cauchy.Create(1.0)}.get(self.cfg.odometry_noise)
         for i in range(lo, hi):
-            m = gtsam.noiseModel.Diagonal.Sigmas(sig[i])
-            if robust is not None:
-                m = gtsam.noiseModel.Robust.Create(robust(), m)
+            m = robust_model(self.cfg.odometry_noise, sig[i])
             if calibrated:
                 g.add(calibrated_odometry_factor(X(i), X(i + 1), od[i], m))
             else:
@@ -407,159 +419,192 @@ class LandmarkSLAM:
 
     # -- the algorithm ------------------------------------------------------------------
     def run(self) -> LandmarkResult:
-        """Steps 1-5 of the module docstring."""
-        c, log = self.cfg, self.log
-        t_start = time.perf_counter()
-        timings = {"initialise+smooth": 0.0, "em": 0.0, "marginals": 0.0}
-        N = len(log.times)
-        poses = log.dead_reckoning()                                  # 1. odometry prediction
-        values = gtsam.Values()
-        values.insert(X(0), gtsam.Pose2(*poses[0]))
-        queues: dict[int, list[int]] = {}
-        landmarks: dict[int, np.ndarray] = {}
-        active: list[int] = []
-        iterations = 0
-        inc = Incremental() if (c.incremental or c.frontend == "isam2") else None
-        if inc is not None:
-            inc.update(self._prior(), values)
-        sig = self.odometry_sigmas()
-        model = _measurement_noise(c, self.params, self.range_span, noise=self.frontend_noise)
-        mk = 0
-        n_done = 1
-        bar = None
+        """Steps 1-5 of the module docstring, one line each."""
+        t0 = time.perf_counter()
+        walk = self._start()                                   # 1. anchor, dead-reckoning prediction
+        while not walk.done(len(self.log.times), len(self.m_pose)):
+            self._walk_chunk(walk)                             # 2-3. queue, triangulate, smooth a chunk
+        t1 = time.perf_counter()
+        graph, values, error = self._final_smoothing(walk)     # 4. final batch LM (+ EM, calibration)
+        t2 = time.perf_counter()
+        covs, undetermined = self._marginals(graph, values, walk.landmarks)  # 5. covariances
+        timings = {"initialise+smooth": t1 - t0, "em" if self.cfg.noise == "mixture-adaptive" else "final": t2 - t1,
+                   "marginals": time.perf_counter() - t2}
+        return self._result(walk, graph, values, error, (covs, undetermined), timings, time.perf_counter() - t0)
+
+    # -- 1. start ----------------------------------------------------------------------
+    def _start(self) -> "_Walk":
+        """The first pose at the log's start, every pose predicted by composing odometry."""
+        c = self.cfg
+        walk = _Walk(poses=self.log.dead_reckoning(), values=gtsam.Values())
+        walk.values.insert(X(0), gtsam.Pose2(*walk.poses[0]))
+        walk.inc = Incremental() if (c.incremental or c.frontend == "isam2") else None
+        if walk.inc is not None:
+            walk.inc.update(self._prior(), walk.values)
+        walk.model = _measurement_noise(c, self.params, self.range_span, noise=self.frontend_noise)
         if c.progress:
             from tqdm import tqdm
-            bar = tqdm(total=N, desc=f"{log.name} {c.sensor}", file=sys.stderr, leave=False)
-        while n_done < N or mk < len(self.m_pose):                   # 2. walk the log in chunks
-            hi = min(N, n_done + c.chunk)
-            new_values = gtsam.Values()
-            last = values.atPose2(X(n_done - 1))  # the latest estimate (batch or iSAM2)
-            for i in range(n_done, hi):                               # predict new poses
-                last = last.compose(gtsam.Pose2(*log.odometry[i - 1]))
-                new_values.insert(X(i), last)
-                poses[i] = (last.x(), last.y(), last.theta())
-            new_f = self._odometry_factors(n_done - 1, hi - 1, sig)
-            new_idx = []
-            while mk < len(self.m_pose) and self.m_pose[mk] < hi:    # queue or add measurements
-                j = int(self.m_lm[mk])
-                if j in landmarks:
-                    new_idx.append(mk)
-                else:
-                    queues.setdefault(j, []).append(mk)
-                mk += 1
-            for j in list(queues):                                    # triangulate when geometry is good
-                pt = self._try_initialise(j, queues[j], poses)
-                if pt is not None:
-                    landmarks[j] = pt
-                    new_values.insert(L(j), gtsam.Point2(*pt))
-                    self.lm_init[j] = np.asarray(pt, float)
-                    new_f.push_back(self._landmark_prior(j))
-                    new_idx.extend(queues.pop(j))
-            new_f.push_back(self._measurement_factors(np.asarray(new_idx, int), model))
-            active.extend(new_idx)
-            if inc is not None:                                       # 3. smooth: iSAM2 ...
-                try:
-                    inc.update(new_f, new_values)
-                    est = values = inc.estimate()
-                    iterations += 1
-                except RuntimeError as e:  # indeterminate system: continue with damped batch LM
-                    print(f"warning: iSAM2 update failed ({str(e).strip().splitlines()[0]}); "
-                          "continuing with batch LM", file=sys.stderr)
-                    self.isam2_failed = True
-                    inc = None
-                    values = gtsam.Values(values)
-            if inc is None:                                           # ... or batch LM, warm start
-                values.insert(new_values)
-                graph = self.build_graph(hi, np.asarray(active, int), noise=self.frontend_noise)
-                r = optimize(graph, values, "lm", max_iterations=c.chunk_iterations)
-                est, values = r.values, r.values
-                iterations += r.iterations
-            if inc is None:
-                poses[:hi] = _poses_of(est, hi)
-            else:  # iSAM2 moves mostly the recent part: refresh the new chunk and the queued poses
-                need = np.unique(np.concatenate([np.arange(max(n_done - 1, 0), hi)] +
-                                                [self.m_pose[np.asarray(q[-c.init_window:])] for q in queues.values()]))
-                for i in need:
-                    p_ = est.atPose2(X(int(i)))
-                    poses[i] = (p_.x(), p_.y(), p_.theta())
-            for j in landmarks:
-                landmarks[j] = np.asarray(est.atPoint2(L(j)))
-            n_done = hi
-            if bar is not None:
-                bar.update(hi - bar.n)
-        if bar is not None:
-            bar.close()
-        values = est if inc is None else inc.estimate()
-        timings["initialise+smooth"] = time.perf_counter() - t_start
-        if self.isam2_failed and c.incremental:
-            inc = None  # the incremental run fell back to batch LM: finish as batch
-        if not c.incremental:
-            inc = None  # the iSAM2 front-end only initialised: batch smoothing follows
-        active_arr = np.sort(np.asarray(active, int))
-        history = []
-        t1 = time.perf_counter()
-        if inc is None:                                               # 4. final smoothing (+ EM)
-            adaptive = c.noise == "mixture-adaptive"
-            scaled = adaptive and c.estimate_range_scale and c.sensor != "bearing"
-            cal = c.calibrate_odometry
-            if scaled:
-                values.insert(SCALE_KEY, gtsam.Point2(self.params.range_offset, self.params.range_scale))
-            if cal:
-                values.insert(ODO_KEY, gtsam.Point2(*self.params.odometry_scale))
-            if c.command_delays and "commands" in log.extra:          # profile the command delay
-                values, its = self._profile_command_delay(values, active_arr, N, scaled, cal)
-                iterations += its
-            rounds = c.em_rounds if adaptive else 1
-            for rnd in range(rounds):
-                graph = self.build_graph(N, active_arr, scaled, calibrated=cal)
-                r = optimize(graph, values, "lm", max_iterations=c.final_iterations)
-                values = r.values
-                iterations += r.iterations
-                final_error = r.final_error
-                if cal:
-                    self.params.odometry_scale = tuple(float(v) for v in values.atPoint2(ODO_KEY))
-                if scaled:
-                    ab = values.atPoint2(SCALE_KEY)
-                    self.params.range_offset, self.params.range_scale = float(ab[0]), float(ab[1])
-                history.append({"round": rnd, "error": r.final_error, "iterations": r.iterations,
-                                **self._param_dict()})
-                if not adaptive:
-                    break
-                changed = self.em_step(values, active_arr, N, fit_scale=not scaled)
-                if changed < c.em_tol:
-                    break
-            graph = self.build_graph(N, active_arr, scaled, calibrated=cal)
-            if adaptive:
-                r = optimize(graph, values, "lm", max_iterations=c.final_iterations)
-                values, final_error = r.values, r.final_error
-                iterations += r.iterations
-                if cal:
-                    self.params.odometry_scale = tuple(float(v) for v in values.atPoint2(ODO_KEY))
-                if scaled:
-                    ab = values.atPoint2(SCALE_KEY)
-                    self.params.range_offset, self.params.range_scale = float(ab[0]), float(ab[1])
+            walk.bar = tqdm(total=len(self.log.times), desc=f"{self.log.name} {c.sensor}", file=sys.stderr, leave=False)
+        return walk
+
+    # -- 2-3. one chunk of the walk ------------------------------------------------------
+    def _walk_chunk(self, walk: "_Walk") -> None:
+        """Predict the chunk's poses, queue or add its measurements, triangulate the landmarks
+        whose geometry is good, then smooth (one iSAM2 update or a short batch LM)."""
+        hi = min(len(self.log.times), walk.n_done + self.cfg.chunk)
+        new_values = self._predict(walk, hi)
+        new_f = self._odometry_factors(walk.n_done - 1, hi - 1, self.odometry_sigmas())
+        new_idx = self._queue_measurements(walk, hi)
+        new_idx += self._initialise_landmarks(walk, new_values, new_f)
+        new_f.push_back(self._measurement_factors(np.asarray(new_idx, int), walk.model))
+        walk.active.extend(new_idx)
+        est = self._smooth_chunk(walk, hi, new_f, new_values)
+        self._refresh(walk, est, hi)
+        walk.n_done = hi
+        if walk.bar is not None:
+            walk.bar.update(hi - walk.bar.n)
+            if walk.done(len(self.log.times), len(self.m_pose)):
+                walk.bar.close()
+
+    def _predict(self, walk: "_Walk", hi: int) -> gtsam.Values:
+        """New poses n_done..hi-1 composed from the latest estimate (batch or iSAM2)."""
+        new_values = gtsam.Values()
+        last = walk.values.atPose2(X(walk.n_done - 1))
+        for i in range(walk.n_done, hi):
+            last = last.compose(gtsam.Pose2(*self.log.odometry[i - 1]))
+            new_values.insert(X(i), last)
+            walk.poses[i] = (last.x(), last.y(), last.theta())
+        return new_values
+
+    def _queue_measurements(self, walk: "_Walk", hi: int) -> list[int]:
+        """Measurements of poses < hi: those of known landmarks are returned, the others queued."""
+        out = []
+        while walk.mk < len(self.m_pose) and self.m_pose[walk.mk] < hi:
+            j = int(self.m_lm[walk.mk])
+            if j in walk.landmarks:
+                out.append(walk.mk)
+            else:
+                walk.queues.setdefault(j, []).append(walk.mk)
+            walk.mk += 1
+        return out
+
+    def _initialise_landmarks(self, walk: "_Walk", new_values: gtsam.Values,
+                              new_f: gtsam.NonlinearFactorGraph) -> list[int]:
+        """Triangulate each queued landmark whose geometry is good: its start value, its weak
+        prior and all its queued measurements enter the graph."""
+        out = []
+        for j in list(walk.queues):
+            pt = self._try_initialise(j, walk.queues[j], walk.poses)
+            if pt is not None:
+                walk.landmarks[j] = pt
+                new_values.insert(L(j), gtsam.Point2(*pt))
+                self.lm_init[j] = np.asarray(pt, float)
+                new_f.push_back(self._landmark_prior(j))
+                out.extend(walk.queues.pop(j))
+        return out
+
+    def _smooth_chunk(self, walk: "_Walk", hi: int, new_f: gtsam.NonlinearFactorGraph,
+                      new_values: gtsam.Values) -> gtsam.Values:
+        """One iSAM2 update; when iSAM2 meets an indeterminate system, damped batch LM from then on."""
+        if walk.inc is not None:
+            try:
+                walk.inc.update(new_f, new_values)
+                walk.values = walk.inc.estimate()
+                walk.iterations += 1
+                return walk.values
+            except RuntimeError as e:
+                print(f"warning: iSAM2 update failed ({str(e).strip().splitlines()[0]}); "
+                      "continuing with batch LM", file=sys.stderr)
+                self.isam2_failed = True
+                walk.inc = None
+                walk.values = gtsam.Values(walk.values)
+        walk.values.insert(new_values)
+        graph = self.build_graph(hi, np.asarray(walk.active, int), noise=self.frontend_noise)
+        r = optimize(graph, walk.values, "lm", max_iterations=self.cfg.chunk_iterations)
+        walk.values = r.values
+        walk.iterations += r.iterations
+        return r.values
+
+    def _refresh(self, walk: "_Walk", est: gtsam.Values, hi: int) -> None:
+        """Pose and landmark arrays from the estimate (iSAM2 moves mostly the recent part: only
+        the new chunk and the poses of queued measurements are read back)."""
+        if walk.inc is None:
+            walk.poses[:hi] = _poses_of(est, hi)
         else:
-            graph = inc.graph
-            final_error = inc.error()
-        timings["em" if c.noise == "mixture-adaptive" else "final"] = time.perf_counter() - t1
-        covs: dict[int, np.ndarray] = {}
-        undetermined: list[int] = []
-        t2 = time.perf_counter()
-        if c.marginals and landmarks:                                 # 5. marginal covariances
-            from slam.optimize import marginal_covariances
-            good, bad = marginal_covariances(graph, values, [L(j) for j in landmarks])
-            covs = {j: good[L(j)] for j in landmarks if L(j) in good}
-            undetermined = sorted(j for j in landmarks if L(j) not in good)
-            if bad:  # reported as LandmarkResult.undetermined (no covariance), estimate kept
-                print(f"warning: the graph does not determine {len(bad)} landmark(s) (no covariance)",
-                      file=sys.stderr)
-        timings["marginals"] = time.perf_counter() - t2
-        lms = {j: np.asarray(values.atPoint2(L(j))) for j in landmarks}
+            need = np.unique(np.concatenate(
+                [np.arange(max(walk.n_done - 1, 0), hi)] +
+                [self.m_pose[np.asarray(q[-self.cfg.init_window:])] for q in walk.queues.values()]))
+            for i in need:
+                p_ = est.atPose2(X(int(i)))
+                walk.poses[i] = (p_.x(), p_.y(), p_.theta())
+        for j in walk.landmarks:
+            walk.landmarks[j] = np.asarray(est.atPoint2(L(j)))
+
+    # -- 4. final smoothing ----------------------------------------------------------------
+    def _final_smoothing(self, walk: "_Walk") -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, float]:
+        """The iSAM2 estimate (``incremental``) or batch LM over everything from the walk's
+        estimate, with the command-delay profile, odometry / range calibration and EM rounds."""
+        c = self.cfg
+        if c.incremental and walk.inc is not None:
+            return walk.inc.graph, walk.inc.estimate(), walk.inc.error()
+        N = len(self.log.times)
+        values = walk.values if walk.inc is None else walk.inc.estimate()
+        active = np.sort(np.asarray(walk.active, int))
+        adaptive = c.noise == "mixture-adaptive"
+        scaled = adaptive and c.estimate_range_scale and c.sensor != "bearing"
+        cal = c.calibrate_odometry
+        if scaled:
+            values.insert(SCALE_KEY, gtsam.Point2(self.params.range_offset, self.params.range_scale))
+        if cal:
+            values.insert(ODO_KEY, gtsam.Point2(*self.params.odometry_scale))
+        if c.command_delays and "commands" in self.log.extra:
+            values, its = self._profile_command_delay(values, active, N, scaled, cal)
+            walk.iterations += its
+        for rnd in range(c.em_rounds if adaptive else 1):
+            values, error = self._batch(walk, values, active, scaled, cal)
+            walk.history.append({"round": rnd, "error": error, **self._param_dict()})
+            if not adaptive or self.em_step(values, active, N, fit_scale=not scaled) < c.em_tol:
+                break
+        if adaptive:  # re-solve with the last M-step's parameters
+            values, error = self._batch(walk, values, active, scaled, cal)
+        return self.build_graph(N, active, scaled, calibrated=cal), values, error
+
+    def _batch(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray, scaled: bool,
+               cal: bool) -> tuple[gtsam.Values, float]:
+        """One batch LM over the whole graph; the calibration variables read back into params."""
+        graph = self.build_graph(len(self.log.times), active, scaled, calibrated=cal)
+        r = optimize(graph, values, "lm", max_iterations=self.cfg.final_iterations)
+        walk.iterations += r.iterations
+        if cal:
+            self.params.odometry_scale = tuple(float(v) for v in r.values.atPoint2(ODO_KEY))
+        if scaled:
+            ab = r.values.atPoint2(SCALE_KEY)
+            self.params.range_offset, self.params.range_scale = float(ab[0]), float(ab[1])
+        return r.values, r.final_error
+
+    # -- 5. covariances and the result -------------------------------------------------------
+    def _marginals(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                   landmarks: dict) -> tuple[dict[int, np.ndarray], list[int]]:
+        """Marginal covariance of each landmark, and the landmarks the graph does not determine
+        (no usable covariance; slam.optimize.marginal_covariances)."""
+        if not (self.cfg.marginals and landmarks):
+            return {}, []
+        from slam.optimize import marginal_covariances
+        good, bad = marginal_covariances(graph, values, [L(j) for j in landmarks])
+        if bad:  # reported as LandmarkResult.undetermined (no covariance), estimate kept
+            print(f"warning: the graph does not determine {len(bad)} landmark(s) (no covariance)", file=sys.stderr)
+        return ({j: good[L(j)] for j in landmarks if L(j) in good},
+                sorted(j for j in landmarks if L(j) not in good))
+
+    def _result(self, walk: "_Walk", graph, values, error, covariances, timings, seconds) -> LandmarkResult:
+        N = len(self.log.times)
+        covs, undetermined = covariances
         return LandmarkResult(
-            times=log.times.copy(), poses=_poses_of(values, N), landmarks=lms, covariances=covs,
-            noise=replace(self.params), iterations=iterations, final_error=float(final_error),
-            seconds=time.perf_counter() - t_start, timings=timings, factors=graph.size(),
-            uninitialised=sorted(queues), history=history, undetermined=undetermined)
+            times=self.log.times.copy(), poses=_poses_of(values, N),
+            landmarks={j: np.asarray(values.atPoint2(L(j))) for j in walk.landmarks}, covariances=covs,
+            noise=replace(self.params), iterations=walk.iterations, final_error=float(error),
+            seconds=seconds, timings=timings, factors=graph.size(), uninitialised=sorted(walk.queues),
+            history=walk.history, undetermined=undetermined)
 
     def _profile_command_delay(self, values, active, N, scaled, cal):
         """Maximum likelihood over the execution delay of velocity commands: re-integrate the
@@ -630,7 +675,7 @@ class LandmarkSLAM:
         if c.sensor in ("bearing", "range-bearing") and c.em_sigmas:
             p.bearing_sigma = float(max(np.sqrt(np.sum(g * E[k] ** 2) / g.sum()), 1e-4))
         if c.adapt_odometry and N > 1:
-            rel = _relative(P[:-1], P[1:])
+            rel = relative_pose(P[:-1], P[1:])
             err = rel - self.odometry()
             err[:, 2] = wrap_angle(err[:, 2])
             w2 = np.mean((err / self.odometry_sigmas()) ** 2, axis=0)
@@ -648,66 +693,31 @@ def _poses_of(values: gtsam.Values, n: int) -> np.ndarray:
     return out
 
 
-def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pose2 between(a_i, b_i) for arrays of poses (n, 3)."""
-    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
-    dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
-    return np.column_stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[:, 2] - a[:, 2])])
-
-
 def run_landmark_slam(log: LandmarkLog, config: LandmarkConfig | None = None) -> LandmarkResult:
     """The pipeline on a log: ``LandmarkSLAM(log, config).run()``."""
     return LandmarkSLAM(log, config).run()
 
 
-# ----------------------------------------------------------------------------- datasets, evaluation
-DATASETS = ("plaza1", "plaza2", "mrclam7", "victoria")
-
-
-def load_dataset(name: str | Path, robot: int = 1) -> LandmarkLog:
-    """A LandmarkLog by name (plaza1, plaza2: gtsam wheel; mrclam7, victoria: shared data / wheel)
-    or by path (a PlazaN_.mat / folder, an MR.CLAM folder, a victoria_park-style .txt)."""
-    s = str(name).lower()
-    if s in ("plaza1", "plaza2") or s.startswith("shared:plaza"):
-        from slam.datasets.plaza import load_plaza
-        return load_plaza(s)
-    if s == "mrclam7":
-        from slam.datasets.mrclam import load_mrclam
-        return load_mrclam(robot=robot)
-    if s == "victoria":
-        from slam.datasets.victoria import load_victoria
-        return load_victoria()
-    p = Path(name)
-    if not p.exists():
-        raise FileNotFoundError(f"dataset {name!r}: not one of {DATASETS} and no such file or folder")
-    if p.suffix == ".mat" or (p.is_dir() and any(p.glob("Plaza*_DR.txt"))):
-        from slam.datasets.plaza import load_plaza
-        return load_plaza(p)
-    if p.is_dir() and any(p.glob("Robot*_Odometry.dat*")):
-        from slam.datasets.mrclam import load_mrclam
-        return load_mrclam(p, robot=robot)
-    if p.is_file():
-        from slam.datasets.victoria import load_victoria
-        return load_victoria(p)
-    raise ValueError(f"dataset {name!r}: cannot tell its format (Plaza .mat/folder, MR.CLAM folder, victoria .txt)")
-
-
+# ----------------------------------------------------------------------------- defaults per kind of log
 def suggested_config(log: LandmarkLog, **overrides) -> LandmarkConfig:
-    """Per-dataset defaults (sensor noise as the data sheets / files give it); overrides win."""
+    """The defaults of the log's kind (slam.datasets.registry: plaza, mrclam, victoria), one set
+    for every log of that kind and every sensor; ``overrides`` (LandmarkConfig fields) win.
+
+    MR.CLAM: velocity-command odometry (rate per sqrt(s) (0.01, 0.005, 0.03); EM on the data at the
+    converged estimate agrees: benchmarks/outlier_stress.py), calibrated odometry scales and
+    command delay (profile likelihood), iSAM2 front end over chunks of 20 keyframes. Victoria:
+    the file's own sigmas. Plaza: the range scale is a variable (ranges read ~7 % long) and the
+    front end already uses the Gaussian-uniform mixture (Cauchy lets the long ranges bend the
+    early map)."""
+    kind = _kind_of(log)
     kw: dict = {}
-    if log.name.startswith("mrclam"):
+    if kind == "mrclam":
         kw.update(range_sigma=0.1, bearing_sigma=0.03, odometry_rate=(0.01, 0.005, 0.03), chunk=20, frontend="isam2",
                   estimate_range_scale=False, calibrate_odometry=True, command_delays=(0.0, 0.1, 0.2, 0.3),
                   init_min_obs=6, init_max_std=0.5, init_min_spread=0.2)
-        if overrides.get("sensor") == "range":
-            # range-only leans harder on the ranges and the (calibrated) heading: picked by a small
-            # sweep of these two hyper-parameters (scored against Vicon; nothing else uses it)
-            kw.update(range_sigma=0.05, odometry_rate=(0.01, 0.005, 0.02))
-    elif log.name.startswith("plaza"):
-        # ranges up to ~5 m long (7 % scale): the Gaussian-uniform front-end treats the worst as
-        # outliers until EM has fitted the scale; Cauchy lets them bend the early map
+    elif kind == "plaza":
         kw.update(frontend_noise="mixture")
-    elif log.name == "victoria":
+    elif kind == "victoria":
         kw.update(range_sigma=log.range_sigma or 0.6, bearing_sigma=log.bearing_sigma or 0.2,
                   odometry_rate=(1.0, 1.0, 1.0), estimate_range_scale=False,
                   frontend="isam2", chunk=100)
@@ -715,182 +725,9 @@ def suggested_config(log: LandmarkLog, **overrides) -> LandmarkConfig:
     return LandmarkConfig(**kw)
 
 
-def evaluate(log: LandmarkLog, res: LandmarkResult) -> dict:
-    """ATE raw / aligned, landmark RMSE raw / aligned (trajectory's transform) and mean errors;
-    None where the log has no ground truth. Also dead reckoning's ATE for reference."""
-    from slam.evaluate import ate, landmark_errors
-    out = {"ate_rmse_m": None, "ate_rmse_aligned_m": None, "landmark_rmse_m": None,
-           "landmark_rmse_aligned_m": None, "landmark_mean_error_m": None,
-           "landmark_mean_error_aligned_m": None, "dead_reckoning_ate_rmse_m": None,
-           "dead_reckoning_ate_rmse_aligned_m": None, "alignment_rotation_deg": None}
-    if log.gt_poses is None:
-        return out
-    a = ate(res.times, res.poses, log.gt_times, log.gt_poses)
-    d = ate(log.times, log.dead_reckoning(), log.gt_times, log.gt_poses)
-    out.update(ate_rmse_m=a.rmse_raw, ate_rmse_aligned_m=a.rmse_aligned,
-               dead_reckoning_ate_rmse_m=d.rmse_raw, dead_reckoning_ate_rmse_aligned_m=d.rmse_aligned,
-               alignment_rotation_deg=a.rotation_deg)
-    if log.gt_landmarks and res.landmarks and set(res.landmarks) & set(log.gt_landmarks):
-        le = landmark_errors(res.landmarks, log.gt_landmarks, a.R, a.t)
-        out.update(landmark_rmse_m=le.rmse_raw, landmark_rmse_aligned_m=le.rmse_aligned,
-                   landmark_mean_error_m=le.mean_raw, landmark_mean_error_aligned_m=le.mean_aligned)
-    out["_alignment"] = (a.R, a.t)
-    return out
-
-
-def plot_result(log: LandmarkLog, res: LandmarkResult, path: Path, title: str = "",
-                others: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> Path:
-    """PNG: estimate (aligned to ground truth when there is one), ground truth, dead reckoning and
-    ``others`` {name: (times, poses)} (each with its own alignment), landmarks with 3-sigma
-    covariance ellipses, surveyed landmarks."""
-    from slam.evaluate import apply_se2, ate
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Ellipse
-    ev = evaluate(log, res)
-    R, t = ev.get("_alignment", (np.eye(2), np.zeros(2)))
-    tr = lambda p: np.asarray(p).reshape(-1, 2) @ R.T + t  # noqa: E731
-    fig, ax = plt.subplots(figsize=(8, 8))
-    if log.gt_poses is not None:
-        ax.plot(log.gt_poses[:, 0], log.gt_poses[:, 1], "k-", lw=0.8, label="ground truth")
-    def own(times, poses):
-        if log.gt_poses is None:
-            return poses[:, :2]
-        a = ate(times, poses, log.gt_times, log.gt_poses)
-        return apply_se2(a.R, a.t, poses[:, :2])
-    ax.plot(*own(log.times, log.dead_reckoning()).T, "-", color="0.7", lw=0.6, label="dead reckoning")
-    for name, (tt, pp) in (others or {}).items():
-        ax.plot(*own(tt, pp).T, "-", lw=0.7, label=name)
-    ax.plot(*tr(res.poses[:, :2]).T, "b-", lw=0.8, label="estimate (ours)")
-    if log.gt_landmarks:
-        g = np.array(list(log.gt_landmarks.values()))
-        ax.plot(g[:, 0], g[:, 1], "k^", ms=8, mfc="none", label="landmarks (truth)")
-    for j, p in res.landmarks.items():
-        q = tr(p)[0]
-        ax.plot(*q, "r+", ms=8)
-        C = res.covariances.get(j)
-        if C is not None and np.all(np.isfinite(C)):
-            C = R @ C @ R.T
-            w, V = np.linalg.eigh(C)
-            ang = np.degrees(np.arctan2(V[1, 1], V[0, 1]))
-            ax.add_patch(Ellipse(q, 6 * np.sqrt(max(w[1], 0)), 6 * np.sqrt(max(w[0], 0)), angle=ang,
-                                 fill=False, color="r", lw=0.8))
-    ax.plot([], [], "r+", label="landmarks (ours, 3-sigma ellipses)")
-    ax.set_aspect("equal")
-    ax.legend(loc="best", fontsize=8)
-    sub = ""
-    if ev["ate_rmse_aligned_m"] is not None:
-        sub = f"ATE {ev['ate_rmse_m']:.2f} / {ev['ate_rmse_aligned_m']:.2f} m (raw / aligned)"
-    ax.set_title(f"{title or log.name}\n{sub}", fontsize=10)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
-
-
-# ----------------------------------------------------------------------------- gtsam's own practice
-def gtsam_plaza_practice(log: LandmarkLog, seed: int = 0, sigma_r: float = 100.0, tukey: float = 15.0,
-                         batch: bool = False) -> tuple[np.ndarray, np.ndarray, dict[int, np.ndarray], float]:
-    """gtsam's RangeISAMExample_plaza2 practice on a Plaza log: one pose per DR row, each range on the
-    first pose whose time >= the range time, RangeFactor sigma 100 m in Tukey(15), odometry sigmas
-    (0.05, 0.01, 0.1), prior (1, 1, pi) on the start pose, landmarks started at N(0, 100^2) with a
-    loose (1000 m) prior, LM on the first 150 ranges, then iSAM2 every 25 ranges.
-    ``batch``: the same graph and start solved by one LM over everything (used where iSAM2 stops on
-    an indeterminate system, as on Plaza 1 when a beacon is first heard after the initial batch).
-    Returns (times, poses, landmarks, seconds)."""
-    t0 = time.perf_counter()
-    dr_t, dr = log.extra["dr_times"], log.extra["dr_steps"]
-    r_t = log.times[log.meas_pose]
-    order = np.argsort(r_t, kind="stable")
-    r_t, r_id, r_z = r_t[order], log.meas_landmark[order], log.meas_range[order]
-    rng = np.random.default_rng(seed)
-    NM = gtsam.noiseModel
-    prior = NM.Diagonal.Sigmas(np.array([1.0, 1.0, np.pi]))
-    odo = NM.Diagonal.Sigmas(np.array([0.05, 0.01, 0.1]))
-    rnoise = NM.Robust.Create(NM.mEstimator.Tukey.Create(tukey), NM.Isotropic.Sigma(1, sigma_r))
-    loose = NM.Isotropic.Sigma(2, 1000.0)
-    isam = gtsam.ISAM2()
-    pose0 = gtsam.Pose2(*log.start)
-    new_f = gtsam.NonlinearFactorGraph()
-    new_f.add(gtsam.PriorFactorPose2(0, pose0, prior))
-    init = gtsam.Values()
-    init.insert(0, pose0)
-    seen: set[int] = set()
-    last = pose0
-    k, count, started = 0, 0, False
-    K = len(r_t)
-    for i, (t, (d, dh)) in enumerate(zip(dr_t, dr), 1):
-        od = gtsam.Pose2(d, 0.0, dh)
-        new_f.add(gtsam.BetweenFactorPose2(i - 1, i, od, odo))
-        last = last.compose(od)
-        init.insert(i, last)
-        while k < K and t >= r_t[k]:
-            j = int(r_id[k])
-            new_f.add(gtsam.RangeFactor2D(i, L(j), float(r_z[k]), rnoise))
-            if j not in seen:
-                init.insert(L(j), gtsam.Point2(*rng.normal(0.0, 100.0, 2)))
-                new_f.add(gtsam.PriorFactorPoint2(L(j), gtsam.Point2(0, 0), loose))
-                seen.add(j)
-            k += 1
-            count += 1
-        if not batch and k > 150 and count > 25:
-            if not started:
-                init = gtsam.LevenbergMarquardtOptimizer(new_f, init).optimize()
-                started = True
-            isam.update(new_f, init)
-            last = isam.calculateEstimate().atPose2(i)
-            new_f = gtsam.NonlinearFactorGraph()
-            init = gtsam.Values()
-            count = 0
-    if batch:
-        est = gtsam.LevenbergMarquardtOptimizer(new_f, init).optimize()
-    else:
-        if new_f.size():
-            isam.update(new_f, init)
-        est = isam.calculateEstimate()
-    n = len(dr) + 1
-    poses = np.array([[est.atPose2(i).x(), est.atPose2(i).y(), est.atPose2(i).theta()] for i in range(n)])
-    times = np.concatenate([[log.times[0]], dr_t])
-    lms = {j: np.asarray(est.atPoint2(L(j))) for j in seen}
-    return times, poses, lms, time.perf_counter() - t0
-
-
-def _row(name: str, ev: dict, seconds: float) -> str:
-    f = lambda v: "  n/a" if v is None else f"{v:5.2f}"  # noqa: E731
-    return (f"{name:<47} {f(ev['ate_rmse_m'])} / {f(ev['ate_rmse_aligned_m'])}   "
-            f"{f(ev['landmark_rmse_m'])} / {f(ev['landmark_rmse_aligned_m'])}   "
-            f"{f(ev['landmark_mean_error_aligned_m'])}   {seconds:6.1f}")
-
-
-def demo(out: Path) -> None:
-    """Plaza 2 range-only SLAM from the gtsam wheel: ours vs gtsam's example practice (table + PNG)."""
-    from slam.evaluate import ate, landmark_errors
-    log = load_dataset("plaza2")
-    print(f"Plaza 2 ({log.extra['source']}): {log.extra['dr_rows']} odometry rows, "
-          f"{len(log.meas_pose)} ranges to {len(log.landmark_ids)} beacons; ground truth: GPS path + surveyed beacons")
-    res = run_landmark_slam(log, suggested_config(log, sensor="range", noise="mixture-adaptive"))
-    ev = evaluate(log, res)
-    gt_t, gt_p, gt_l, gt_s = gtsam_plaza_practice(log)
-    a = ate(gt_t, gt_p, log.gt_times, log.gt_poses)
-    le = landmark_errors(gt_l, log.gt_landmarks, a.R, a.t)
-    ev_g = dict(ev, ate_rmse_m=a.rmse_raw, ate_rmse_aligned_m=a.rmse_aligned, landmark_rmse_m=le.rmse_raw,
-                landmark_rmse_aligned_m=le.rmse_aligned, landmark_mean_error_aligned_m=le.mean_aligned)
-    ev_dr = {k: None for k in ev}
-    ev_dr.update(ate_rmse_m=ev["dead_reckoning_ate_rmse_m"], ate_rmse_aligned_m=ev["dead_reckoning_ate_rmse_aligned_m"])
-    print(f"{'method':<47} {'path RMSE m':>13}   {'beacon RMSE m':>13}   {'mean':>5}   {'s':>6}")
-    print(f"{'':<47} {'raw / aligned':>13}   {'raw / aligned':>13}   {'align':>5}")
-    print(_row("dead reckoning (odometry only)", ev_dr, 0.0))
-    print(_row("gtsam example (sigma 100 m, Tukey 15, random)", ev_g, gt_s))
-    print(_row("ours (trilateration init, EM mixture + scale)", ev, res.seconds))
-    p = res.noise
-    print(f"EM-fitted range model: z = {p.range_offset:+.3f} m + {p.range_scale:.4f} * d, sigma "
-          f"{p.range_sigma:.3f} m, inlier weight {p.inlier_weight:.3f}  (README: a=0.01, b=1.070, std 0.56)")
-    ok = lambda b: "met" if b else "MISSED"  # noqa: E731
-    print(f"targets: aligned path <= 0.40 m {ok(ev['ate_rmse_aligned_m'] <= 0.4)}, mean beacon error <= 0.30 m "
-          f"{ok(ev['landmark_mean_error_aligned_m'] <= 0.3)}, raw path below dead reckoning "
-          f"{ok(ev['ate_rmse_m'] < ev['dead_reckoning_ate_rmse_m'])}")
-    png = plot_result(log, res, Path(out) / "plaza2.png", "Plaza 2 range-only: ours vs gtsam example",
-                      others={"gtsam example": (gt_t, gt_p)})
-    print(f"wrote {png}")
+def _kind_of(log: LandmarkLog) -> str:
+    """plaza | mrclam | victoria | other, from the log's name (set by its reader)."""
+    for kind in ("plaza", "mrclam", "victoria"):
+        if log.name.startswith(kind):
+            return kind
+    return "other"

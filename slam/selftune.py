@@ -38,6 +38,7 @@ from typing import Callable
 import gtsam
 import numpy as np
 
+from factors.noise import SigmaPrior
 from slam.optimize import OptimizeResult, optimize
 
 
@@ -100,10 +101,98 @@ def _loglik(graph, groups, values, noises, rs) -> float:
     return lp - other
 
 
+def residual_variances(graph: gtsam.NonlinearFactorGraph, groups: list[list[int]], values: gtsam.Values,
+                       samples: int = 32, seed: int = 0) -> list[np.ndarray] | None:
+    """Var(h_i(x)) = J_i Sigma J_i^T for each factor of each group, (n, dim) per group: the part
+    of E[r_i^2] that the estimate's own uncertainty adds. Sigma = H^-1, H = A^T A of the graph
+    linearised at ``values`` (gtsam's whitened sparse Jacobian A); estimated from ``samples``
+    draws dx = H^-1 A^T e, e ~ N(0, I) (so Cov dx = H^-1, pose-landmark cross-covariances kept,
+    no marginal formed), seeded; J_i is the unwhitened Jacobian. None when H is singular."""
+    from scipy import sparse
+    from scipy.sparse.linalg import splu
+
+    lin = graph.linearize(values)
+    ij = lin.sparseJacobian_()
+    keys = sorted(lin.keys())                       # sparseJacobian_'s column order: sorted keys
+    zero = values.zeroVectors()
+    dims = {k: int(zero.at(k).size) for k in keys}
+    offset, col = {}, 0
+    for k in keys:
+        offset[k] = col
+        col += dims[k]
+    rows = int(ij[0].max()) if ij.shape[1] else 0
+    A = sparse.csc_matrix((ij[2], (ij[0].astype(int) - 1, ij[1].astype(int) - 1)), shape=(rows, col + 1))[:, :col]
+    H = (A.T @ A).tocsc()
+    try:
+        lu = splu(H)
+    except RuntimeError:
+        return None
+    rng = np.random.default_rng(int(seed))
+    dx = lu.solve(np.asarray(A.T @ rng.standard_normal((rows, int(samples)))))   # (col, samples)
+    if not np.isfinite(dx).all():
+        return None
+    units: dict[int, object] = {}
+    out = []
+    for idx in groups:
+        res = []
+        for i in idx:
+            f = graph.at(i)
+            d = int(f.dim())
+            unit = units.setdefault(d, gtsam.noiseModel.Unit.Create(d))
+            try:
+                lf = f.cloneWithNewNoiseModel(unit).linearize(values)
+            except RuntimeError:  # CustomFactors cannot be cloned by gtsam: no correction
+                return None
+            J, _ = lf.jacobian()
+            cols = np.concatenate([np.arange(offset[k], offset[k] + dims[k]) for k in lf.keys()])
+            res.append(np.mean((J @ dx[cols]) ** 2, axis=1))
+        out.append(np.array(res))
+    return out
+
+
+def spread(r: np.ndarray) -> np.ndarray:
+    """Robust per-dimension spread of residuals (n, dim): 1.4826 x the median absolute value
+    (the Gaussian sigma that median implies; outliers move it little)."""
+    r = np.asarray(r, dtype=float).reshape(len(r), -1)
+    return np.maximum(1.4826 * np.median(np.abs(r), axis=0), 1e-12)
+
+
+def wide_start(noise, r: np.ndarray):
+    """The graduated start: the inlier component as wide as the residuals at the initial
+    estimate (never narrower than the model given), half of the readings inliers."""
+    s = np.maximum(spread(r), noise.sigma)
+    w = noise.weights * (0.5 / noise.weights.sum()) if noise.outlier_density > 0 else noise.weights
+    return noise._replace(s, noise.scales, w)
+
+
+def refit(noise, r: np.ndarray, prior=None, max_iter: int = 100, variance=None):
+    """The M-step of one round: EM on the residuals r from two starts, the current model and
+    ``wide_start`` at the spread of r (a wide Gaussian that explains every residual is a fixed
+    point EM leaves only slowly); the fit of higher (MAP) log-likelihood wins. ``variance``:
+    the residuals' variance from the estimate's uncertainty (``residual_variances``)."""
+    kw = dict(max_iter=max_iter, prior=prior, variance=variance)
+    fits = [noise.fit(r, **kw),
+            wide_start(noise._replace(np.full(noise.dim, 1e-12), noise.scales, noise.weights), r).fit(r, **kw)]
+    rr = r if noise.dim > 1 else r[:, 0]
+    score = [float(np.sum(f.logpdf(rr))) + (prior.log_density(f.sigma) if prior is not None else 0.0)
+             for f in fits]
+    return fits[int(np.argmax(score))]
+
+
 def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
              method: str = "lm", max_rounds: int = 10, tol: float = 1e-4, em_max_iter: int = 100,
+             graduated: bool = True, prior_nu: float = 2.0, posterior_variance: bool = True,
              progress: bool = False, verbose: bool = False, **optimize_kwargs) -> SelfTuneResult:
-    """Alternate optimisation and EM refits of ``noise`` (see module docstring)."""
+    """Alternate optimisation and EM refits of ``noise`` (see module docstring).
+
+    ``graduated`` (default): before the first solve each mixture is replaced by ``wide_start``
+    on the residuals at ``initial``, so a start far from the optimum (dead reckoning) sits inside
+    the inlier basin; EM then narrows it round by round as the estimate improves. ``prior_nu``:
+    MAP-EM with a weak conjugate prior (factors.noise.SigmaPrior, ``prior_nu`` pseudo-residuals
+    at the starting sigma) against variance collapse; 0 = plain ML EM. ``posterior_variance``
+    (default): the M-step takes E[r^2] = r^2 + J Sigma J^T (``residual_variances``), EM with
+    the estimate as a latent variable (Laplace); without it an estimate that bends to fit the
+    readings (one bearing per pose, a free heading) drives sigma to 0."""
     if int(max_rounds) < 1:
         raise ValueError(f"max_rounds: must be >= 1, got {max_rounds}")
     if not math.isfinite(tol) or tol < 0:
@@ -151,6 +240,10 @@ def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
 
     cur = noises0
     g, groups_ = build(cur)
+    if graduated:
+        cur = [wide_start(nz, residuals(g, idx, initial)) for nz, idx in zip(cur, groups_)]
+        g, groups_ = build(cur)
+    priors = [SigmaPrior(nz.sigma, prior_nu) if prior_nu > 0 else None for nz in cur]
     res = optimize(g, initial, method, **optimize_kwargs)
     values = res.values
     rs = [residuals(g, idx, values) for idx in groups_]
@@ -163,7 +256,9 @@ def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
     rounds = 0
     for _ in range(int(max_rounds)):
         rounds += 1
-        new = [nz.fit(r, max_iter=em_max_iter) for nz, r in zip(cur, rs)]
+        var = residual_variances(g, groups_, values) if posterior_variance else None
+        new = [refit(nz, r, pr, em_max_iter, None if var is None else v)
+               for nz, r, pr, v in zip(cur, rs, priors, var or [None] * len(cur))]
         g, groups_ = build(new)
         res = optimize(g, values, method, **optimize_kwargs)
         rs = [residuals(g, idx, res.values) for idx in groups_]

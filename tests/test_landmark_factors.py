@@ -394,7 +394,8 @@ def test_selftune_recovers_mixture_and_improves_estimate():
     wrong = noise.GaussianUniform([3 * sb, 3 * sr], 0.5, u)
     g = _graph(poses, meas, odos, odo, wrong)
     fixed = optimize(g, init, "lm")
-    st = selftune(g, init, wrong, max_rounds=8)
+    # a start inside the basin (3 x sigma): plain EM (the graduated default: tests/test_selftune.py)
+    st = selftune(g, init, wrong, max_rounds=8, graduated=False)
     h = st.loglik_history
     assert all(b >= a - 1e-6 * abs(a) for a, b in zip(h, h[1:])), h
     assert st.converged and st.rounds <= 8
@@ -438,7 +439,8 @@ def test_selftune_groups_split_bearing_and_range():
         g.add(lm.bearing_factor_2d(X(i), L(j), z[1], nb))
         ir.append(g.size())
         g.add(lm.range_factor_2d(X(i), L(j), z[0], nr))
-    st = selftune(g, init, [nb, nr], [ib, ir], max_rounds=10)
+    # a start inside the basin (5 x sigma): plain EM (the graduated default: tests/test_selftune.py)
+    st = selftune(g, init, [nb, nr], [ib, ir], max_rounds=10, graduated=False)
     fb, fr = st.noise
     h = st.loglik_history
     assert all(b >= a - 1e-6 * abs(a) for a, b in zip(h, h[1:])), h

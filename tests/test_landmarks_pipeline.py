@@ -8,7 +8,8 @@ import pytest
 from slam.datasets.landmark_log import LandmarkLog
 from slam.datasets.simulated import landmark_world, loop_trajectory, relative_pose, wrap_angle
 from slam.evaluate import ate, landmark_errors
-from slam.landmarks import LandmarkConfig, evaluate, run_landmark_slam, suggested_config
+from slam.landmark_report import evaluate
+from slam.landmarks import LandmarkConfig, run_landmark_slam, suggested_config
 
 
 def _world_log(seed=0, sigma_r=0.0, sigma_b=0.0, odo_sigma=(0.0, 0.0, 0.0), scale=1.0, offset=0.0,
@@ -135,7 +136,7 @@ def test_cli_on_a_victoria_style_file(tmp_path, capsys):
 def test_plaza2_range_only_meets_targets():
     """Real data (gtsam wheel, no download): Plaza 2 range-only, aligned path <= 0.4 m, mean beacon
     error <= 0.3 m, raw path error below dead reckoning's."""
-    from slam.landmarks import load_dataset
+    from slam.datasets.registry import load_dataset
     log = load_dataset("plaza2")
     res = run_landmark_slam(log, suggested_config(log, sensor="range", noise="mixture-adaptive", marginals=False))
     ev = evaluate(log, res)

@@ -80,7 +80,7 @@ def test_bad_trajectory_input_is_an_error(tmp_path):
 
 def test_landmarks_cli_tum_trajectory_keeps_mrclam_stamps(tmp_path, capsys):
     """MR.CLAM stamps are Unix seconds: every pose keeps its own stamp (was 90 for 2570)."""
-    from slam.landmarks import load_dataset
+    from slam.datasets.registry import load_dataset
 
     traj = tmp_path / "mrclam.tum"
     assert main(["landmarks", "--dataset", "mrclam7", "--no-progress", "--json", "--trajectory", str(traj)]) == 0

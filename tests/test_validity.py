@@ -223,12 +223,13 @@ def test_mrclam_odometry_cut_to_30_rows_is_an_error(shared_data, tmp_path, capsy
 
 
 def test_victoria_range_only_fails_before_the_run(monkeypatch, capsys):
+    import slam.datasets.registry
     import slam.landmarks
 
     def boom(*a, **k):
         raise AssertionError("ran")
     monkeypatch.setattr(slam.landmarks, "run_landmark_slam", boom)
-    monkeypatch.setattr(slam.landmarks, "load_dataset", boom)
+    monkeypatch.setattr(slam.datasets.registry, "load_dataset", boom)
     for sensor in ("range", "bearing"):
         assert main(["landmarks", "--dataset", "victoria", "--sensor", sensor]) == 2
         _one_error_line(capsys, f"--sensor {sensor}", "range-bearing")

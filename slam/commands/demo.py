@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 SECTIONS: list[tuple[str, str]] = [
-    ("Plaza 2 range-only SLAM from the gtsam wheel: ours vs gtsam's example practice", "slam.landmarks:demo"),
+    ("Plaza 2 range-only SLAM from the gtsam wheel: ours vs gtsam's example practice", "slam.landmark_demo:demo"),
     ("Beam model: EM recovers the mixture parameters of a simulated laser", "slam.demos:beam_em"),
     ("Occupancy grid mapping + likelihood field of a simulated room (map_server PGM/YAML)", "slam.grid_demo:occupancy_demo"),
     ("Laser SLAM in a simulated room", "slam.demos:laser_slam"),

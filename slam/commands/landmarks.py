@@ -32,7 +32,9 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from slam.landmarks import evaluate, load_dataset, plot_result, run_landmark_slam, suggested_config
+    from slam.datasets.registry import load_dataset
+    from slam.landmark_report import evaluate, plot_result
+    from slam.landmarks import run_landmark_slam, suggested_config
     check_landmark_args(args)
     check_outputs(args, plot="--plot", landmarks="--landmarks")
     log = load_dataset(args.dataset, robot=args.robot or 1)

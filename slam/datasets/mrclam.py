@@ -23,6 +23,7 @@ import numpy as np
 
 from slam.datasets import data_root
 from slam.datasets.landmark_log import LandmarkLog, ParseError, compose_chain, read_numeric_table
+from slam.se2 import relative_pose
 
 __all__ = ["load_mrclam", "integrate_unicycle", "default_folder"]
 
@@ -58,13 +59,6 @@ def integrate_unicycle(cmd_t: np.ndarray, v: np.ndarray, w: np.ndarray, times: n
     path = compose_chain(start, np.column_stack([dxl, dyl, a]))
     idx = np.searchsorted(grid, times)
     return path[idx]
-
-
-def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
-    dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
-    dth = (b[:, 2] - a[:, 2] + np.pi) % (2 * np.pi) - np.pi
-    return np.column_stack([c * dx + s * dy, -s * dx + c * dy, dth])
 
 
 def load_mrclam(folder: str | Path | None = None, robot: int = 1, max_gap: float = 0.5,
@@ -112,7 +106,7 @@ def load_mrclam(folder: str | Path | None = None, robot: int = 1, max_gap: float
                       (np.interp(t0, gt[:, 0], th_u) + np.pi) % (2 * np.pi) - np.pi])
     path = integrate_unicycle(odo[:, 0] + command_delay, command_scale[0] * odo[:, 1],
                               command_scale[1] * odo[:, 2], times, start)
-    deltas = _relative(path[:-1], path[1:])
+    deltas = relative_pose(path[:-1], path[1:])
     kf = np.searchsorted(times, m[:, 0])
     return LandmarkLog(
         name=f"mrclam7-robot{robot}" if folder.name.endswith("7") else f"mrclam-robot{robot}",
@@ -137,11 +131,11 @@ def calibrate_commands(log: LandmarkLog, times: np.ndarray, poses: np.ndarray,
     j = np.minimum(np.searchsorted(times, times + window), len(times) - 1)
     keep = j > np.arange(len(times))
     i, j = np.flatnonzero(keep), j[keep]
-    rel = _relative(poses[i], poses[j])
+    rel = relative_pose(poses[i], poses[j])
     best = None
     for d in delays:
         P = integrate_unicycle(odo[:, 0] + d, odo[:, 1], odo[:, 2], times)
-        o = _relative(P[i], P[j])
+        o = relative_pose(P[i], P[j])
         kv = float(np.sum(rel[:, 0] * o[:, 0]) / max(np.sum(o[:, 0] ** 2), 1e-300))
         kw = float(np.sum(rel[:, 2] * o[:, 2]) / max(np.sum(o[:, 2] ** 2), 1e-300))
         cost = float(np.sum((rel[:, 2] - kw * o[:, 2]) ** 2))
@@ -156,4 +150,4 @@ def command_odometry(log: LandmarkLog, delay: float) -> np.ndarray:
     odo = log.extra["commands"]
     kv, kw = log.extra["command_scale"]
     path = integrate_unicycle(odo[:, 0] + delay, kv * odo[:, 1], kw * odo[:, 2], log.times, log.start)
-    return _relative(path[:-1], path[1:])
+    return relative_pose(path[:-1], path[1:])
