@@ -7,6 +7,9 @@ sonar ring alone, against one beam model for every incidence angle (the peer).
 World, ring and readings: ``slam.datasets.simulated_sonar`` (16 sonars, 25 deg cones, 6 m, a
 12 x 9 m room world at 0.1 m; readings drawn from its per-incidence beam model).
 
+0. The cone caster: ``cast_cones`` (exact) against fans of rays across the cone
+   (``cast_rays``, the min over the fan; 1 deg and 0.1 deg spacing) on the same cones (the
+   ring at 500 poses around the loop): cones per second and the fans' range error.
 1. EM: ``--sweeps`` sweeps at every pose of ``--laps`` laps (training), fitted per incidence
    group (``IncidenceBeamModel.fit``) and, as the peer, one ``BeamMixture.fit`` for all
    readings. Table: truth, fit and relative error per group and parameter; held-out
@@ -46,6 +49,41 @@ class OneModel:
     @staticmethod
     def make(model: BeamMixture) -> IncidenceBeamModel:
         return IncidenceBeamModel((0.0, np.pi / 2), (model,))
+
+
+# ------------------------------------------------------------------------------ cones
+def cone_part(sim, n_poses: int = 500, seed: int = 0):
+    from factors.raycast import cast_cones, cast_rays
+    rng = np.random.default_rng(seed)
+    ring = sim.ring
+    P = sim.poses[rng.integers(len(sim.poses), size=n_poses)] + rng.normal(0, [0.1, 0.1, 0.2], (n_poses, 3))
+    c, s = np.cos(P[:, 2:3]), np.sin(P[:, 2:3])
+    x = P[:, 0:1] + c * ring.offsets[:, 0] - s * ring.offsets[:, 1]
+    y = P[:, 1:2] + s * ring.offsets[:, 0] + c * ring.offsets[:, 1]
+    th = P[:, 2:3] + ring.angles
+    n = x.size
+
+    def timed(fn):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        return out, time.perf_counter() - t0, time.process_time() - c0
+
+    exact, w0, c0 = timed(lambda: cast_cones(sim.grid, x, y, th, ring.opening, ring.range_max))
+    print(f"\n## Cone caster: {n} cones ({n_poses} poses x {x.shape[1]} sonars, "
+          f"{np.degrees(ring.opening):g} deg, {ring.range_max:g} m)\n")
+    print("| method | wall | CPU | cones / s (CPU) | CPU vs exact | max range error | cones off by > 1 cm |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    print(f"| cast_cones (exact) | {w0:.3f} s | {c0:.3f} s | {n / c0:.0f} | 1.00x | 0 | 0 |")
+    for step_deg in (1.0, 0.1):
+        k = int(round(np.degrees(ring.opening) / step_deg)) + 1
+        u = np.linspace(-0.5, 0.5, k) * ring.opening
+        fan, w, cpu = timed(lambda: cast_rays(sim.grid, x[..., None], y[..., None], th[..., None] + u,
+                                              ring.range_max).min(axis=-1))
+        err = fan - exact
+        print(f"| fan of {k} rays ({step_deg:g} deg) | {w:.3f} s | {cpu:.3f} s | {n / cpu:.0f} | "
+              f"{cpu / c0:.2f}x | {err.max():.4f} m | {np.mean(err > 0.01) * 100:.2f} % |")
+        if err.min() < -1e-9:
+            print(f"   (a fan ray read {-err.min():.2e} m short of the exact cone range: a bug)")
 
 
 # ------------------------------------------------------------------------------ EM
@@ -107,7 +145,7 @@ def track(model: SonarRingModel, start, odometry, ranges, angles, n: int, seed: 
     sample motion model adds the simulator's odometry noise (ODOMETRY_SIGMA, the noise
     ``simulate_sonar`` draws) to each particle's odometry increment; importance weights from
     ``model.loglik``; low-variance resampling when the effective sample size drops below n/2.
-    Returns the weighted-mean poses (T, 3) and seconds per update."""
+    Returns the weighted-mean poses (T, 3) and (wall, CPU) seconds per update."""
     rng = np.random.default_rng(seed)
     sig = np.asarray(ODOMETRY_SIGMA)
     p = np.tile(np.asarray(start, float), (n, 1))
@@ -117,7 +155,7 @@ def track(model: SonarRingModel, start, odometry, ranges, angles, n: int, seed: 
     if progress:
         from tqdm import tqdm
         it = tqdm(it, desc="mcl", unit="sweep", leave=False, file=sys.stderr)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for t in it:
         # 1. sample the motion model
         p = compose(p, odometry[t] + rng.normal(size=(n, 3)) * sig)
@@ -134,8 +172,8 @@ def track(model: SonarRingModel, start, odometry, ranges, angles, n: int, seed: 
             logw = np.zeros(n)
         else:
             logw = np.log(w)
-    per = (time.perf_counter() - t0) / max(len(odometry), 1)
-    return np.array(est), per
+    k = max(len(odometry), 1)
+    return np.array(est), ((time.perf_counter() - t0) / k, (time.process_time() - c0) / k)
 
 
 def _errors(est, truth):
@@ -156,17 +194,17 @@ def mcl_part(seeds, laps: float, n: int, ours: IncidenceBeamModel, peer: Inciden
             rows.append((seed, name, *_errors(est, run.poses), per))
             results[name] = est
         dr = dead_reckoning(run.poses[0], run.odometry)
-        rows.append((seed, "dead reckoning", *_errors(dr, run.poses), float("nan")))
+        rows.append((seed, "dead reckoning", *_errors(dr, run.poses), None))
         results["dead reckoning"] = dr
         if first is None:
             first = (run, results)
     print(f"\n## MCL with the sonar ring alone: {len(first[0].poses)} sweeps per run ({laps:g} "
           f"lap(s), 16 sonars), {n} particles, known start, seeds {list(seeds)}\n")
-    print("| seed | likelihood | position RMSE | max error | sweeps > 0.5 m off | time / update | RMSE vs ours |")
+    print("| seed | likelihood | position RMSE | max error | sweeps > 0.5 m off | wall / CPU per update | RMSE vs ours |")
     print("|---:|---|---:|---:|---:|---:|---:|")
     for k, (seed, name, rmse, mx, lost, per) in enumerate(rows):
         base = rows[k - k % 3][2]
-        t = f"{1e3 * per:.0f} ms" if np.isfinite(per) else ""
+        t = f"{1e3 * per[0]:.0f} / {1e3 * per[1]:.0f} ms" if per else ""
         print(f"| {seed} | {name} | {rmse:.3f} m | {mx:.3f} m | {100 * lost:.1f} % | {t} | {rmse / base:.2f}x |")
     for j, name in enumerate(("per-incidence model (ours)", "one beam model (peer)", "dead reckoning")):
         r = np.array([row[2:5] for row in rows[j::3]])
@@ -240,6 +278,7 @@ def main(argv=None) -> int:
             return 2
     print(f"load average at start: {os.getloadavg()[0]:.1f} (2 shared cores)")
     sim = simulate_sonar(a.seed, laps=a.laps)
+    cone_part(sim, seed=a.seed)
     fitted, peer, data = em_part(sim, a.sweeps, a.seed)
     seeds = range(a.seed + 1, a.seed + 1 + a.mcl_seeds)
     run, results = mcl_part(seeds, a.mcl_laps, a.particles, fitted, peer)
