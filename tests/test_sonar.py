@@ -36,6 +36,8 @@ def test_groups_and_per_group_density():
         IncidenceBeamModel(m.edges, m.models[:2])
     with pytest.raises(ValueError, match="z: negative"):
         m.logpdf(-1.0, 1.0, 0.1)
+    with pytest.raises(ValueError, match="no reading in group 1"):  # nothing oblique
+        IncidenceBeamModel.fit([1.0, 2.0], [1.0, 2.0], np.radians([5.0, 50.0]), m.edges, R)
 
 
 @pytest.mark.parametrize("z_exp", [0.0, 0.4, 2.5, 5.97, 6.0])
