@@ -17,10 +17,11 @@ of :class:`MCL`::
 
 The measurement model is any object with ``loglik(poses (N, 3), ranges (K,), angles (K,)) -> (N,)``
 (``factors.particles.LikelihoodFieldBatch`` / ``BeamModelBatch``, or the sonar ring model).
-Its noise parameters are learnt on the log itself by :func:`self_calibrate` (EM of
-``EndPointModel.fit`` / ``BeamMixture.fit`` at the poses of a first MCL pass over the first scans);
-the factor-graph alternative (fixed-lag smoother over odometry and scan-to-map factors, started
-from MCL once converged) is :mod:`slam.localize_graph`.
+MCL's laser parameters are Nav2 AMCL's defaults (the benchmark gives AMCL the same); the
+factor-graph alternative (fixed-lag smoother over odometry and scan-to-map factors, started from
+MCL once converged, :mod:`slam.localize_graph`) uses the end-point model learnt by EM on the log
+itself (:func:`calibrate`: ``EndPointModel.fit`` at the poses of an MCL pass over the first scans).
+The pipeline, :func:`localize`: model, calibrate, MCL or graph.
 """
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ import numpy as np
 from scipy.special import logsumexp, ndtri
 
 from factors.detection import wrap_angle
+from factors.fields import DistanceField
 from slam.se2 import relative_pose
 
 
@@ -67,9 +69,11 @@ class ParticleCount:
 class Recovery:
     """Augmented MCL (Thrun et al. table 8.3): random particles at the rate max(0, 1 - w_fast/w_slow);
     0 < alpha_slow << alpha_fast. Defaults: the values suggested by the ROS amcl documentation
-    (recovery_alpha_slow 0.001, recovery_alpha_fast 0.1). ``enabled=False`` is plain MCL."""
+    (recovery_alpha_slow 0.001, recovery_alpha_fast 0.1). Off by default (plain MCL, as Nav2's
+    defaults recovery_alpha_slow = recovery_alpha_fast = 0): on for global localization and the
+    kidnapped robot."""
 
-    enabled: bool = True
+    enabled: bool = False
     alpha_slow: float = 0.001
     alpha_fast: float = 0.1
 
@@ -482,10 +486,10 @@ class SensorConfig:
     """The measurement model: ``model`` "field" (likelihood field, table 6.3) or "beam" (table
     6.1, ray cast); ``beams`` per scan used (evenly subsampled to at most this; Nav2 AMCL's
     max_beams 60); tempering ``alpha``; field clamp ``max_dist`` (Nav2's
-    laser_likelihood_max_dist 2 m). The noise parameters start at Nav2 AMCL's defaults
+    laser_likelihood_max_dist 2 m). MCL's noise parameters are Nav2 AMCL's defaults
     (z_hit 0.5, z_short 0.05, z_max 0.05, z_rand 0.5, sigma_hit 0.2 m, lambda_short 0.1; weights
-    renormalised to sum to 1) and are then learnt by EM on the first ``calibration_scans``
-    scans of the log (:func:`calibrate`)."""
+    renormalised to sum to 1); EM on the first ``calibration_scans`` scans of the log
+    (:func:`calibrate`) learns the end-point model of the graph method's scan factors."""
 
     model: str = "field"
     beams: int = 60
@@ -512,6 +516,25 @@ class SensorConfig:
         return self
 
 
+def map_distance_field(grid, max_dist: float):
+    """The likelihood field of a map: outside obstacles the distance to the nearest occupied cell
+    (DistanceField's EDT), inside them the depth below their surface layer, EDT to the nearest
+    free cell minus one cell. The plain field is 0 everywhere inside an obstacle, so an end point
+    may sink into a wall at no cost: scans then slide toward the walls ahead of the robot (the
+    pose runs ahead by up to a wall's thickness). Occupied surface cells stay at 0, where a
+    map built from end points puts them."""
+    from scipy import ndimage
+    occ = np.asarray(grid.occupied(), bool)
+    res = float(grid.resolution)
+    if not occ.any():
+        return DistanceField(occ, res, grid.origin, max_dist=max_dist)
+    outside = ndimage.distance_transform_edt(~occ, sampling=res)
+    inside = np.maximum(ndimage.distance_transform_edt(occ, sampling=res) - res, 0.0) if (~occ).any() \
+        else np.full(occ.shape, max_dist)
+    d = np.minimum(np.where(occ, inside, outside), max_dist)
+    return DistanceField.from_distance(d, res, grid.origin, max_dist=max_dist)
+
+
 def subsample_for(n_beams: int, beams: int) -> int:
     """Every k-th beam so that at most ``beams`` of ``n_beams`` are used."""
     return max(1, int(np.ceil(n_beams / int(beams))))
@@ -526,8 +549,7 @@ def make_model(grid, cfg: SensorConfig, range_max: float, n_beams: int, field_=N
     from factors.particles import BeamModelBatch, LikelihoodFieldBatch
     sub = subsample_for(n_beams, cfg.beams)
     if cfg.model == "field":
-        f = field_ if field_ is not None else DistanceField(grid.occupied(), grid.resolution, grid.origin,
-                                                             max_dist=cfg.max_dist)
+        f = field_ if field_ is not None else map_distance_field(grid, cfg.max_dist)
         if params is None:
             w = cfg.z_hit + cfg.z_rand
             params = dict(sigma_hit=cfg.sigma_hit, z_hit=cfg.z_hit / w, z_rand=cfg.z_rand / w)
@@ -573,55 +595,94 @@ def fit_model(model, scans: list, poses: np.ndarray) -> dict:
 # ---------------------------------------------------------------------- the pipeline
 @dataclass
 class LocalizeConfig:
+    """``method`` "mcl" or "graph" (slam.localize_graph: fixed-lag smoother started from MCL);
+    the known start is N(start, diag(start_sigma^2)) (m, m, rad)."""
     sensor: SensorConfig = field(default_factory=SensorConfig)
     mcl: MCLConfig = field(default_factory=MCLConfig)
-    start_sigma: tuple = (0.1, 0.1, 0.05)   # known start: N(start, diag(sigma^2)) (m, m, rad)
+    method: str = "mcl"
+    graph: object = None                    # slam.localize_graph.GraphConfig (None: its defaults)
+    start_sigma: tuple = (0.1, 0.1, 0.05)
 
 
 @dataclass
 class Localization:
     result: LocalizationResult
     model: object
-    params: dict
     calibration: dict
 
 
 def localize(grid, scans: list, odometry: np.ndarray, config: LocalizeConfig | None = None, *,
              start=None, snapshots: tuple[int, ...] = ()) -> Localization:
-    """Localize a log in a given map: calibrate the measurement model by EM on a first MCL pass
-    over the first scans, then MCL over the whole log (known ``start`` pose, or global)."""
+    """Localize a log in a given map (an OccupancyGrid): the measurement model, its EM
+    calibration on the first scans, then MCL (or the fixed-lag smoother started from MCL) over
+    the whole log from a known ``start`` pose, or global (``start=None``)."""
     cfg = config or LocalizeConfig()
     cfg.sensor.check()
+    if cfg.method not in ("mcl", "graph"):
+        raise ValueError(f"method: expected 'mcl' or 'graph', got {cfg.method!r}")
     range_max = max(float(s.max_range) for s in scans)
     free = FreeSpace(grid.free(), grid.resolution, grid.origin)
     model = make_model(grid, cfg.sensor, range_max, scans[0].ranges.size)
-    params, calib = calibrate(model, free, scans, odometry, cfg, start)
-    model = make_model(grid, cfg.sensor, range_max, scans[0].ranges.size,
-                       field_=getattr(model, "field", None), params=params)
+    calib = calibrate(model, free, scans, odometry, cfg, start)
     start_cov = np.diag(np.square(cfg.start_sigma))
-    result = run_mcl(MCL(model, free, cfg.mcl), scans, odometry, start=start, start_cov=start_cov,
-                     snapshots=snapshots)
-    return Localization(result, model, params, calib)
+    mcl = MCL(model, free, cfg.mcl)
+    if cfg.method == "mcl":
+        result = run_mcl(mcl, scans, odometry, start=start, start_cov=start_cov, snapshots=snapshots)
+    else:
+        result = _run_graph(grid, model, mcl, calib, scans, odometry, cfg, start, start_cov, range_max,
+                            snapshots)
+    return Localization(result, model, calib)
+
+
+def _run_graph(grid, model, mcl, calib, scans, odometry, cfg, start, start_cov, range_max, snapshots):
+    from slam.localize_graph import GraphConfig, GraphLocalizer, run_graph
+    gc = cfg.graph or GraphConfig(progress=cfg.mcl.progress)
+    fld = model.field if hasattr(model, "field") else map_distance_field(grid, cfg.sensor.max_dist)
+    params = calib.get("params") or {"sigma_hit": cfg.sensor.sigma_hit,
+                                     "z_hit": cfg.sensor.z_hit / (cfg.sensor.z_hit + cfg.sensor.z_rand)}
+    loc = GraphLocalizer(fld, params["sigma_hit"], params["z_hit"], range_max, cfg.mcl.motion, gc,
+                         min_range=cfg.sensor.min_range)
+    times = np.array([float(s.stamp) for s in scans])
+    return run_graph(mcl, loc, scans, odometry, times, start=start, start_cov=start_cov, snapshots=snapshots)
+
+
+class _Grid:
+    """A GridView seen as an OccupancyGrid (occupied() as a method)."""
+    def __init__(self, g) -> None:
+        self.g, self.resolution, self.origin = g, g.resolution, g.origin
+
+    def occupied(self) -> np.ndarray:
+        return self.g.occupied
 
 
 def calibrate(model, free: FreeSpace, scans: list, odometry: np.ndarray, cfg: LocalizeConfig,
-              start) -> tuple[dict | None, dict]:
-    """EM of the noise parameters at the poses of an MCL pass (initial parameters) over the first
-    ``calibration_scans`` scans; only scans where that filter had converged are used."""
+              start) -> dict:
+    """EM of the likelihood field's end-point model (EndPointModel.fit) at the poses of an MCL
+    pass over the first ``calibration_scans`` scans (only those where that filter had converged):
+    the scan-to-map factors of the graph method use it. Returns {"scans", "params" or None}."""
+    from factors.fields import DistanceField, EndPointModel
+    from factors.particles import LikelihoodFieldBatch
     n = min(int(cfg.sensor.calibration_scans), len(scans))
     if n == 0:
-        return None, {"scans": 0}
+        return {"scans": 0, "params": None}
     mcl = MCL(model, free, cfg.mcl)
     res = run_mcl(mcl, scans[:n], odometry[:n], start=start,
                   start_cov=np.diag(np.square(cfg.start_sigma)), progress=False)
     ok = np.flatnonzero(res.converged)
     if ok.size < 10:
-        return None, {"scans": int(ok.size), "seconds": res.seconds}
-    params = fit_model(model, [scans[i] for i in ok], res.poses[ok])
-    return params, {"scans": int(ok.size), "seconds": res.seconds, **params}
+        return {"scans": int(ok.size), "params": None}
+    lf = model
+    if not isinstance(model, LikelihoodFieldBatch):
+        f = map_distance_field(_Grid(model.grid), cfg.sensor.max_dist)
+        lf = LikelihoodFieldBatch(f, EndPointModel(sigma_hit=cfg.sensor.sigma_hit, z_hit=0.5, z_rand=0.5,
+                                                   max_dist=cfg.sensor.max_dist,
+                                                   range_max=model.model.range_max),
+                                  subsample=model.subsample, min_range=cfg.sensor.min_range)
+    params = fit_model(lf, [scans[i] for i in ok], res.poses[ok])
+    return {"scans": int(ok.size), "seconds": res.seconds, "params": params}
 
 
 __all__ = ["MotionNoise", "ParticleCount", "Recovery", "MCLConfig", "MCL", "FreeSpace",
            "sample_motion_model_odometry", "low_variance_resample", "kld_bound", "kld_sample",
            "weighted_estimate", "cluster_estimate", "run_mcl", "LocalizationResult", "Scan",
-           "SensorConfig", "make_model", "fit_model", "LocalizeConfig", "Localization", "localize", "calibrate"]
+           "SensorConfig", "map_distance_field", "make_model", "fit_model", "LocalizeConfig", "Localization", "localize", "calibrate"]

@@ -106,7 +106,7 @@ def test_global_localization_in_a_simulated_world(sim_world):
     """Uniform start over free space (100k particles, KLD-sampling shrinks them) converges."""
     sim, odo, scans, model, free = sim_world
     cfg = MCLConfig(seed=1, progress=False, count=ParticleCount(min_particles=500, max_particles=100_000),
-                    motion=MotionNoise(0.1, 0.1, 0.1, 0.1))
+                    motion=MotionNoise(0.1, 0.1, 0.1, 0.1), recovery=Recovery(enabled=True))
     res = run_mcl(MCL(model, free, cfg), scans, odo, start=None)
     err = np.hypot(*(res.poses[:, :2] - sim.poses[:, :2]).T)
     assert res.particles[0] == 100_000 and res.particles[-1] < 2000
@@ -117,7 +117,8 @@ def test_kidnapped_robot_triggers_random_particles(sim_world):
     """The robot is carried 10 m away (the odometry does not notice): augmented MCL's averages
     w_fast / w_slow see the likelihood drop and inject random particles; never while tracking."""
     sim, odo, scans, model, free = sim_world
-    cfg = MCLConfig(seed=1, progress=False, motion=MotionNoise(0.1, 0.1, 0.1, 0.1))
+    cfg = MCLConfig(seed=1, progress=False, motion=MotionNoise(0.1, 0.1, 0.1, 0.1),
+                    recovery=Recovery(enabled=True))
     order = np.r_[np.arange(0, 150), np.arange(250, len(scans))]
     truth = sim.poses[order]
     kid_scans = [scans[i] for i in order]

@@ -1,0 +1,201 @@
+"""Factor-graph localization in a given map: a fixed-lag smoother over odometry and scan-to-map
+factors, started from MCL's estimate once MCL has converged.
+
+    MCL (slam.localize) until its cloud is compact (the filter's own convergence test)
+    prior         PriorFactorPose2 at MCL's estimate, MCL's covariance
+    for each later scan:
+        odometry      BetweenFactorPose2 of the odometry increment; its covariance is the motion
+                      model of Thrun et al. table 5.6 (alpha1..4 on rot1, trans, rot2) mapped to
+                      (dx, dy, dtheta) by the Jacobian of the increment
+        scan-to-map   factors.scan.scan_to_map_factor: the likelihood field of the map,
+                      0.5 ||e||^2 = -alpha sum_k log p(z_k | x, m) + const
+        update        gtsam.BatchFixedLagSmoother (LM over the window) over the last ``lag``
+                      scans; a pose's estimate is the one it had when it left the window
+                      (IncrementalFixedLagSmoother raises "Asking to remove variables from the
+                      variable index that are not unused" on marginalising these CustomFactors
+                      in gtsam 4.3, so the batch smoother is the default)
+
+The scan-to-map factors are CustomFactors: gtsam copies the smoother's Values into Python at every
+callback (the Values-copy trap of DESIGN.md), but the window holds only ``lag`` seconds of poses,
+so each copy stays small.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from factors.detection import wrap_angle
+from factors.fields import DistanceField
+from factors.scan import scan_to_map_factor
+from slam.localize import MCL, LocalizationResult, MotionNoise, run_mcl
+from slam.se2 import compose, relative_pose
+
+X = gtsam.symbol_shorthand.X
+
+
+@dataclass
+class GraphConfig:
+    lag: int = 5                     # poses (scans) the smoother keeps
+    beams: int = 60                  # beams per scan-to-map factor (subsampled to at most this)
+    alpha: float = 0.1               # tempering of the scan factor (LaserConfig.alpha of our laser SLAM)
+    min_sigma_xy: float = 0.002      # floors of the odometry factor (m, rad): a still robot
+    min_sigma_theta: float = 0.001
+    relinearize_threshold: float = 0.01
+    smoother: str = "batch"            # "batch" (LM over the window) or "incremental" (iSAM2)
+    progress: bool = True
+
+
+def odometry_covariance(increment: np.ndarray, noise: MotionNoise, floor_xy: float,
+                        floor_theta: float) -> np.ndarray:
+    """Covariance of a relative pose (dx, dy, dtheta) under the odometry motion model (table 5.6):
+    rot1, trans, rot2 independent with the variances of sample_motion_model_odometry, propagated
+    through dx = t cos rot1, dy = t sin rot1, dtheta = rot1 + rot2; plus the floors."""
+    dx, dy, dth = increment
+    t = float(np.hypot(dx, dy))
+    r1 = 0.0 if t < 0.01 else float(np.arctan2(dy, dx))
+    r2 = float(wrap_angle(dth - r1))
+    r1n = min(abs(r1), abs(wrap_angle(r1 - np.pi)))
+    r2n = min(abs(r2), abs(wrap_angle(r2 - np.pi)))
+    a = noise
+    D = np.diag([a.alpha1 * r1n ** 2 + a.alpha2 * t ** 2,
+                 a.alpha3 * t ** 2 + a.alpha4 * (r1n ** 2 + r2n ** 2),
+                 a.alpha1 * r2n ** 2 + a.alpha2 * t ** 2])
+    J = np.array([[-t * np.sin(r1), np.cos(r1), 0.0],
+                  [t * np.cos(r1), np.sin(r1), 0.0],
+                  [1.0, 0.0, 1.0]])
+    return J @ D @ J.T + np.diag([floor_xy ** 2, floor_xy ** 2, floor_theta ** 2])
+
+
+class GraphLocalizer:
+    """The fixed-lag smoother of the module docstring, one scan at a time."""
+
+    def __init__(self, field: DistanceField, sigma: float, z_hit: float, range_max: float,
+                 motion: MotionNoise, config: GraphConfig | None = None, min_range: float = 0.05) -> None:
+        self.cfg = config or GraphConfig()
+        self.field = field
+        self.sigma, self.z_hit, self.range_max = float(sigma), float(z_hit), float(range_max)
+        self.motion = motion
+        self.min_range = min_range
+        if self.cfg.smoother == "incremental":
+            params = gtsam.ISAM2Params()
+            params.setRelinearizeThreshold(self.cfg.relinearize_threshold)
+            params.relinearizeSkip = 1
+            self.smoother = gtsam.IncrementalFixedLagSmoother(self.cfg.lag - 0.5, params)
+        else:
+            self.smoother = gtsam.BatchFixedLagSmoother(self.cfg.lag - 0.5)
+        self.k = -1
+        self.last_odo: np.ndarray | None = None
+        self.last_pose: np.ndarray | None = None
+        self.estimates: dict[int, np.ndarray] = {}
+
+    def _scan_factor(self, key: int, ranges: np.ndarray, angles: np.ndarray):
+        sub = max(1, int(np.ceil(ranges.size / self.cfg.beams)))
+        return scan_to_map_factor(key, self.field, ranges, angles, max_range=self.range_max,
+                                  sigma=self.sigma, z_hit=self.z_hit, alpha=self.cfg.alpha,
+                                  subsample=sub, min_range=self.min_range)
+
+    def start(self, t: float, pose: np.ndarray, cov: np.ndarray, odo: np.ndarray,
+              ranges: np.ndarray, angles: np.ndarray) -> np.ndarray:
+        """The first pose: a prior at MCL's estimate with MCL's covariance (floored)."""
+        self.k = 0
+        g = gtsam.NonlinearFactorGraph()
+        cov = cov + np.diag([self.cfg.min_sigma_xy ** 2] * 2 + [self.cfg.min_sigma_theta ** 2])
+        g.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(*pose), gtsam.noiseModel.Gaussian.Covariance(cov)))
+        self._add_scan(g, 0, ranges, angles)
+        v = gtsam.Values()
+        v.insert(X(0), gtsam.Pose2(*pose))
+        return self._update(g, v, t, odo)
+
+    def _add_scan(self, g, k: int, ranges, angles) -> None:
+        used = (ranges < self.range_max) & (ranges > self.min_range)
+        if used.sum() >= 10:
+            g.add(self._scan_factor(X(k), ranges, angles))
+
+    def step(self, t: float, odo: np.ndarray, ranges: np.ndarray, angles: np.ndarray) -> np.ndarray:
+        """Add one scan: odometry factor from the previous pose, scan-to-map factor, update."""
+        inc = relative_pose(self.last_odo, odo)[0]
+        self.k += 1
+        k = self.k
+        g = gtsam.NonlinearFactorGraph()
+        cov = odometry_covariance(inc, self.motion, self.cfg.min_sigma_xy, self.cfg.min_sigma_theta)
+        g.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), gtsam.Pose2(*inc),
+                                       gtsam.noiseModel.Gaussian.Covariance(cov)))
+        self._add_scan(g, k, ranges, angles)
+        v = gtsam.Values()
+        v.insert(X(k), gtsam.Pose2(*compose(self.last_pose, inc)[0]))
+        return self._update(g, v, t, odo)
+
+    def marginal(self) -> np.ndarray:
+        """Marginal covariance of the newest pose in the window."""
+        factors = self.smoother.getFactors()
+        graph = gtsam.NonlinearFactorGraph()
+        for j in range(factors.size()):
+            if factors.exists(j):
+                graph.add(factors.at(j))
+        return np.asarray(gtsam.Marginals(graph, self.smoother.calculateEstimate()).marginalCovariance(X(self.k)))
+
+    def _update(self, g, v, t: float, odo: np.ndarray) -> np.ndarray:
+        stamps = gtsam.FixedLagSmootherKeyTimestampMap()
+        stamps.insert((X(self.k), float(self.k)))    # the lag counts scans: logs have gaps
+        self.smoother.update(g, v, stamps)
+        est = self.smoother.calculateEstimate()
+        for key in est.keys():
+            p = est.atPose2(key)
+            self.estimates[gtsam.Symbol(key).index()] = np.array([p.x(), p.y(), p.theta()])
+        self.last_odo = np.asarray(odo, dtype=float)
+        self.last_pose = self.estimates[self.k]
+        return self.last_pose
+
+
+def run_graph(mcl: MCL, localizer: GraphLocalizer, scans: list, odometry: np.ndarray, times: np.ndarray,
+              *, start=None, start_cov=None, progress: bool | None = None,
+              snapshots: tuple[int, ...] = ()) -> LocalizationResult:
+    """MCL until converged, then the fixed-lag smoother for the rest of the log (see module doc).
+    ``snapshots``: MCL's particles, or 500 draws from the smoother's marginal of the newest pose."""
+    t0 = time.perf_counter()
+    n = len(scans)
+    odometry = np.asarray(odometry, dtype=float)
+    if start is None:
+        mcl.start_uniform()
+    else:
+        mcl.start_at(start, np.diag([0.1, 0.1, 0.05]) ** 2 if start_cov is None else start_cov)
+    poses, covs = np.empty((n, 3)), np.zeros((n, 3, 3))
+    count = np.zeros(n, int)
+    conv = np.zeros(n, bool)
+    show = localizer.cfg.progress if progress is None else progress
+    it = range(n)
+    if show:
+        from tqdm import tqdm
+        it = tqdm(it, desc="graph localization", unit="scan", file=sys.stderr, mininterval=1.0)
+    first = None
+    snaps = {}
+    rng = np.random.default_rng(0)
+    for i in it:
+        s = scans[i]
+        if first is None:
+            count[i] = mcl.particles.shape[0]
+            poses[i], covs[i] = mcl.step(odometry[i - 1] if i else None, odometry[i], s.ranges, s.angles)
+            conv[i] = mcl.converged(covs[i])
+            if conv[i] and mcl.updates > 0:
+                first = i
+                localizer.start(times[i], poses[i], covs[i], odometry[i], s.ranges, s.angles)
+        else:
+            poses[i] = localizer.step(times[i], odometry[i], s.ranges, s.angles)
+            conv[i] = True
+        if i in snapshots:
+            snaps[i] = mcl.particles.copy() if first is None or i == first else \
+                rng.multivariate_normal(poses[i], localizer.marginal(), 500)
+    if first is not None:
+        for k, p in localizer.estimates.items():      # smoothed: the last estimate of each pose
+            poses[first + k] = p
+    return LocalizationResult([s.stamp for s in scans], poses, covs, count, conv,
+                              time.perf_counter() - t0, snaps,
+                              {"updates": mcl.updates, "injected": mcl.injected,
+                               "graph_from_scan": first})
+
+
+__all__ = ["GraphConfig", "GraphLocalizer", "odometry_covariance", "run_graph"]

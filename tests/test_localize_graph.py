@@ -1,0 +1,113 @@
+"""Factor-graph localization (slam/localize_graph.py) and the ``sensor-slam localize`` command."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from factors.detection import wrap_angle
+from factors.fields import DistanceField, EndPointModel
+from factors.particles import LikelihoodFieldBatch
+from slam.cli import main
+from slam.datasets.simulated import dead_reckoning, room_world, simulate_laser
+from factors.beam import BeamMixture
+from slam.localize import (MCL, FreeSpace, MCLConfig, MotionNoise, Scan, map_distance_field,
+                           sample_motion_model_odometry)
+from slam.localize_graph import GraphConfig, GraphLocalizer, odometry_covariance, run_graph
+from slam.se2 import relative_pose
+
+
+def test_odometry_covariance_is_the_motion_models():
+    """The covariance of (dx, dy, dtheta) given to the odometry factor matches the spread of moves
+    drawn by sample_motion_model_odometry (small noise: the linearisation holds)."""
+    rng = np.random.default_rng(0)
+    noise = MotionNoise(0.002, 0.001, 0.003, 0.002)
+    a, b = np.array([0.3, -0.2, 0.4]), np.array([0.62, 0.05, 0.9])
+    moves = sample_motion_model_odometry(np.tile(a, (200_000, 1)), a, b, noise, rng)
+    d = relative_pose(np.tile(a, (len(moves), 1)), moves)
+    d[:, 2] = wrap_angle(d[:, 2])
+    cov = odometry_covariance(relative_pose(a, b)[0], noise, 0.0, 0.0)
+    np.testing.assert_allclose(np.cov(d.T), cov, rtol=0.03, atol=5e-6)   # 4 sampling sigmas
+
+
+def test_graph_localization_tracks_a_simulated_run():
+    """A SICK-like laser (2 % short readings) in the simulated world: the smoother stays within
+    about a centimetre of the truth."""
+    w = room_world(1)
+    laser = BeamMixture(0.94, 0.02, 0.02, 0.02, sigma_hit=0.02, lambda_short=0.5, range_max=25.0)
+    sim = simulate_laser(1, w, n_beams=91, range_max=25.0, step=0.1, laps=0.5,
+                         odometry_sigma=(0.01, 0.003, 0.01), model=laser)
+    odo = dead_reckoning(sim.poses[0], sim.odometry)
+    scans = [Scan(f"{i:.6f}", sim.ranges[i], sim.angles) for i in range(len(sim.poses))]
+    f = map_distance_field(w.to_grid(), 2.0)
+    model = LikelihoodFieldBatch(f, EndPointModel(sigma_hit=0.1, z_hit=0.8, z_rand=0.2, max_dist=2.0,
+                                                  range_max=25.0), subsample=3, alpha=0.3)
+    mcl = MCL(model, FreeSpace(~w.occupied, w.resolution, w.origin),
+              MCLConfig(seed=0, progress=False, motion=MotionNoise(0.1, 0.1, 0.1, 0.1)))
+    loc = GraphLocalizer(f, 0.05, 0.9, 25.0, mcl.cfg.motion, GraphConfig(progress=False))
+    res = run_graph(mcl, loc, scans, odo, np.arange(len(scans)) * 0.2, start=sim.poses[0])
+    assert res.stats["graph_from_scan"] is not None and res.stats["graph_from_scan"] < 5
+    err = np.hypot(*(res.poses[:, :2] - sim.poses[:, :2]).T)
+    assert np.sqrt(np.mean(err ** 2)) < 0.03 and err.max() < 0.08
+    assert np.abs(wrap_angle(res.poses[:, 2] - sim.poses[:, 2])).max() < 0.03
+
+
+def test_map_field_penalises_end_points_inside_obstacles():
+    """Plain DistanceField is 0 all through a thick obstacle; the map field grows with the depth
+    below the obstacle's surface layer, and equals the plain field outside."""
+    occ = np.zeros((40, 40), bool)
+    occ[10:30, 10:30] = True
+    grid = type("G", (), {"occupied": lambda self: occ, "resolution": 0.1, "origin": np.zeros(2)})()
+    plain = DistanceField(occ, 0.1, (0.0, 0.0), max_dist=2.0)
+    f = map_distance_field(grid, 2.0)
+    assert plain.distance[20, 20] == 0 and f.distance[20, 20] == pytest.approx(0.9)
+    assert f.distance[10, 15] == 0.0                      # the surface layer
+    np.testing.assert_allclose(f.distance[~occ], plain.distance[~occ])
+
+
+@pytest.fixture(scope="module")
+def intel_map(tmp_path_factory):
+    """A map of the first 600 Intel scans by our laser SLAM, and its trajectory (the reference)."""
+    from slam.datasets import data_root
+    from slam.datasets.carmen import read_carmen
+    from slam.laser2d import LaserConfig, build_map, run_laser_slam
+    from slam.trajectory import write_trajectory
+    d = tmp_path_factory.mktemp("intel_map")
+    log = read_carmen(data_root() / "intel_lab" / "intel.clf.bz2", max_scans=600)
+    res = run_laser_slam(log.scans, LaserConfig(progress=False))
+    build_map(res, log.scans, 0.05, progress=False).save(d / "map")
+    write_trajectory(d / "ref.tum", res.stamps, res.poses, "tum")
+    return d
+
+
+@pytest.mark.parametrize("method", ["mcl", "graph"])
+def test_cli_localizes_intel_scans_in_our_map(shared_data, intel_map, tmp_path, capsys, method):
+    log, rel = shared_data("intel_lab", "intel.clf.bz2"), shared_data("intel_lab", "intel.relations")
+    png, traj = tmp_path / "cloud.png", tmp_path / "loc.tum"
+    rc = main(["localize", "--map", str(intel_map / "map.yaml"), "--log", str(log), "--max-scans", "600",
+               "--method", method, "--relations", str(rel), "--reference", str(intel_map / "ref.tum"),
+               "--json", "--trajectory", str(traj), "--plot", str(png), "--no-progress"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("scans", "seconds", "particles_mean", "trans_err_mean_m", "trans_err_std_m",
+                "rot_err_mean_deg", "ref_rmse_m", "lost_fraction", "converged_after_scans"):
+        assert key in out
+    assert out["scans"] == 600 and out["lost_fraction"] == 0.0
+    assert out["ref_rmse_m"] < 0.15 and out["trans_err_mean_m"] < 0.04
+    assert png.stat().st_size > 10_000
+    rows = np.loadtxt(traj)
+    assert rows.shape == (600, 8)
+
+
+def test_cli_errors_are_one_line(shared_data, tmp_path, capsys):
+    log = shared_data("intel_lab", "intel.clf.bz2")
+    assert main(["localize", "--map", str(tmp_path / "none.yaml"), "--log", str(log), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--map" in err[0]
+    assert main(["localize", "--map", str(tmp_path / "none.yaml"), "--log", str(log), "--global",
+                 "--start", "0", "0", "0"]) == 2
+    assert "--global" in capsys.readouterr().err
+    assert main(["localize", "--map", str(tmp_path / "m.yaml"), "--log", str(log),
+                 "--plot", str(tmp_path)]) == 2
+    assert "--plot" in capsys.readouterr().err
