@@ -146,6 +146,6 @@ def test_bad_config_is_named():
     with pytest.raises(ValueError, match="particles"):
         MCLConfig(count=ParticleCount(min_particles=10, max_particles=5)).check()
     with pytest.raises(ValueError, match="recovery"):
-        MCLConfig(recovery=Recovery(alpha_slow=0.5, alpha_fast=0.1)).check()
+        MCLConfig(recovery=Recovery(enabled=True, alpha_slow=0.5, alpha_fast=0.1)).check()
     with pytest.raises(ValueError, match="free"):
         FreeSpace(np.zeros((3, 3), bool), 0.1, (0, 0))
