@@ -99,7 +99,7 @@ def _cells(xy: np.ndarray, origin: np.ndarray, res: float, shape: tuple[int, int
 
 def _dense(sparse: dict, ncell: int) -> np.ndarray:
     """Sum over blocks of sparse (cells, counts) as one dense count per cell."""
-    out = np.zeros(ncell, dtype=np.int64)
+    out = np.zeros(ncell, dtype=np.int32)     # a 500 m x 500 m building at 0.1 m: 100 MB
     for u, n in sparse.values():
         out[u] += n
     return out
