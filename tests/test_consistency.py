@@ -9,7 +9,7 @@ import pytest
 from slam.cli import main
 from slam.consistency import ConsistencyConfig, inconsistency_report, map_inconsistency, select_scans
 from slam.datasets.carmen import read_carmen
-from slam.laser2d import simulated_scans
+from slam.demos import simulated_scans
 from slam.se2 import compose, relative_pose
 
 
