@@ -62,57 +62,119 @@ NOISES = ("gaussian", "huber", "cauchy", "mixture", "mixture-adaptive")
 
 
 @dataclass
-class LandmarkConfig:
-    """Settings of the pipeline (defaults suit Plaza / MR.CLAM; readers may suggest others)."""
-    sensor: str = "range"
-    noise: str = "mixture-adaptive"
-    incremental: bool = False
+class MeasurementNoise:
+    """Nominal measurement noise (the start of EM in mixture-adaptive)."""
     range_sigma: float = 0.5            # m
     bearing_sigma: float = 0.05         # rad
     inlier_weight: float = 0.95         # mixture: prior weight of the Gaussian component
-    odometry_rate: tuple[float, float, float] = (0.05, 0.02, 0.003)  # sigma per sqrt(s) (x, y, theta)
-    odometry_floor: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
-    odometry_noise: str = "gaussian"    # gaussian | huber | cauchy (heavy-tailed odometry, e.g. commands)
-    prior_sigmas: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
+
+
+@dataclass
+class OdometryModel:
+    """Odometry noise and its self-calibration."""
+    rate: tuple[float, float, float] = (0.05, 0.02, 0.003)  # sigma per sqrt(s) (x, y, theta)
+    floor: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
+    noise: str = "gaussian"             # gaussian | huber | cauchy (heavy-tailed odometry, e.g. commands)
+    prior_sigmas: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)  # on the first pose
+    calibrate: bool = False             # batch: odometry scale (k_t, k_r) as a variable of the graph
+    command_delays: tuple[float, ...] = ()  # velocity-command logs: profile the execution delay (s)
+
+
+@dataclass
+class Initialisation:
+    """When a queued landmark is triangulated (factors/triangulate.py)."""
+    min_obs: int = 8                    # measurements before a range-/bearing-only triangulation
+    max_std: float = 1.0                # accept when GDOP * sigma <= this (m)
+    min_spread: float = 0.15            # smallest/largest singular value of the pose cloud (range-only)
+    window: int = 400                   # newest queued measurements used to triangulate
+    landmark_prior_sigma: float = 100.0  # m, weak prior at each landmark's triangulated start
+
+
+@dataclass
+class Smoothing:
+    """The walk's smoothing and the final batch."""
     frontend: str = "lm"                # initialisation pass: growing batch "lm" or "isam2"
     frontend_noise: str | None = None   # noise of that pass (None: the chosen one; mixtures -> cauchy)
     chunk: int = 1000                   # keyframes per smoothing update
     chunk_iterations: int = 4           # LM iterations per batch stage
     final_iterations: int = 100
-    init_min_obs: int = 8               # measurements before a range-/bearing-only triangulation
-    init_max_std: float = 1.0           # accept when GDOP * sigma <= this (m)
-    init_min_spread: float = 0.15       # smallest/largest singular value of the pose cloud (range-only)
-    init_window: int = 400              # newest queued measurements used to triangulate
-    em_rounds: int = 8
-    em_tol: float = 1e-2                # stop EM when no parameter changes by more (relative)
-    estimate_range_scale: bool = True   # mixture-adaptive: fit z = a + b d
-    em_sigmas: bool = True              # mixture-adaptive: re-estimate the measurement sigmas
-    calibrate_odometry: bool = False    # batch: odometry scale (k_t, k_r) as a variable of the graph
-    command_delays: tuple[float, ...] = ()  # velocity-command logs: profile the execution delay (s)
-    adapt_odometry: bool = False        # mixture-adaptive: re-estimate the odometry sigmas
-    landmark_prior_sigma: float = 100.0  # m, weak prior at each landmark's triangulated start
+
+
+@dataclass
+class SelfTuning:
+    """EM of mixture-adaptive."""
+    rounds: int = 8
+    tol: float = 1e-2                   # stop EM when no parameter changes by more (relative)
+    range_scale: bool = True            # fit z = a + b d
+    sigmas: bool = True                 # re-estimate the measurement sigmas
+    odometry: bool = False              # re-estimate the odometry sigmas
+
+
+# flat names (LandmarkConfig.of, suggested_config overrides) -> (group, field)
+_FLAT = {"range_sigma": ("measurement", "range_sigma"), "bearing_sigma": ("measurement", "bearing_sigma"),
+         "inlier_weight": ("measurement", "inlier_weight"),
+         "odometry_rate": ("odometry", "rate"), "odometry_floor": ("odometry", "floor"),
+         "odometry_noise": ("odometry", "noise"), "prior_sigmas": ("odometry", "prior_sigmas"),
+         "calibrate_odometry": ("odometry", "calibrate"), "command_delays": ("odometry", "command_delays"),
+         "init_min_obs": ("init", "min_obs"), "init_max_std": ("init", "max_std"),
+         "init_min_spread": ("init", "min_spread"), "init_window": ("init", "window"),
+         "landmark_prior_sigma": ("init", "landmark_prior_sigma"),
+         "frontend": ("smoothing", "frontend"), "frontend_noise": ("smoothing", "frontend_noise"),
+         "chunk": ("smoothing", "chunk"), "chunk_iterations": ("smoothing", "chunk_iterations"),
+         "final_iterations": ("smoothing", "final_iterations"),
+         "em_rounds": ("em", "rounds"), "em_tol": ("em", "tol"), "estimate_range_scale": ("em", "range_scale"),
+         "em_sigmas": ("em", "sigmas"), "adapt_odometry": ("em", "odometry")}
+
+
+@dataclass
+class LandmarkConfig:
+    """Settings of the pipeline: what to run, and one small group per step."""
+    sensor: str = "range"
+    noise: str = "mixture-adaptive"
+    incremental: bool = False
     marginals: bool = True
     progress: bool = False
+    measurement: MeasurementNoise = field(default_factory=MeasurementNoise)
+    odometry: OdometryModel = field(default_factory=OdometryModel)
+    init: Initialisation = field(default_factory=Initialisation)
+    smoothing: Smoothing = field(default_factory=Smoothing)
+    em: SelfTuning = field(default_factory=SelfTuning)
+
+    @classmethod
+    def of(cls, **flat) -> "LandmarkConfig":
+        """A config from flat names (sensor, noise, ..., range_sigma, odometry_rate, chunk, em_rounds, ...)."""
+        cfg = cls()
+        for k, v in flat.items():
+            if k in _FLAT:
+                g, f = _FLAT[k]
+                setattr(getattr(cfg, g), f, v)
+            elif k in ("sensor", "noise", "incremental", "marginals", "progress"):
+                setattr(cfg, k, v)
+            else:
+                raise TypeError(f"LandmarkConfig: unknown setting {k!r}")
+        return cfg
 
     def check(self) -> "LandmarkConfig":
         if self.sensor not in SENSORS:
             raise ValueError(f"sensor: expected one of {SENSORS}, got {self.sensor!r}")
         if self.noise not in NOISES:
             raise ValueError(f"noise: expected one of {NOISES}, got {self.noise!r}")
-        for nm in ("range_sigma", "bearing_sigma", "init_max_std"):
-            v = getattr(self, nm)
+        m = self.measurement
+        for nm, v in (("range_sigma", m.range_sigma), ("bearing_sigma", m.bearing_sigma),
+                      ("init_max_std", self.init.max_std)):
             if not np.isfinite(v) or v <= 0:
                 raise ValueError(f"{nm}: must be > 0, got {v}")
-        if not 0 < self.inlier_weight <= 1:
-            raise ValueError(f"inlier_weight: must be in (0, 1], got {self.inlier_weight}")
-        if self.odometry_noise not in ("gaussian", "huber", "cauchy"):
-            raise ValueError(f"odometry_noise: expected gaussian, huber or cauchy, got {self.odometry_noise!r}")
-        if self.frontend_noise is not None and self.frontend_noise not in NOISES[:4]:
-            raise ValueError(f"frontend_noise: expected one of {NOISES[:4]}, got {self.frontend_noise!r}")
-        if self.frontend not in ("lm", "isam2"):
-            raise ValueError(f"frontend: expected 'lm' or 'isam2', got {self.frontend!r}")
-        if self.chunk < 1:
-            raise ValueError(f"chunk: must be >= 1, got {self.chunk}")
+        if not 0 < m.inlier_weight <= 1:
+            raise ValueError(f"inlier_weight: must be in (0, 1], got {m.inlier_weight}")
+        if self.odometry.noise not in ("gaussian", "huber", "cauchy"):
+            raise ValueError(f"odometry_noise: expected gaussian, huber or cauchy, got {self.odometry.noise!r}")
+        sm = self.smoothing
+        if sm.frontend_noise is not None and sm.frontend_noise not in NOISES[:4]:
+            raise ValueError(f"frontend_noise: expected one of {NOISES[:4]}, got {sm.frontend_noise!r}")
+        if sm.frontend not in ("lm", "isam2"):
+            raise ValueError(f"frontend: expected 'lm' or 'isam2', got {sm.frontend!r}")
+        if sm.chunk < 1:
+            raise ValueError(f"chunk: must be >= 1, got {sm.chunk}")
         return self
 
 
@@ -290,8 +352,8 @@ class LandmarkSLAM:
         self.m_r = log.meas_range[ok][order]
         self.m_b = log.meas_bearing[ok][order]
         self.range_span = float(np.nanmax(self.m_r)) * 1.2 if need_r else 1.0
-        self.params = NoiseParams(c.range_sigma, c.bearing_sigma, c.inlier_weight,
-                                  odometry_rate=np.array(c.odometry_rate, dtype=float))
+        self.params = NoiseParams(c.measurement.range_sigma, c.measurement.bearing_sigma, c.measurement.inlier_weight,
+                                  odometry_rate=np.array(c.odometry.rate, dtype=float))
         self.raw_odometry = log.odometry.copy()  # replaced when a command delay is profiled
         self.lm_init: dict[int, np.ndarray] = {}  # triangulated start of each landmark
         self.isam2_failed = False
@@ -302,9 +364,9 @@ class LandmarkSLAM:
     def odometry_sigmas(self) -> np.ndarray:
         """Per-step odometry sigmas: the file's when it gives them (scaled by the EM factor), else rate * sqrt(dt)."""
         if self.log.odometry_sigmas is not None:
-            return self.log.odometry_sigmas * self.params.odometry_rate[None, :] / np.array(self.cfg.odometry_rate)
+            return self.log.odometry_sigmas * self.params.odometry_rate[None, :] / np.array(self.cfg.odometry.rate)
         rate = self.params.odometry_rate
-        return np.maximum(rate[None, :] * np.sqrt(self.dt)[:, None], np.array(self.cfg.odometry_floor))
+        return np.maximum(rate[None, :] * np.sqrt(self.dt)[:, None], np.array(self.cfg.odometry.floor))
 
     def odometry(self) -> np.ndarray:
         """The odometry with the current calibration applied: (k_t dx, k_t dy, k_r dtheta)."""
@@ -316,7 +378,7 @@ class LandmarkSLAM:
         g = gtsam.NonlinearFactorGraph()
         od = self.raw_odometry if calibrated else self.odometry()
         for i in range(lo, hi):
-            m = robust_model(self.cfg.odometry_noise, sig[i])
+            m = robust_model(self.cfg.odometry.noise, sig[i])
             if calibrated:
                 g.add(calibrated_odometry_factor(X(i), X(i + 1), od[i], m))
             else:
@@ -347,21 +409,21 @@ class LandmarkSLAM:
         and the undamped solves; its pull is negligible (as gtsam's examples' loose priors)."""
         g = gtsam.NonlinearFactorGraph()
         g.add(gtsam.PriorFactorPoint2(L(j), gtsam.Point2(*self.lm_init[j]),
-                                      gtsam.noiseModel.Isotropic.Sigma(2, self.cfg.landmark_prior_sigma)))
+                                      gtsam.noiseModel.Isotropic.Sigma(2, self.cfg.init.landmark_prior_sigma)))
         return g
 
     def _prior(self) -> gtsam.NonlinearFactorGraph:
         g = gtsam.NonlinearFactorGraph()
         g.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(*self.log.start),
-                                     gtsam.noiseModel.Diagonal.Sigmas(np.array(self.cfg.prior_sigmas))))
+                                     gtsam.noiseModel.Diagonal.Sigmas(np.array(self.cfg.odometry.prior_sigmas))))
         return g
 
     @property
     def frontend_noise(self) -> str:
         """Noise model of the initialisation pass: the redescending mixtures need a start inside
         their basin, so the pass runs them as Cauchy (the convex-ish model their weights resemble)."""
-        if self.cfg.frontend_noise is not None:
-            return self.cfg.frontend_noise
+        if self.cfg.smoothing.frontend_noise is not None:
+            return self.cfg.smoothing.frontend_noise
         return self.cfg.noise if self.cfg.noise in ("gaussian", "huber", "cauchy") else "cauchy"
 
     def build_graph(self, n_poses: int, active: np.ndarray, scaled: bool = False,
@@ -391,18 +453,18 @@ class LandmarkSLAM:
         """Triangulate landmark j from its queued measurements at the current pose estimates, or
         None while its geometry is not good enough."""
         c, p = self.cfg, self.params
-        q = np.asarray(queue[-c.init_window:])
+        q = np.asarray(queue[-c.init.window:])
         P = poses[self.m_pose[q]]
         if c.sensor == "range-bearing":
             pts = invert_range_bearing(P, (self.m_r[q] - p.range_offset) / p.range_scale, self.m_b[q])
             return np.median(pts, axis=0)
-        if len(q) < c.init_min_obs:
+        if len(q) < c.init.min_obs:
             return None
         try:
             if c.sensor == "range":
                 xy = P[:, :2]
                 sv = np.linalg.svd(xy - xy.mean(axis=0), compute_uv=False)
-                if sv[0] <= 0 or sv[1] / sv[0] < c.init_min_spread:
+                if sv[0] <= 0 or sv[1] / sv[0] < c.init.min_spread:
                     return None  # poses almost on a line: the mirror image fits as well
                 tri = trilaterate(xy, np.maximum((self.m_r[q] - p.range_offset) / p.range_scale, 0.0))
                 sigma = p.range_sigma
@@ -413,7 +475,7 @@ class LandmarkSLAM:
                 sigma = p.bearing_sigma
         except DegenerateGeometryError:
             return None
-        if tri.gdop * sigma > c.init_max_std:
+        if tri.gdop * sigma > c.init.max_std:
             return None
         return tri.point
 
@@ -438,7 +500,7 @@ class LandmarkSLAM:
         c = self.cfg
         walk = _Walk(poses=self.log.dead_reckoning(), values=gtsam.Values())
         walk.values.insert(X(0), gtsam.Pose2(*walk.poses[0]))
-        walk.inc = Incremental() if (c.incremental or c.frontend == "isam2") else None
+        walk.inc = Incremental() if (c.incremental or c.smoothing.frontend == "isam2") else None
         if walk.inc is not None:
             walk.inc.update(self._prior(), walk.values)
         walk.model = _measurement_noise(c, self.params, self.range_span, noise=self.frontend_noise)
@@ -451,7 +513,7 @@ class LandmarkSLAM:
     def _walk_chunk(self, walk: "_Walk") -> None:
         """Predict the chunk's poses, queue or add its measurements, triangulate the landmarks
         whose geometry is good, then smooth (one iSAM2 update or a short batch LM)."""
-        hi = min(len(self.log.times), walk.n_done + self.cfg.chunk)
+        hi = min(len(self.log.times), walk.n_done + self.cfg.smoothing.chunk)
         new_values = self._predict(walk, hi)
         new_f = self._odometry_factors(walk.n_done - 1, hi - 1, self.odometry_sigmas())
         new_idx = self._queue_measurements(walk, hi)
@@ -520,7 +582,7 @@ class LandmarkSLAM:
                 walk.values = gtsam.Values(walk.values)
         walk.values.insert(new_values)
         graph = self.build_graph(hi, np.asarray(walk.active, int), noise=self.frontend_noise)
-        r = optimize(graph, walk.values, "lm", max_iterations=self.cfg.chunk_iterations)
+        r = optimize(graph, walk.values, "lm", max_iterations=self.cfg.smoothing.chunk_iterations)
         walk.values = r.values
         walk.iterations += r.iterations
         return r.values
@@ -533,7 +595,7 @@ class LandmarkSLAM:
         else:
             need = np.unique(np.concatenate(
                 [np.arange(max(walk.n_done - 1, 0), hi)] +
-                [self.m_pose[np.asarray(q[-self.cfg.init_window:])] for q in walk.queues.values()]))
+                [self.m_pose[np.asarray(q[-self.cfg.init.window:])] for q in walk.queues.values()]))
             for i in need:
                 p_ = est.atPose2(X(int(i)))
                 walk.poses[i] = (p_.x(), p_.y(), p_.theta())
@@ -551,19 +613,19 @@ class LandmarkSLAM:
         values = walk.values if walk.inc is None else walk.inc.estimate()
         active = np.sort(np.asarray(walk.active, int))
         adaptive = c.noise == "mixture-adaptive"
-        scaled = adaptive and c.estimate_range_scale and c.sensor != "bearing"
-        cal = c.calibrate_odometry
+        scaled = adaptive and c.em.range_scale and c.sensor != "bearing"
+        cal = c.odometry.calibrate
         if scaled:
             values.insert(SCALE_KEY, gtsam.Point2(self.params.range_offset, self.params.range_scale))
         if cal:
             values.insert(ODO_KEY, gtsam.Point2(*self.params.odometry_scale))
-        if c.command_delays and "commands" in self.log.extra:
+        if c.odometry.command_delays and "commands" in self.log.extra:
             values, its = self._profile_command_delay(values, active, N, scaled, cal)
             walk.iterations += its
-        for rnd in range(c.em_rounds if adaptive else 1):
+        for rnd in range(c.em.rounds if adaptive else 1):
             values, error = self._batch(walk, values, active, scaled, cal)
             walk.history.append({"round": rnd, "error": error, **self._param_dict()})
-            if not adaptive or self.em_step(values, active, N, fit_scale=not scaled) < c.em_tol:
+            if not adaptive or self.em_step(values, active, N, fit_scale=not scaled) < c.em.tol:
                 break
         if adaptive:  # re-solve with the last M-step's parameters
             values, error = self._batch(walk, values, active, scaled, cal)
@@ -573,7 +635,7 @@ class LandmarkSLAM:
                cal: bool) -> tuple[gtsam.Values, float]:
         """One batch LM over the whole graph; the calibration variables read back into params."""
         graph = self.build_graph(len(self.log.times), active, scaled, calibrated=cal)
-        r = optimize(graph, values, "lm", max_iterations=self.cfg.final_iterations)
+        r = optimize(graph, values, "lm", max_iterations=self.cfg.smoothing.final_iterations)
         walk.iterations += r.iterations
         if cal:
             self.params.odometry_scale = tuple(float(v) for v in r.values.atPoint2(ODO_KEY))
@@ -612,10 +674,10 @@ class LandmarkSLAM:
         from slam.datasets.mrclam import command_odometry
         best = None
         its = 0
-        for d in self.cfg.command_delays:
+        for d in self.cfg.odometry.command_delays:
             self.raw_odometry = command_odometry(self.log, float(d))
             graph = self.build_graph(N, active, scaled, calibrated=cal)
-            r = optimize(graph, values, "lm", max_iterations=self.cfg.final_iterations)
+            r = optimize(graph, values, "lm", max_iterations=self.cfg.smoothing.final_iterations)
             its += r.iterations
             if best is None or r.final_error < best[0]:
                 best = (r.final_error, float(d), r.values)
@@ -664,17 +726,17 @@ class LandmarkSLAM:
         p.inlier_weight = float(np.clip(g.mean(), 0.5, 0.999))
         k = 0
         if c.sensor in ("range", "range-bearing"):
-            if c.estimate_range_scale and fit_scale:
+            if c.em.range_scale and fit_scale:
                 A = np.column_stack([np.ones_like(dist), dist]) * np.sqrt(g)[:, None]
                 ab, *_ = np.linalg.lstsq(A, self.m_r[active] * np.sqrt(g), rcond=None)
                 p.range_offset, p.range_scale = float(ab[0]), float(ab[1])
                 e_r = self.m_r[active] - (p.range_offset + p.range_scale * dist)
-            if c.em_sigmas:
+            if c.em.sigmas:
                 p.range_sigma = float(max(np.sqrt(np.sum(g * e_r ** 2) / g.sum()), 1e-3))
             k += 1
-        if c.sensor in ("bearing", "range-bearing") and c.em_sigmas:
+        if c.sensor in ("bearing", "range-bearing") and c.em.sigmas:
             p.bearing_sigma = float(max(np.sqrt(np.sum(g * E[k] ** 2) / g.sum()), 1e-4))
-        if c.adapt_odometry and N > 1:
+        if c.em.odometry and N > 1:
             rel = relative_pose(P[:-1], P[1:])
             err = rel - self.odometry()
             err[:, 2] = wrap_angle(err[:, 2])
@@ -722,7 +784,7 @@ def suggested_config(log: LandmarkLog, **overrides) -> LandmarkConfig:
                   odometry_rate=(1.0, 1.0, 1.0), estimate_range_scale=False,
                   frontend="isam2", chunk=100)
     kw.update({k: v for k, v in overrides.items() if v is not None})
-    return LandmarkConfig(**kw)
+    return LandmarkConfig.of(**kw)
 
 
 def _kind_of(log: LandmarkLog) -> str:

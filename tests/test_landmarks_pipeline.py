@@ -43,7 +43,7 @@ def _world_log(seed=0, sigma_r=0.0, sigma_b=0.0, odo_sigma=(0.0, 0.0, 0.0), scal
 @pytest.mark.parametrize("incremental", [False, True])
 def test_exact_recovery_noise_free(sensor, incremental):
     log = _world_log(0)
-    cfg = LandmarkConfig(sensor=sensor, noise="gaussian", incremental=incremental, range_sigma=0.1,
+    cfg = LandmarkConfig.of(sensor=sensor, noise="gaussian", incremental=incremental, range_sigma=0.1,
                          bearing_sigma=0.01, chunk=40, marginals=False, init_max_std=0.5)
     res = run_landmark_slam(log, cfg)
     assert res.uninitialised == [] and len(res.landmarks) == 12
@@ -56,7 +56,7 @@ def test_exact_recovery_noise_free(sensor, incremental):
                                                     ("range-bearing", 0.15, 0.12)])
 def test_noisy_world_accuracy(sensor, path_tol, lm_tol):
     log = _world_log(1, sigma_r=0.1, sigma_b=0.01, odo_sigma=(0.02, 0.01, 0.005))
-    res = run_landmark_slam(log, LandmarkConfig(sensor=sensor, noise="cauchy", range_sigma=0.1,
+    res = run_landmark_slam(log, LandmarkConfig.of(sensor=sensor, noise="cauchy", range_sigma=0.1,
                                                 bearing_sigma=0.01, chunk=40,
                                                 odometry_rate=(0.02, 0.01, 0.005)))
     a = ate(res.times, res.poses, log.gt_times, log.gt_poses)
@@ -71,13 +71,13 @@ def test_noisy_world_accuracy(sensor, path_tol, lm_tol):
 
 def test_mixture_adaptive_recovers_range_scale_and_rejects_outliers():
     log = _world_log(2, sigma_r=0.1, odo_sigma=(0.02, 0.01, 0.005), scale=1.06, offset=0.05, outliers=0.05)
-    cfg = LandmarkConfig(sensor="range", noise="mixture-adaptive", range_sigma=0.2, chunk=40,
+    cfg = LandmarkConfig.of(sensor="range", noise="mixture-adaptive", range_sigma=0.2, chunk=40,
                          odometry_rate=(0.02, 0.01, 0.005), marginals=False)
     res = run_landmark_slam(log, cfg)
     assert abs(res.noise.range_scale - 1.06) < 0.01 and abs(res.noise.range_sigma - 0.1) < 0.03
     assert 0.9 < res.noise.inlier_weight < 0.99
     ev = evaluate(log, res)
-    plain = evaluate(log, run_landmark_slam(log, LandmarkConfig(sensor="range", noise="gaussian", range_sigma=0.2,
+    plain = evaluate(log, run_landmark_slam(log, LandmarkConfig.of(sensor="range", noise="gaussian", range_sigma=0.2,
                                                                 chunk=40, odometry_rate=(0.02, 0.01, 0.005),
                                                                 marginals=False)))
     assert ev["ate_rmse_aligned_m"] < 0.2 < plain["ate_rmse_aligned_m"]
@@ -88,7 +88,7 @@ def test_straight_line_range_only_stays_uninitialised_not_nan():
     n = 60
     poses = np.column_stack([np.linspace(-10, 10, n), np.full(n, -11.0), np.zeros(n)])
     log = _world_log(3, poses=poses)
-    res = run_landmark_slam(log, LandmarkConfig(sensor="range", noise="gaussian", chunk=20, marginals=False))
+    res = run_landmark_slam(log, LandmarkConfig.of(sensor="range", noise="gaussian", chunk=20, marginals=False))
     assert len(res.uninitialised) > 0 and len(res.landmarks) == 0  # all collinear: mirror ambiguity
     assert np.all(np.isfinite(res.poses))
 
@@ -96,12 +96,12 @@ def test_straight_line_range_only_stays_uninitialised_not_nan():
 def test_config_and_input_errors():
     log = _world_log(0, laps=0.3)
     with pytest.raises(ValueError, match="sensor"):
-        run_landmark_slam(log, LandmarkConfig(sensor="sonar"))
+        run_landmark_slam(log, LandmarkConfig.of(sensor="sonar"))
     with pytest.raises(ValueError, match="noise"):
-        run_landmark_slam(log, LandmarkConfig(noise="student"))
+        run_landmark_slam(log, LandmarkConfig.of(noise="student"))
     log.meas_range[:] = np.nan
     with pytest.raises(ValueError, match="no measurement"):
-        run_landmark_slam(log, LandmarkConfig(sensor="range"))
+        run_landmark_slam(log, LandmarkConfig.of(sensor="range"))
 
 
 def test_cli_on_a_victoria_style_file(tmp_path, capsys):
