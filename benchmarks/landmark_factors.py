@@ -55,6 +55,9 @@ ODO_SIGMA = np.array([0.03, 0.03, 0.005])
 W_FIXED = 0.9
 SELFTUNE_SCALE = 10.0
 EM_ANNEAL = 30.0   # graduated sigmas x max(1, 30 * 0.5^round) in the EM x-steps
+# the tables in BENCHMARKS.md were measured with the plain selftune (before the graduated start,
+# the MAP prior and the posterior variance became its defaults); this start is already broad
+PLAIN_SELFTUNE = dict(graduated=False, posterior_variance=False, prior_nu=0.0)
 METHODS = ("gaussian", "huber", "cauchy", "dcs", "gnc",
            "ours-fixed", "ours-selftuned",                    # EM, joint hit/short/rand mixture
            "ours-robust-fixed", "ours-robust-selftuned",      # Robust, 2-D Gaussian-uniform
@@ -258,7 +261,7 @@ def run_method(name, poses, odos, meas, init):
             nb = noise.GaussianUniform(SIGMA_B * SELFTUNE_SCALE, 0.5, ub)
             nr = noise.GaussianUniform(SIGMA_R * SELFTUNE_SCALE, 0.5, ur)
             g, ib, ir = build_split_graph(poses, odos, meas, nb, nr)
-            st = selftune(g, init, [nb, nr], [ib, ir], max_rounds=15)
+            st = selftune(g, init, [nb, nr], [ib, ir], max_rounds=15, **PLAIN_SELFTUNE)
             values = st.values
             info = {"iterations": sum(x.iterations for x in st.results), "rounds": st.rounds,
                     "w_inlier": [m.w_inlier for m in st.noise],
@@ -275,7 +278,7 @@ def run_method(name, poses, odos, meas, init):
             # half inliers); the rounds narrow it to the data (and act as a continuation)
             broad = noise.GaussianUniform(sig * SELFTUNE_SCALE, 0.5, u)
             g, idx = build_graph(poses, odos, meas, broad)
-            st = selftune(g, init, broad, idx, max_rounds=15)
+            st = selftune(g, init, broad, idx, max_rounds=15, **PLAIN_SELFTUNE)
             values = st.values
             info = {"iterations": sum(x.iterations for x in st.results), "rounds": st.rounds,
                     "w_inlier": st.noise.w_inlier, "sigma": st.noise.sigma.tolist()}

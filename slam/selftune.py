@@ -3,7 +3,8 @@
 API
 ---
 ``selftune(graph, initial, noise, factor_indices=None, *, method="lm", max_rounds=10,
-           tol=1e-4, em_max_iter=100, progress=False, **optimize_kwargs) -> SelfTuneResult``
+           tol=1e-4, em_max_iter=100, graduated=True, prior_nu=2.0, posterior_variance=True,
+           progress=False, **optimize_kwargs) -> SelfTuneResult``
     ``noise`` may also be a list of models (e.g. one for bearing factors, one for range factors),
     ``factor_indices`` then a list of index lists; each group is refitted on its own residuals
     and ``SelfTuneResult.noise`` is the list of refitted models.
@@ -19,11 +20,17 @@ API
     (factors.noise.BearingRangeMixture) by EM, x-steps in gtsam's own BearingRangeFactor2D.
 ``demo(out_dir)``: the ``sensor-slam demo`` section (simulated landmark SLAM, 30 % outliers).
 
-The loop (the libRSF idea of Pfeifer et al. 2021 for GTSAM):
+The loop (the libRSF idea of Pfeifer et al. 2021 for GTSAM), from the start a GTSAM user has:
+    0. graduated start: each inlier component as wide as the residuals at the initial estimate
+       (``wide_start``: 1.4826 x their median absolute value, half inliers), so dead reckoning
+       lies inside the inlier basin; EM narrows it as the estimate improves (GNC's continuation,
+       Yang et al. 2020, with the schedule given by the data instead of a fixed factor);
     1. solve the graph with the current mixture (slam.optimize);
     2. E-step + M-step on the measurement residuals r_i = h_i(x) - z_i: ``noise.fit`` runs EM
        whose responsibilities come from factors.mixture.log_mixture — the same numbers the
-       factors use as IRLS weights;
+       factors use as IRLS weights; MAP-EM guards against variance collapse: E[r_i^2] =
+       r_i^2 + J_i Sigma J_i^T (``residual_variances``, the estimate's own uncertainty) and a
+       weak conjugate prior on each sigma (factors.noise.SigmaPrior);
     3. re-solve with the refitted mixture from the current estimate;
     stop when the joint log-likelihood  sum_i log p(r_i) - (other factors' error)  improves by
     less than ``tol`` per measurement, or after ``max_rounds``; the best round is returned.
@@ -165,14 +172,18 @@ def wide_start(noise, r: np.ndarray):
     return noise._replace(s, noise.scales, w)
 
 
-def refit(noise, r: np.ndarray, prior=None, max_iter: int = 100, variance=None):
+def refit(noise, r: np.ndarray, prior=None, max_iter: int = 100, variance=None, two_starts: bool = True):
     """The M-step of one round: EM on the residuals r from two starts, the current model and
     ``wide_start`` at the spread of r (a wide Gaussian that explains every residual is a fixed
     point EM leaves only slowly); the fit of higher (MAP) log-likelihood wins. ``variance``:
-    the residuals' variance from the estimate's uncertainty (``residual_variances``)."""
+    the residuals' variance from the estimate's uncertainty (``residual_variances``).
+    ``two_starts=False``: EM from the current model only (plain EM)."""
     kw = dict(max_iter=max_iter, prior=prior, variance=variance)
-    fits = [noise.fit(r, **kw),
-            wide_start(noise._replace(np.full(noise.dim, 1e-12), noise.scales, noise.weights), r).fit(r, **kw)]
+    fits = [noise.fit(r, **kw)]
+    if two_starts:
+        fits.append(wide_start(noise._replace(np.full(noise.dim, 1e-12), noise.scales, noise.weights), r).fit(r, **kw))
+    if len(fits) == 1:
+        return fits[0]
     rr = r if noise.dim > 1 else r[:, 0]
     score = [float(np.sum(f.logpdf(rr))) + (prior.log_density(f.sigma) if prior is not None else 0.0)
              for f in fits]
@@ -257,7 +268,7 @@ def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
     for _ in range(int(max_rounds)):
         rounds += 1
         var = residual_variances(g, groups_, values) if posterior_variance else None
-        new = [refit(nz, r, pr, em_max_iter, None if var is None else v)
+        new = [refit(nz, r, pr, em_max_iter, None if var is None else v, two_starts=graduated)
                for nz, r, pr, v in zip(cur, rs, priors, var or [None] * len(cur))]
         g, groups_ = build(new)
         res = optimize(g, values, method, **optimize_kwargs)
