@@ -48,6 +48,10 @@ class MotionNoise:
     alpha2: float = 0.2
     alpha3: float = 0.2
     alpha4: float = 0.2
+    # heavy tail: this share of the particles moves with ``slip_scale`` times the noise std
+    # (wheel slip, a bump: odometry that is wrong by far more than its Gaussian allows)
+    slip_fraction: float = 0.1
+    slip_scale: float = 5.0
 
 
 @dataclass
@@ -120,7 +124,8 @@ def sample_motion_model_odometry(particles: np.ndarray, odo_prev: np.ndarray, od
     rot1, trans, rot2, perturb each with zero-mean Gaussians of variance
         rot1: a1 rot1^2 + a2 trans^2,  trans: a3 trans^2 + a4 (rot1^2 + rot2^2),
         rot2: a1 rot2^2 + a2 trans^2,
-    and apply them to every particle. Below 1 cm of translation rot1 is taken as 0 (its atan2 is
+    and apply them to every particle; a share ``slip_fraction`` of the particles draws its noise
+    ``slip_scale`` times wider (a Gaussian scale mixture: the odometry's heavy tail). Below 1 cm of translation rot1 is taken as 0 (its atan2 is
     odometry noise), and a backward step uses the rotation to the reversed heading for the noise
     (as Nav2 AMCL does)."""
     dx, dy = odo_now[0] - odo_prev[0], odo_now[1] - odo_prev[1]
@@ -136,6 +141,8 @@ def sample_motion_model_odometry(particles: np.ndarray, odo_prev: np.ndarray, od
     s_trans = np.sqrt(a.alpha3 * trans ** 2 + a.alpha4 * (r1n ** 2 + r2n ** 2))
     s_rot2 = np.sqrt(a.alpha1 * r2n ** 2 + a.alpha2 * trans ** 2)
     e = rng.standard_normal((3, n))
+    if a.slip_fraction > 0:
+        e[:, rng.random(n) < a.slip_fraction] *= a.slip_scale
     h1 = rot1 - s_rot1 * e[0]
     t = trans - s_trans * e[1]
     h2 = rot2 - s_rot2 * e[2]
@@ -642,8 +649,7 @@ def _run_graph(grid, model, mcl, calib, scans, odometry, cfg, start, start_cov, 
                                      "z_hit": cfg.sensor.z_hit / (cfg.sensor.z_hit + cfg.sensor.z_rand)}
     loc = GraphLocalizer(fld, params["sigma_hit"], params["z_hit"], range_max, cfg.mcl.motion, gc,
                          min_range=cfg.sensor.min_range)
-    times = np.array([float(s.stamp) for s in scans])
-    return run_graph(mcl, loc, scans, odometry, times, start=start, start_cov=start_cov, snapshots=snapshots)
+    return run_graph(mcl, loc, scans, odometry, start=start, start_cov=start_cov, snapshots=snapshots)
 
 
 class _Grid:

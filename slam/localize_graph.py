@@ -1,7 +1,9 @@
 """Factor-graph localization in a given map: a fixed-lag smoother over odometry and scan-to-map
 factors, started from MCL's estimate once MCL has converged.
 
-    MCL (slam.localize) until its cloud is compact (the filter's own convergence test)
+    MCL (slam.localize) until its cloud is compact (the filter's own convergence test); MCL
+    keeps running beside the smoother and restarts it at its estimate when the two part by
+    more than ``restart_m`` (odometry that slipped further than its factors allow)
     prior         PriorFactorPose2 at MCL's estimate, MCL's covariance
     for each later scan:
         odometry      BetweenFactorPose2 of the odometry increment; its covariance is the motion
@@ -45,6 +47,7 @@ class GraphConfig:
     min_sigma_xy: float = 0.002      # floors of the odometry factor (m, rad): a still robot
     min_sigma_theta: float = 0.001
     relinearize_threshold: float = 0.01
+    restart_m: float = 0.2           # restart at MCL's estimate when farther than this (m)
     smoother: str = "batch"            # "batch" (LM over the window) or "incremental" (iSAM2)
     progress: bool = True
 
@@ -80,17 +83,19 @@ class GraphLocalizer:
         self.sigma, self.z_hit, self.range_max = float(sigma), float(z_hit), float(range_max)
         self.motion = motion
         self.min_range = min_range
-        if self.cfg.smoother == "incremental":
-            params = gtsam.ISAM2Params()
-            params.setRelinearizeThreshold(self.cfg.relinearize_threshold)
-            params.relinearizeSkip = 1
-            self.smoother = gtsam.IncrementalFixedLagSmoother(self.cfg.lag - 0.5, params)
-        else:
-            self.smoother = gtsam.BatchFixedLagSmoother(self.cfg.lag - 0.5)
+        self.smoother = None
         self.k = -1
         self.last_odo: np.ndarray | None = None
         self.last_pose: np.ndarray | None = None
         self.estimates: dict[int, np.ndarray] = {}
+
+    def _new_smoother(self):
+        if self.cfg.smoother == "incremental":
+            params = gtsam.ISAM2Params()
+            params.setRelinearizeThreshold(self.cfg.relinearize_threshold)
+            params.relinearizeSkip = 1
+            return gtsam.IncrementalFixedLagSmoother(self.cfg.lag - 0.5, params)
+        return gtsam.BatchFixedLagSmoother(self.cfg.lag - 0.5)
 
     def _scan_factor(self, key: int, ranges: np.ndarray, angles: np.ndarray):
         sub = max(1, int(np.ceil(ranges.size / self.cfg.beams)))
@@ -98,24 +103,26 @@ class GraphLocalizer:
                                   sigma=self.sigma, z_hit=self.z_hit, alpha=self.cfg.alpha,
                                   subsample=sub, min_range=self.min_range)
 
-    def start(self, t: float, pose: np.ndarray, cov: np.ndarray, odo: np.ndarray,
+    def start(self, i: int, pose: np.ndarray, cov: np.ndarray, odo: np.ndarray,
               ranges: np.ndarray, angles: np.ndarray) -> np.ndarray:
-        """The first pose: a prior at MCL's estimate with MCL's covariance (floored)."""
-        self.k = 0
+        """(Re)start at scan ``i``: a new smoother, a prior at MCL's estimate with MCL's
+        covariance (floored)."""
+        self.smoother = self._new_smoother()
+        self.k = int(i)
         g = gtsam.NonlinearFactorGraph()
         cov = cov + np.diag([self.cfg.min_sigma_xy ** 2] * 2 + [self.cfg.min_sigma_theta ** 2])
-        g.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(*pose), gtsam.noiseModel.Gaussian.Covariance(cov)))
-        self._add_scan(g, 0, ranges, angles)
+        g.add(gtsam.PriorFactorPose2(X(self.k), gtsam.Pose2(*pose), gtsam.noiseModel.Gaussian.Covariance(cov)))
+        self._add_scan(g, self.k, ranges, angles)
         v = gtsam.Values()
-        v.insert(X(0), gtsam.Pose2(*pose))
-        return self._update(g, v, t, odo)
+        v.insert(X(self.k), gtsam.Pose2(*pose))
+        return self._update(g, v, odo)
 
     def _add_scan(self, g, k: int, ranges, angles) -> None:
         used = (ranges < self.range_max) & (ranges > self.min_range)
         if used.sum() >= 10:
             g.add(self._scan_factor(X(k), ranges, angles))
 
-    def step(self, t: float, odo: np.ndarray, ranges: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    def step(self, odo: np.ndarray, ranges: np.ndarray, angles: np.ndarray) -> np.ndarray:
         """Add one scan: odometry factor from the previous pose, scan-to-map factor, update."""
         inc = relative_pose(self.last_odo, odo)[0]
         self.k += 1
@@ -127,18 +134,9 @@ class GraphLocalizer:
         self._add_scan(g, k, ranges, angles)
         v = gtsam.Values()
         v.insert(X(k), gtsam.Pose2(*compose(self.last_pose, inc)[0]))
-        return self._update(g, v, t, odo)
+        return self._update(g, v, odo)
 
-    def marginal(self) -> np.ndarray:
-        """Marginal covariance of the newest pose in the window."""
-        factors = self.smoother.getFactors()
-        graph = gtsam.NonlinearFactorGraph()
-        for j in range(factors.size()):
-            if factors.exists(j):
-                graph.add(factors.at(j))
-        return np.asarray(gtsam.Marginals(graph, self.smoother.calculateEstimate()).marginalCovariance(X(self.k)))
-
-    def _update(self, g, v, t: float, odo: np.ndarray) -> np.ndarray:
+    def _update(self, g, v, odo: np.ndarray) -> np.ndarray:
         stamps = gtsam.FixedLagSmootherKeyTimestampMap()
         stamps.insert((X(self.k), float(self.k)))    # the lag counts scans: logs have gaps
         self.smoother.update(g, v, stamps)
@@ -151,11 +149,13 @@ class GraphLocalizer:
         return self.last_pose
 
 
-def run_graph(mcl: MCL, localizer: GraphLocalizer, scans: list, odometry: np.ndarray, times: np.ndarray,
-              *, start=None, start_cov=None, progress: bool | None = None,
-              snapshots: tuple[int, ...] = ()) -> LocalizationResult:
-    """MCL until converged, then the fixed-lag smoother for the rest of the log (see module doc).
-    ``snapshots``: MCL's particles, or 500 draws from the smoother's marginal of the newest pose."""
+def run_graph(mcl: MCL, localizer: GraphLocalizer, scans: list, odometry: np.ndarray, *, start=None,
+              start_cov=None, progress: bool | None = None, snapshots: tuple[int, ...] = ()
+              ) -> LocalizationResult:
+    """MCL until converged, then the fixed-lag smoother (see module doc). MCL keeps running
+    beside it: when the smoother's newest pose is more than ``restart_m`` from MCL's (converged)
+    estimate, the smoother restarts there (a slip the odometry factors could not follow).
+    ``snapshots``: MCL's particles at those scans."""
     t0 = time.perf_counter()
     n = len(scans)
     odometry = np.asarray(odometry, dtype=float)
@@ -171,31 +171,30 @@ def run_graph(mcl: MCL, localizer: GraphLocalizer, scans: list, odometry: np.nda
     if show:
         from tqdm import tqdm
         it = tqdm(it, desc="graph localization", unit="scan", file=sys.stderr, mininterval=1.0)
-    first = None
-    snaps = {}
-    rng = np.random.default_rng(0)
+    first, restarts, snaps = None, 0, {}
     for i in it:
         s = scans[i]
+        count[i] = mcl.particles.shape[0]
+        est, covs[i] = mcl.step(odometry[i - 1] if i else None, odometry[i], s.ranges, s.angles)
+        conv[i] = mcl.converged(covs[i])
         if first is None:
-            count[i] = mcl.particles.shape[0]
-            poses[i], covs[i] = mcl.step(odometry[i - 1] if i else None, odometry[i], s.ranges, s.angles)
-            conv[i] = mcl.converged(covs[i])
+            poses[i] = est
             if conv[i] and mcl.updates > 0:
                 first = i
-                localizer.start(times[i], poses[i], covs[i], odometry[i], s.ranges, s.angles)
+                localizer.start(i, est, covs[i], odometry[i], s.ranges, s.angles)
         else:
-            poses[i] = localizer.step(times[i], odometry[i], s.ranges, s.angles)
-            conv[i] = True
+            poses[i] = localizer.step(odometry[i], s.ranges, s.angles)
+            if conv[i] and np.hypot(*(poses[i, :2] - est[:2])) > localizer.cfg.restart_m:
+                restarts += 1
+                poses[i] = localizer.start(i, est, covs[i], odometry[i], s.ranges, s.angles)
         if i in snapshots:
-            snaps[i] = mcl.particles.copy() if first is None or i == first else \
-                rng.multivariate_normal(poses[i], localizer.marginal(), 500)
-    if first is not None:
-        for k, p in localizer.estimates.items():      # smoothed: the last estimate of each pose
-            poses[first + k] = p
+            snaps[i] = mcl.particles.copy()
+    for k, p in localizer.estimates.items():      # smoothed: the last estimate of each pose
+        poses[k] = p
     return LocalizationResult([s.stamp for s in scans], poses, covs, count, conv,
                               time.perf_counter() - t0, snaps,
                               {"updates": mcl.updates, "injected": mcl.injected,
-                               "graph_from_scan": first})
+                               "graph_from_scan": first, "graph_restarts": restarts})
 
 
 __all__ = ["GraphConfig", "GraphLocalizer", "odometry_covariance", "run_graph"]

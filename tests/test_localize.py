@@ -20,7 +20,7 @@ def test_motion_model_noise_free_is_the_odometry_increment():
     rng = np.random.default_rng(0)
     p = rng.normal(size=(50, 3))
     a, b = np.array([1.0, 2.0, 0.3]), np.array([1.4, 2.1, 0.5])
-    out = sample_motion_model_odometry(p, a, b, MotionNoise(0, 0, 0, 0), rng)
+    out = sample_motion_model_odometry(p, a, b, MotionNoise(0, 0, 0, 0, slip_fraction=0.0), rng)
     from slam.se2 import relative_pose
     np.testing.assert_allclose(out, compose(p, np.repeat(relative_pose(a, b), 50, axis=0)), atol=1e-12)
 
@@ -29,7 +29,7 @@ def test_motion_model_variances_are_table_5_6():
     """rot1, trans, rot2 of the sampled moves have the variances of Thrun et al. table 5.6."""
     rng = np.random.default_rng(1)
     n = 200_000
-    noise = MotionNoise(0.01, 0.02, 0.01, 0.01)  # trans > 0 in all draws (7 sigma)
+    noise = MotionNoise(0.01, 0.02, 0.01, 0.01, slip_fraction=0.0)  # trans > 0 in all draws (7 sigma)
     a, b = np.array([0.0, 0.0, 0.0]), np.array([0.5, 0.2, 0.6])
     out = sample_motion_model_odometry(np.zeros((n, 3)), a, b, noise, rng)
     rot1, trans = np.arctan2(0.2, 0.5), np.hypot(0.5, 0.2)

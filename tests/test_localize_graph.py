@@ -22,7 +22,7 @@ def test_odometry_covariance_is_the_motion_models():
     """The covariance of (dx, dy, dtheta) given to the odometry factor matches the spread of moves
     drawn by sample_motion_model_odometry (small noise: the linearisation holds)."""
     rng = np.random.default_rng(0)
-    noise = MotionNoise(0.002, 0.001, 0.003, 0.002)
+    noise = MotionNoise(0.002, 0.001, 0.003, 0.002, slip_fraction=0.0)
     a, b = np.array([0.3, -0.2, 0.4]), np.array([0.62, 0.05, 0.9])
     moves = sample_motion_model_odometry(np.tile(a, (200_000, 1)), a, b, noise, rng)
     d = relative_pose(np.tile(a, (len(moves), 1)), moves)
@@ -46,7 +46,7 @@ def test_graph_localization_tracks_a_simulated_run():
     mcl = MCL(model, FreeSpace(~w.occupied, w.resolution, w.origin),
               MCLConfig(seed=0, progress=False, motion=MotionNoise(0.1, 0.1, 0.1, 0.1)))
     loc = GraphLocalizer(f, 0.05, 0.9, 25.0, mcl.cfg.motion, GraphConfig(progress=False))
-    res = run_graph(mcl, loc, scans, odo, np.arange(len(scans)) * 0.2, start=sim.poses[0])
+    res = run_graph(mcl, loc, scans, odo, start=sim.poses[0])
     assert res.stats["graph_from_scan"] is not None and res.stats["graph_from_scan"] < 5
     err = np.hypot(*(res.poses[:, :2] - sim.poses[:, :2]).T)
     assert np.sqrt(np.mean(err ** 2)) < 0.03 and err.max() < 0.08

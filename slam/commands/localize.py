@@ -126,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
            "load_average": round(os.getloadavg()[0], 2),
            "particles_mean": float(np.mean(res.particles[res.particles > 0])) if (res.particles > 0).any() else 0.0,
            "particles_max": int(res.particles.max()), "injected": int(res.stats.get("injected", 0)),
-           "calibration": loc.calibration.get("params"), "graph_from_scan": res.stats.get("graph_from_scan")}
+           "calibration": loc.calibration.get("params"), "graph_from_scan": res.stats.get("graph_from_scan"),
+           "graph_restarts": res.stats.get("graph_restarts")}
     conv = np.asarray(res.converged, bool)
     out["filter_converged_after_scans"] = _stays(conv)
     out.update(trans_err_mean_m=None, trans_err_std_m=None, rot_err_mean_deg=None, rot_err_std_deg=None,
