@@ -630,7 +630,8 @@ def localize(grid, scans: list, odometry: np.ndarray, config: LocalizeConfig | N
     range_max = max(float(s.max_range) for s in scans)
     free = FreeSpace(grid.free(), grid.resolution, grid.origin)
     model = make_model(grid, cfg.sensor, range_max, scans[0].ranges.size)
-    calib = calibrate(model, free, scans, odometry, cfg, start)
+    calib = calibrate(model, free, scans, odometry, cfg, start) if cfg.method == "graph" else \
+        {"scans": 0, "params": None}                 # MCL runs on Nav2's laser parameters
     start_cov = np.diag(np.square(cfg.start_sigma))
     mcl = MCL(model, free, cfg.mcl)
     if cfg.method == "mcl":
