@@ -452,6 +452,7 @@ class Scan:
     stamp: str
     ranges: np.ndarray
     angles: np.ndarray
+    max_range: float = np.inf
 
 
 def run_mcl(mcl: MCL, scans: list, odometry: np.ndarray, *, start=None, start_cov=None,
@@ -574,29 +575,17 @@ def make_model(grid, cfg: SensorConfig, range_max: float, n_beams: int, field_=N
 
 
 def fit_model(model, scans: list, poses: np.ndarray) -> dict:
-    """EM of the model's noise parameters on scans seen from ``poses``: ``EndPointModel.fit`` on
-    the end-point distances (likelihood field) or ``BeamMixture.fit`` on (z, z*) (beam model)."""
+    """EM of a likelihood field's end-point model (``EndPointModel.fit``) on the end-point
+    distances of ``scans`` seen from ``poses``: sigma_hit, z_hit, z_rand (max-range beams skipped)."""
     from factors.fields import EndPointModel
-    from factors.particles import LikelihoodFieldBatch
-    from factors.beam import BeamMixture
-    if isinstance(model, LikelihoodFieldBatch):
-        d, n_max = [], 0
-        for s, p in zip(scans, poses):
-            local = model.endpoints_local(s.ranges, s.angles)
-            d.append(model.distances(p[None], local)[0])
-            n_max += int((s.ranges[::model.subsample] >= model.model.range_max).sum())
-        d = np.clip(np.concatenate(d), 0.0, model.model.max_dist)
-        m = model.model
-        fitted, _ = EndPointModel.fit(d, m.max_dist, m.range_max, init={"z_hit": m.z_hit, "sigma_hit": m.sigma_hit})
-        return dict(sigma_hit=fitted.sigma_hit, z_hit=fitted.z_hit / (1 - fitted.z_max),
-                    z_rand=fitted.z_rand / (1 - fitted.z_max), n=int(d.size))
-    z = np.concatenate([np.minimum(s.ranges[::model.subsample], model.model.range_max) for s in scans])
-    z_exp = np.concatenate([model.expected_ranges(p[None], s.angles[::model.subsample])[0]
-                            for s, p in zip(scans, poses)])
-    fit = BeamMixture.fit(z, z_exp, model.model.range_max, init=model.model)
-    out = {k: v for k, v in fit.model.params().items() if k not in ("range_max", "max_width")}
-    out["n"] = int(z.size)
-    return out
+    d = []
+    for s, p in zip(scans, poses):
+        local = model.endpoints_local(s.ranges, s.angles)
+        d.append(model.distances(p[None], local)[0])
+    d = np.clip(np.concatenate(d), 0.0, model.model.max_dist)
+    m = model.model
+    fitted, _ = EndPointModel.fit(d, m.max_dist, m.range_max, init={"z_hit": m.z_hit, "sigma_hit": m.sigma_hit})
+    return dict(sigma_hit=fitted.sigma_hit, z_hit=fitted.z_hit, z_rand=fitted.z_rand, n=int(d.size))
 
 
 # ---------------------------------------------------------------------- the pipeline
@@ -628,6 +617,9 @@ def localize(grid, scans: list, odometry: np.ndarray, config: LocalizeConfig | N
     if cfg.method not in ("mcl", "graph"):
         raise ValueError(f"method: expected 'mcl' or 'graph', got {cfg.method!r}")
     range_max = max(float(s.max_range) for s in scans)
+    # readings beyond the sensor's maximum (SICK no-returns, 81.83 m in the Intel log) are
+    # max-range readings: the beam model scores them as such, the likelihood field skips them
+    scans = [Scan(s.stamp, np.minimum(s.ranges, range_max), s.angles, range_max) for s in scans]
     free = FreeSpace(grid.free(), grid.resolution, grid.origin)
     model = make_model(grid, cfg.sensor, range_max, scans[0].ranges.size)
     calib = calibrate(model, free, scans, odometry, cfg, start) if cfg.method == "graph" else \

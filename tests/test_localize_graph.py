@@ -111,3 +111,13 @@ def test_cli_errors_are_one_line(shared_data, tmp_path, capsys):
     assert main(["localize", "--map", str(tmp_path / "m.yaml"), "--log", str(log),
                  "--plot", str(tmp_path)]) == 2
     assert "--plot" in capsys.readouterr().err
+
+
+def test_cli_beam_model(shared_data, intel_map, capsys):
+    """The beam model (ray cast per particle) on the first 200 scans; no-return readings (81.83 m,
+    beyond the 80 m range) are max-range readings."""
+    log = shared_data("intel_lab", "intel.clf.bz2")
+    assert main(["localize", "--map", str(intel_map / "map.yaml"), "--log", str(log), "--max-scans", "200",
+                 "--model", "beam", "--reference", str(intel_map / "ref.tum"), "--json", "--no-progress"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["model"] == "beam" and out["lost_fraction"] == 0.0 and out["ref_rmse_m"] < 0.1
