@@ -1,8 +1,8 @@
 """Benchmark: a simulated sonar ring (issue 12.4): EM per incidence group, and MCL with the
 sonar ring alone, against one beam model for every incidence angle (the peer).
 
-    .venv/bin/python benchmarks/sonar.py [--seed 0] [--laps 2] [--sweeps 40] [--particles 500]
-                                         [--mcl-laps 1] [--mcl-seeds 3] [--plot out/sonar]
+    .venv/bin/python benchmarks/sonar.py [--seed 0] [--laps 2] [--sweeps 40] [--mcl-laps 1]
+                                         [--mcl-seeds 3] [--plot out/sonar]
 
 World, ring and readings: ``slam.datasets.simulated_sonar`` (16 sonars, 25 deg cones, 6 m, a
 12 x 9 m room world at 0.1 m; readings drawn from its per-incidence beam model).
@@ -17,10 +17,9 @@ World, ring and readings: ``slam.datasets.simulated_sonar`` (16 sonars, 25 deg c
 2. MCL, tracking from the known start along ``--mcl-laps`` laps of ``--mcl-seeds`` new runs
    (other seeds, so other worlds, odometry and readings): the
    ring's likelihood ``SonarRingModel.loglik`` with the fitted per-incidence model (ours) and
-   with the peer's single model, same particles budget, same odometry, same seed; and dead
-   reckoning. Position RMSE, max error, share of sweeps more than 0.5 m off, time per update.
-The particle filter is ``slam.localize`` when present, else the minimal one below (see
-:func:`track`). ``--plot P`` writes P_em.png (fitted densities per group over histograms) and
+   with the peer's single model, the same filter (``slam.localize.MCL``, its defaults), odometry
+   and seed; and dead reckoning. Position RMSE, max error, share of sweeps more than 0.5 m off,
+   mean particle count (KLD-sampling), time per update. ``--plot P`` writes P_em.png (fitted densities per group over histograms) and
 P_mcl.png (trajectories over the map, first MCL seed).
 """
 from __future__ import annotations
@@ -36,11 +35,9 @@ from factors.beam import BeamMixture
 from factors.sonar import IncidenceBeamModel, SonarRingModel
 from slam.datasets.simulated import dead_reckoning
 from slam.datasets.simulated_sonar import SONAR_EDGES_DEG, draw_sweeps, simulate_sonar
-from slam.se2 import compose
 
 PARAMS = ("z_hit", "z_short", "z_max", "z_rand", "sigma_hit", "lambda_short")
 GROUP_NAMES = ("head-on", "oblique", "grazing")
-ODOMETRY_SIGMA = (0.02, 0.01, 0.01)  # simulate_sonar's odometry noise per step (dx, dy, dtheta)
 
 
 class OneModel:
@@ -132,48 +129,22 @@ def em_part(sim, sweeps: int, seed: int):
 
 
 # ------------------------------------------------------------------------------ MCL
-def _low_variance_resample(w: np.ndarray, rng) -> np.ndarray:
-    """Thrun et al. table 4.4: one random offset, N equally spaced pointers into the cdf."""
-    n = w.size
-    u = (rng.random() + np.arange(n)) / n
-    return np.minimum(np.searchsorted(np.cumsum(w), u), n - 1)
-
-
-def track(model: SonarRingModel, start, odometry, ranges, angles, n: int, seed: int,
-          progress: bool = True):
-    """Minimal MCL (Thrun et al. table 8.2) used while ``slam.localize`` is not on main: the
-    sample motion model adds the simulator's odometry noise (ODOMETRY_SIGMA, the noise
-    ``simulate_sonar`` draws) to each particle's odometry increment; importance weights from
-    ``model.loglik``; low-variance resampling when the effective sample size drops below n/2.
-    Returns the weighted-mean poses (T, 3) and (wall, CPU) seconds per update."""
-    rng = np.random.default_rng(seed)
-    sig = np.asarray(ODOMETRY_SIGMA)
-    p = np.tile(np.asarray(start, float), (n, 1))
-    logw = np.zeros(n)
-    est = [np.asarray(start, float)]
-    it = range(len(odometry))
-    if progress:
-        from tqdm import tqdm
-        it = tqdm(it, desc="mcl", unit="sweep", leave=False, file=sys.stderr)
-    t0, c0 = time.perf_counter(), time.process_time()
-    for t in it:
-        # 1. sample the motion model
-        p = compose(p, odometry[t] + rng.normal(size=(n, 3)) * sig)
-        # 2. importance weights from the ring's likelihood
-        logw = logw + model.loglik(p, ranges[t + 1], angles)
-        w = np.exp(logw - logw.max())
-        w /= w.sum()
-        # 3. estimate: weighted mean (circular in theta)
-        th = np.arctan2(w @ np.sin(p[:, 2]), w @ np.cos(p[:, 2]))
-        est.append(np.r_[w @ p[:, :2], th])
-        # 4. resample when the weights degenerate
-        if 1.0 / np.sum(w * w) < 0.5 * n:
-            p = p[_low_variance_resample(w, rng)]
-            logw = np.zeros(n)
-        else:
-            logw = np.log(w)
-    k = max(len(odometry), 1)
-    return np.array(est), ((time.perf_counter() - t0) / k, (time.process_time() - c0) / k)
+def track(model: SonarRingModel, run, seed: int, config=None, progress: bool = True):
+    """MCL of ``slam.localize`` (augmented, KLD-sampling; its defaults: Nav2 AMCL's motion noise
+    alpha1..4 = 0.2, 500..2000 particles) with the ring's likelihood, from the known start
+    (N(start, diag(0.1 m, 0.1 m, 0.05 rad)^2), run_mcl's default). The odometry poses are the
+    simulated odometry increments chained from the start. Returns (LocalizationResult,
+    (wall, CPU) seconds per update)."""
+    from slam.localize import MCL, FreeSpace, MCLConfig, Scan, run_mcl
+    cfg = config or MCLConfig(seed=seed, progress=progress)
+    w = run.world
+    mcl = MCL(model, FreeSpace(~w.occupied, w.resolution, w.origin), cfg)
+    scans = [Scan(f"{i:d}", run.ranges[i], run.ring.angles) for i in range(len(run.poses))]
+    odo = dead_reckoning(run.poses[0], run.odometry)
+    c0 = time.process_time()
+    res = run_mcl(mcl, scans, odo, start=run.poses[0], progress=progress)
+    k = max(len(scans), 1)
+    return res, (res.seconds / k, (time.process_time() - c0) / k)
 
 
 def _errors(est, truth):
@@ -181,35 +152,38 @@ def _errors(est, truth):
     return float(np.sqrt(np.mean(d ** 2))), float(d.max()), float(np.mean(d > 0.5))
 
 
-def mcl_part(seeds, laps: float, n: int, ours: IncidenceBeamModel, peer: IncidenceBeamModel):
+def mcl_part(seeds, laps: float, ours: IncidenceBeamModel, peer: IncidenceBeamModel):
     """MCL along ``laps`` laps of a new simulated run per seed (a new world too: sonar_world(seed))."""
     rows, first = [], None
     for seed in seeds:
-        run = simulate_sonar(seed, laps=laps, odometry_sigma=ODOMETRY_SIGMA)
+        run = simulate_sonar(seed, laps=laps)
         ring = run.ring
         results = {}
         for name, m in (("per-incidence model (ours)", ours), ("one beam model (peer)", peer)):
             lik = SonarRingModel(run.grid, ring.poses, ring.opening, m)
-            est, per = track(lik, run.poses[0], run.odometry, run.ranges, ring.angles, n, seed)
-            rows.append((seed, name, *_errors(est, run.poses), per))
-            results[name] = est
+            res, per = track(lik, run, seed)
+            rows.append((seed, name, *_errors(res.poses, run.poses), per, float(res.particles.mean())))
+            results[name] = res.poses
         dr = dead_reckoning(run.poses[0], run.odometry)
-        rows.append((seed, "dead reckoning", *_errors(dr, run.poses), None))
+        rows.append((seed, "dead reckoning", *_errors(dr, run.poses), None, None))
         results["dead reckoning"] = dr
         if first is None:
             first = (run, results)
     print(f"\n## MCL with the sonar ring alone: {len(first[0].poses)} sweeps per run ({laps:g} "
-          f"lap(s), 16 sonars), {n} particles, known start, seeds {list(seeds)}\n")
-    print("| seed | likelihood | position RMSE | max error | sweeps > 0.5 m off | wall / CPU per update | RMSE vs ours |")
-    print("|---:|---|---:|---:|---:|---:|---:|")
-    for k, (seed, name, rmse, mx, lost, per) in enumerate(rows):
+          f"lap(s), 16 sonars), slam.localize.MCL (defaults), known start, seeds {list(seeds)}\n")
+    print("| seed | likelihood | position RMSE | max error | sweeps > 0.5 m off | particles (mean) "
+          "| wall / CPU per update | RMSE vs ours |")
+    print("|---:|---|---:|---:|---:|---:|---:|---:|")
+    for k, (seed, name, rmse, mx, lost, per, npart) in enumerate(rows):
         base = rows[k - k % 3][2]
         t = f"{1e3 * per[0]:.0f} / {1e3 * per[1]:.0f} ms" if per else ""
-        print(f"| {seed} | {name} | {rmse:.3f} m | {mx:.3f} m | {100 * lost:.1f} % | {t} | {rmse / base:.2f}x |")
+        npt = f"{npart:.0f}" if npart else ""
+        print(f"| {seed} | {name} | {rmse:.3f} m | {mx:.3f} m | {100 * lost:.1f} % | {npt} | {t} "
+              f"| {rmse / base:.2f}x |")
     for j, name in enumerate(("per-incidence model (ours)", "one beam model (peer)", "dead reckoning")):
         r = np.array([row[2:5] for row in rows[j::3]])
         print(f"| mean | {name} | {r[:, 0].mean():.3f} m | {r[:, 1].mean():.3f} m | "
-              f"{100 * r[:, 2].mean():.1f} % | | |")
+              f"{100 * r[:, 2].mean():.1f} % | | | |")
     return first
 
 
@@ -266,7 +240,6 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--laps", type=float, default=2.0, help="laps of the training run")
     ap.add_argument("--sweeps", type=int, default=40, help="sweeps per training pose")
-    ap.add_argument("--particles", type=int, default=500)
     ap.add_argument("--mcl-laps", type=float, default=1.0)
     ap.add_argument("--mcl-seeds", type=int, default=3, help="MCL runs (seeds seed+1 ...)")
     ap.add_argument("--plot", default=None, help="prefix of the PNG plots (P_em.png, P_mcl.png)")
@@ -281,7 +254,7 @@ def main(argv=None) -> int:
     cone_part(sim, seed=a.seed)
     fitted, peer, data = em_part(sim, a.sweeps, a.seed)
     seeds = range(a.seed + 1, a.seed + 1 + a.mcl_seeds)
-    run, results = mcl_part(seeds, a.mcl_laps, a.particles, fitted, peer)
+    run, results = mcl_part(seeds, a.mcl_laps, fitted, peer)
     if a.plot:
         plot_em(a.plot + "_em.png", sim, fitted, data)
         plot_mcl(a.plot + "_mcl.png", run, results)

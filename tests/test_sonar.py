@@ -157,26 +157,19 @@ def test_ring_model_bad_inputs(sim):
     assert incidence_groups(np.radians(45.0), np.radians(SONAR_EDGES_DEG)) == 2
 
 
-def _benchmark_mcl():
-    """The minimal particle filter of benchmarks/sonar.py (slam.localize is not on main yet)."""
-    import importlib.util
-    from pathlib import Path
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "sonar.py"
-    spec = importlib.util.spec_from_file_location("_sonar_benchmark", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_mcl_with_the_sonar_ring_alone_stays_localized():
-    bench = _benchmark_mcl()
-    run = simulate_sonar(3, laps=0.3, odometry_sigma=bench.ODOMETRY_SIGMA)
-    ring = run.ring
-    lik = SonarRingModel(run.grid, ring.poses, ring.opening, run.model)
-    est, _ = bench.track(lik, run.poses[0], run.odometry, run.ranges, ring.angles, 150, seed=0,
-                         progress=False)
-    err = np.hypot(*(est[:, :2] - run.poses[:, :2]).T)
     from slam.datasets.simulated import dead_reckoning
-    dr = np.hypot(*(dead_reckoning(run.poses[0], run.odometry)[:, :2] - run.poses[:, :2]).T)
-    assert np.sqrt(np.mean(err ** 2)) < 0.1 and err.max() < 0.3
-    assert dr.max() > 2 * err.max()  # the sonar ring, not the odometry, keeps it localized
+    from slam.localize import MCL, FreeSpace, MCLConfig, ParticleCount, Scan, run_mcl
+    run = simulate_sonar(5, laps=0.4)  # 122 sweeps, a corner; dead reckoning drifts ~0.8 m
+    ring, w = run.ring, run.world
+    lik = SonarRingModel(run.grid, ring.poses, ring.opening, run.model)
+    cfg = MCLConfig(count=ParticleCount(min_particles=100, max_particles=300), seed=0, progress=False)
+    mcl = MCL(lik, FreeSpace(~w.occupied, w.resolution, w.origin), cfg)
+    odo = dead_reckoning(run.poses[0], run.odometry)
+    scans = [Scan(str(i), run.ranges[i], ring.angles) for i in range(len(run.poses))]
+    res = run_mcl(mcl, scans, odo, start=run.poses[0])
+    err = np.hypot(*(res.poses[:, :2] - run.poses[:, :2]).T)
+    dr = np.hypot(*(odo[:, :2] - run.poses[:, :2]).T)
+    rmse = np.sqrt(np.mean(err ** 2))
+    assert rmse < 0.1 and err.max() < 0.35 and err[-1] < 0.1
+    assert np.sqrt(np.mean(dr ** 2)) > 3 * rmse  # the sonar ring, not the odometry, keeps it there
