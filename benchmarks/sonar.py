@@ -19,7 +19,9 @@ World, ring and readings: ``slam.datasets.simulated_sonar`` (16 sonars, 25 deg c
    ring's likelihood ``SonarRingModel.loglik`` with the fitted per-incidence model (ours) and
    with the peer's single model, the same filter (``slam.localize.MCL``, its defaults), odometry
    and seed; and dead reckoning. Position RMSE, max error, share of sweeps more than 0.5 m off,
-   mean particle count (KLD-sampling), time per update. ``--plot P`` writes P_em.png (fitted densities per group over histograms) and
+   mean particle count (KLD-sampling), time per update. Then global localization on the same
+   runs (particles uniform over free space): sweeps until the error stays below 0.5 m.
+``--plot P`` writes P_em.png (fitted densities per group over histograms) and
 P_mcl.png (trajectories over the map, first MCL seed).
 """
 from __future__ import annotations
@@ -129,12 +131,14 @@ def em_part(sim, sweeps: int, seed: int):
 
 
 # ------------------------------------------------------------------------------ MCL
-def track(model: SonarRingModel, run, seed: int, config=None, progress: bool = True):
+def track(model: SonarRingModel, run, seed: int, config=None, progress: bool = True,
+          global_start: bool = False):
     """MCL of ``slam.localize`` (augmented, KLD-sampling; its defaults: Nav2 AMCL's motion noise
     alpha1..4 = 0.2, 500..2000 particles) with the ring's likelihood, from the known start
     (N(start, diag(0.1 m, 0.1 m, 0.05 rad)^2), run_mcl's default). The odometry poses are the
-    simulated odometry increments chained from the start. Returns (LocalizationResult,
-    (wall, CPU) seconds per update)."""
+    simulated odometry increments chained from the start. ``global_start``: particles uniform
+    over free space instead (global localization). Returns (LocalizationResult, (wall, CPU)
+    seconds per update)."""
     from slam.localize import MCL, FreeSpace, MCLConfig, Scan, run_mcl
     cfg = config or MCLConfig(seed=seed, progress=progress)
     w = run.world
@@ -142,7 +146,7 @@ def track(model: SonarRingModel, run, seed: int, config=None, progress: bool = T
     scans = [Scan(f"{i:d}", run.ranges[i], run.ring.angles) for i in range(len(run.poses))]
     odo = dead_reckoning(run.poses[0], run.odometry)
     c0 = time.process_time()
-    res = run_mcl(mcl, scans, odo, start=run.poses[0], progress=progress)
+    res = run_mcl(mcl, scans, odo, start=None if global_start else run.poses[0], progress=progress)
     k = max(len(scans), 1)
     return res, (res.seconds / k, (time.process_time() - c0) / k)
 
@@ -152,9 +156,18 @@ def _errors(est, truth):
     return float(np.sqrt(np.mean(d ** 2))), float(d.max()), float(np.mean(d > 0.5))
 
 
+def _converged_after(err: np.ndarray, tol: float = 0.5):
+    """First sweep from which the error stays below ``tol`` to the end (None: never)."""
+    bad = np.flatnonzero(err >= tol)
+    if bad.size == 0:
+        return 0
+    return int(bad[-1]) + 1 if bad[-1] + 1 < err.size else None
+
+
 def mcl_part(seeds, laps: float, ours: IncidenceBeamModel, peer: IncidenceBeamModel):
-    """MCL along ``laps`` laps of a new simulated run per seed (a new world too: sonar_world(seed))."""
-    rows, first = [], None
+    """MCL along ``laps`` laps of a new simulated run per seed (a new world too: sonar_world(seed)):
+    tracking from the known start, then global localization (uniform start)."""
+    rows, grows, first = [], [], None
     for seed in seeds:
         run = simulate_sonar(seed, laps=laps)
         ring = run.ring
@@ -164,6 +177,11 @@ def mcl_part(seeds, laps: float, ours: IncidenceBeamModel, peer: IncidenceBeamMo
             res, per = track(lik, run, seed)
             rows.append((seed, name, *_errors(res.poses, run.poses), per, float(res.particles.mean())))
             results[name] = res.poses
+            g, gper = track(lik, run, seed, global_start=True)
+            err = np.hypot(*(g.poses[:, :2] - run.poses[:, :2]).T)
+            k = _converged_after(err)
+            after = float(np.sqrt(np.mean(err[k:] ** 2))) if k is not None else float("nan")
+            grows.append((seed, name, k, after, float(g.particles.mean()), gper))
         dr = dead_reckoning(run.poses[0], run.odometry)
         rows.append((seed, "dead reckoning", *_errors(dr, run.poses), None, None))
         results["dead reckoning"] = dr
@@ -184,6 +202,15 @@ def mcl_part(seeds, laps: float, ours: IncidenceBeamModel, peer: IncidenceBeamMo
         r = np.array([row[2:5] for row in rows[j::3]])
         print(f"| mean | {name} | {r[:, 0].mean():.3f} m | {r[:, 1].mean():.3f} m | "
               f"{100 * r[:, 2].mean():.1f} % | | | |")
+    print("\nGlobal localization (particles uniform over free space, same runs):\n")
+    print("| seed | likelihood | converged after (sweeps; error < 0.5 m from then on) | RMSE from then on "
+          "| particles (mean) | wall / CPU per update |")
+    print("|---:|---|---:|---:|---:|---:|")
+    for seed, name, k, after, npart, per in grows:
+        ks = "never" if k is None else str(k)
+        rm = "-" if k is None else f"{after:.3f} m"
+        print(f"| {seed} | {name} | {ks} | {rm} | {npart:.0f} | "
+              f"{1e3 * per[0]:.0f} / {1e3 * per[1]:.0f} ms |")
     return first
 
 
