@@ -123,7 +123,7 @@ def main() -> int:
     args = ap.parse_args()
     import amcl  # noqa: F401  (fail early: pip install amcl)
     out: dict = {"load_average_start": os.getloadavg()[0], "particles": [args.min_particles, args.particles]}
-    for name in args.only.split(","):
+    for name in [n for n in args.only.split(",") if n]:
         log_file, rel_file = RUNS[name]
         log = read_carmen(dataset_path(*log_file.split("/")), max_scans=args.max_scans)
         rel = read_relations(dataset_path(*rel_file.split("/")))
