@@ -13,7 +13,9 @@ API
         BearingFactor2D/3D, BearingRangeFactor2D/3D, BetweenFactor, ... any NoiseModelFactor.
     ``.logpdf(r)``, ``.pdf(r)`` of residuals r (n, dim) (or (n,) if dim 1), metric units;
     ``.responsibilities(r)`` (K, n) via factors.mixture.log_mixture; ``.weight(s)``, ``.loss(s)``
-    (scalars, whitened norm s = |S^{-1/2} r|); ``.fit(r)`` -> refitted model (EM);
+    (scalars, whitened norm s = |S^{-1/2} r|); ``.fit(r, prior=None, variance=None)`` -> refitted
+    model (EM; MAP-EM with ``SigmaPrior(s0, nu)``, a conjugate prior on each sigma; ``variance``:
+    per-residual extra variance, E[r^2] = r^2 + var, e.g. the estimate's J Sigma J^T);
     ``.rvs(size, random_state)`` where the mixture is a proper density.
 ``BeamRange(beam, z)``: the beam mixture of factors.beam.BeamMixture for ONE range reading z:
     ``.model()``       Robust approximation (see below),
