@@ -21,7 +21,7 @@ def register(sub) -> None:
                    help="measurements to use (default: range for Plaza, range-bearing otherwise)")
     p.add_argument("--noise", choices=("gaussian", "huber", "cauchy", "mixture", "mixture-adaptive"),
                    default=None, help="measurement noise model (default: mixture-adaptive for Plaza, "
-                                      "cauchy for MR.CLAM, gaussian for Victoria Park)")
+                                      "mixture-adaptive for MR.CLAM, gaussian for Victoria Park)")
     p.add_argument("--incremental", action="store_true", help="iSAM2 over the log instead of batch smoothing")
     p.add_argument("--json", action="store_true", help="print one JSON object with the results")
     p.add_argument("--plot", type=Path, default=None, help="PNG: estimate, ground truth, landmarks with covariance ellipses")
@@ -41,8 +41,8 @@ def run(args: argparse.Namespace) -> int:
     sensor = args.sensor or ("range" if log.name.startswith("plaza") else "range-bearing")
     flags = check_landmark_log(log, sensor)
     if args.noise is None:
-        args.noise = ("mixture-adaptive" if log.name.startswith("plaza") else
-                      "cauchy" if log.name.startswith("mrclam") else "gaussian")
+        # MR.CLAM: the configuration with the lower mean error over its five robots (BENCHMARKS.md)
+        args.noise = "mixture-adaptive" if log.name.startswith(("plaza", "mrclam")) else "gaussian"
     cfg = suggested_config(log, sensor=sensor, noise=args.noise, incremental=args.incremental,
                            progress=args.progress)
     res = run_landmark_slam(log, cfg)
