@@ -15,7 +15,7 @@ SECTIONS: list[tuple[str, str]] = [
     ("Occupancy grid mapping + likelihood field of a simulated room (map_server PGM/YAML)", "slam.grid_demo:occupancy_demo"),
     ("Laser SLAM in a simulated room", "slam.demos:laser_slam"),
     ("LiDAR 3D: real HDL-32 pair alignment + simulated drive (kiss-icp vs our Pose3 smoothing)", "slam.commands.lidar:demo"),
-    ("Landmark factors: self-tuned mixture noise in gtsam's own factors vs gtsam's robust losses", "slam.selftune:demo"),
+    ("Landmark factors: self-tuned mixture noise in gtsam's own factors vs gtsam's robust losses", "slam.landmark_demo:mixture_demo"),
 ]
 
 
