@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -33,7 +33,7 @@ import numpy as np
 from factors.detection import wrap_angle
 from factors.fields import DistanceField
 from factors.scan import scan_to_map_factor
-from slam.localize import MCL, LocalizationResult, MotionNoise, run_mcl
+from slam.localize import MCL, LocalizationResult, MotionNoise
 from slam.se2 import compose, relative_pose
 
 X = gtsam.symbol_shorthand.X

@@ -26,7 +26,7 @@ def register(sub) -> None:
     p.add_argument("--start", type=float, nargs=3, default=None, metavar=("X", "Y", "THETA"),
                    help="known start pose in the map (default: the log's first odometry pose)")
     p.add_argument("--particles", type=int, default=None,
-                   help="maximum particle count (KLD-sampling; default 2000, 20000 with --global)")
+                   help="maximum particle count (KLD-sampling; default 2000, 50000 with --global)")
     p.add_argument("--min-particles", type=int, default=500, help="minimum particle count (default 500)")
     p.add_argument("--recovery", action="store_true",
                    help="augmented MCL's random particles also when tracking (always on with --global)")
@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.max_scans is not None and args.max_scans < 1:
         raise ValueError(f"--max-scans: must be >= 1, got {args.max_scans}")
-    n_max = args.particles if args.particles is not None else (20000 if args.global_start else 2000)
+    n_max = args.particles if args.particles is not None else (50000 if args.global_start else 2000)
     if n_max < 1 or args.min_particles < 1 or args.min_particles > n_max:
         raise ValueError(f"--particles / --min-particles: need 1 <= {args.min_particles} <= {n_max}")
     if args.global_start and args.start is not None:
