@@ -35,7 +35,7 @@ class FrontEndConfig:
     z_hit: float = 0.9
     max_dist: float = 0.5             # distance field clamp (m)
     usable_range: float = 20.0        # beams beyond this are ignored (m)
-    beams: int = 180                  # beams per scan used for matching (subsampled to this)
+    beams: int = 361                  # at most this many beams per scan are matched (every k-th)
     alpha: float = 0.1                # tempering of the beam product for the covariances
     info_beams: int = 180             # a match's information is capped at that of this many beams
     local_keyframes: int = 12         # local map = last N keyframes

@@ -141,7 +141,7 @@ class LaserSLAM:
         self._noise_cache: dict = {}
         self._odo: np.ndarray | None = None
         self.opt_iterations = 0
-        self.stats = {"optimise_s": 0.0, "optimise_calls": 0}
+        self.stats = {"optimise_s": 0.0, "optimise_calls": 0, "odometry_factors": 0}
 
     # ------------------------------------------------------------------ the loop
     def run(self, scans: list[LaserScan], odometry: np.ndarray | None = None) -> LaserResult:
@@ -199,16 +199,22 @@ class LaserSLAM:
         return k
 
     def add_odometry_factors(self) -> None:
-        """BetweenFactorPose2 of the odometry increments with the learned mixture noise (from the
-        first fit on, for every keyframe step not yet holding one): where the scan match is weak
-        (along a corridor), the odometry carries the step."""
+        """BetweenFactorPose2 of the odometry increment with the learned mixture noise, on every
+        keyframe step whose scan match is less certain than the odometry along some direction
+        (largest eigenvalue of Sigma_odo^-1/2 Sigma_match Sigma_odo^-1/2 above 1: a corridor):
+        there the odometry carries the step; where the match is better in every direction, the
+        odometry would only add its correlated errors. From the first fit on, for every step."""
         m = self.odometry_noise.model
         if m is None:
             return
         info = np.diag(1.0 / m.sigma ** 2)
+        w = 1.0 / m.sigma
         for k in range(len(self.odo_info) + 1, len(self.kf_pose)):
-            self.graph.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), _pose2(self.odo_rel[k - 1]), m.model()))
-            self.odo_info.append(info)
+            weaker = np.linalg.eigvalsh(w[:, None] * self.chain_cov[k - 1] * w[None, :])[-1] > 1.0
+            if weaker:
+                self.graph.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), _pose2(self.odo_rel[k - 1]), m.model()))
+                self.stats["odometry_factors"] += 1
+            self.odo_info.append(info if weaker else np.zeros((3, 3)))
 
     def search_loops(self, k: int) -> list[LoopClosure]:
         c = self.cfg.loops

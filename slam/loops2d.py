@@ -9,8 +9,9 @@
    tree from k and pointer jumping give all of them at once (numpy, no loop over keyframes).
    One path instead of all of them: an upper bound on the marginal (information only adds).
 2. ``select_candidates``: the older keyframes whose position can be within ``overlap_radius``
-   of k at ``k_sigma`` standard deviations of that bound; the search window of each is
-   ``k_sigma`` standard deviations (position: largest eigenvalue; heading).
+   of k at ``k_sigma`` standard deviations of that bound, nearest first; the search window of
+   each is ``k_sigma`` standard deviations (position: largest eigenvalue; heading), at least
+   the 1.2 m / 0.35 rad of the exhaustive search, at most 6 m / 0.6 rad.
 3. ``LoopSearch.search``: correlative search of k's scan in the submap of the candidate over
    that window (exhaustive ``factors.scan.correlative_search`` up to the lattice of a 1.2 m /
    0.35 rad window, beyond it the multi-resolution branch and bound of
@@ -49,12 +50,13 @@ _J = np.array([[0.0, -1.0], [1.0, 0.0]])
 class LoopConfig:
     min_gap: int = 30                 # candidates at least this many keyframes older
     every: int = 2                    # try closing every k-th keyframe
-    candidates: int = 2               # at most this many candidate submaps per try
+    candidates: int = 2               # the nearest candidate submaps per try ...
+    most_uncertain: bool = False      # ... plus the one of the most uncertain relative pose
     submap: int = 4                   # submap = candidate keyframe +- this many keyframes
     k_sigma: float = 3.0              # candidate region and search window, in standard deviations
     overlap_radius: float = 4.0       # scans of keyframes this close overlap enough to match (m)
-    min_window_xy: float = 0.3        # smallest search window (m, rad half widths)
-    min_window_th: float = 0.1
+    min_window_xy: float = 1.2        # smallest search window (m, rad half widths)
+    min_window_th: float = 0.35
     max_window_xy: float = 6.0        # largest search window (branch and bound beyond 1.2 m / 0.35 rad)
     max_window_th: float = 0.6
     step_th: float = 0.015
@@ -145,7 +147,8 @@ class Candidate:
 
 def select_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopConfig) -> list[Candidate]:
     """Older keyframes inside the k-sigma region (see the module docstring): the ``cfg.candidates``
-    nearest submap centres in the estimate, plus the one of the most uncertain relative pose."""
+    nearest submap centres in the estimate (plus, if ``cfg.most_uncertain``, the one of the most
+    uncertain relative pose); window = k sigma, clipped to [min_window, max_window]."""
     last = k - cfg.min_gap
     if last < 0:
         return []
@@ -168,7 +171,7 @@ def select_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: Loop
         if centres[idx] not in picks:
             picks.append(int(centres[idx]))
     far = int(centres[int(np.argmax(lam))])                 # + the most uncertain: the big loop
-    if far not in picks:
+    if cfg.most_uncertain and far not in picks:
         picks.append(far)
     out = []
     for jc in picks:
