@@ -97,28 +97,16 @@ def run_dataset(name: str, out: Path, figures: Path | None, max_scans: int | Non
             row["map"] = str(files["png"])
             if figures is not None:
                 figures.mkdir(parents=True, exist_ok=True)
-                row["figure"] = str(save_figure(grid, figures / f"laser2d_{name}.png", name))
+                row["figure"] = str(save_figure(files["png"], figures / f"laser2d_{name}.png"))
             row["map_seconds"] = time.perf_counter() - t0
         row["methods"][m] = r
     return row
 
 
-def save_figure(grid, path: Path, title: str) -> Path:
-    """A small grey-level PNG of the occupancy map (for BENCHMARKS.md; < 1 MB)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    p = grid.probability()
-    h, w = p.shape
-    fig, ax = plt.subplots(figsize=(min(12, max(4, w / 150)), min(12, max(4, h / 150))))
-    x0, x1, y0, y1 = grid.extent
-    ax.imshow(1.0 - p, cmap="gray", origin="lower", extent=(x0, x1, y0, y1), vmin=0, vmax=1,
-              interpolation="nearest")
-    ax.set_title(f"{title}: occupancy map, default settings")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    fig.savefig(path, dpi=90, bbox_inches="tight")
-    plt.close(fig)
+def save_figure(png: Path, path: Path) -> Path:
+    """The map's own PNG (one pixel per 5 cm cell, map_server grey levels) copied for BENCHMARKS.md."""
+    import shutil
+    shutil.copyfile(png, path)
     return path
 
 
