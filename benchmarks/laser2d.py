@@ -103,10 +103,15 @@ def run_dataset(name: str, out: Path, figures: Path | None, max_scans: int | Non
     return row
 
 
-def save_figure(png: Path, path: Path) -> Path:
-    """The map's own PNG (one pixel per 5 cm cell, map_server grey levels) copied for BENCHMARKS.md."""
-    import shutil
-    shutil.copyfile(png, path)
+def save_figure(png: Path, path: Path, max_side: int = 2000) -> Path:
+    """The map's own PNG (one pixel per 5 cm cell, map_server grey levels) for BENCHMARKS.md,
+    shrunk (area average) to at most ``max_side`` pixels so that the file stays small."""
+    from PIL import Image
+    Image.MAX_IMAGE_PIXELS = None
+    im = Image.open(png)
+    if max(im.size) > max_side:
+        im.thumbnail((max_side, max_side), Image.Resampling.BOX)
+    im.save(path, optimize=True)
     return path
 
 
