@@ -357,6 +357,7 @@ class LandmarkSLAM:
         self.raw_odometry = log.odometry.copy()  # replaced when a command delay is profiled
         self.lm_init: dict[int, np.ndarray] = {}  # triangulated start of each landmark
         self.isam2_failed = False
+        self.tuned: list | None = None  # mixture-adaptive: the EM-tuned per-component mixtures
         dt = np.diff(log.times)
         self.dt = np.maximum(dt, 1e-3) if len(dt) else dt
 
@@ -426,10 +427,10 @@ class LandmarkSLAM:
             return self.cfg.smoothing.frontend_noise
         return self.cfg.noise if self.cfg.noise in ("gaussian", "huber", "cauchy") else "cauchy"
 
-    def build_graph(self, n_poses: int, active: np.ndarray, scaled: bool = False,
-                    noise: str | None = None, calibrated: bool = False) -> gtsam.NonlinearFactorGraph:
-        """Prior + odometry over the first ``n_poses`` keyframes + the active measurements
-        (``scaled``: range factors with the offset/scale variable SCALE_KEY and a weak prior on it)."""
+    def _base_graph(self, n_poses: int, active: np.ndarray, scaled: bool = False,
+                    calibrated: bool = False) -> gtsam.NonlinearFactorGraph:
+        """Prior + odometry over the first ``n_poses`` keyframes, the weak landmark priors of the
+        active measurements' landmarks, the priors on the calibration variables."""
         g = self._prior()
         g.push_back(self._odometry_factors(0, n_poses - 1, self.odometry_sigmas(), calibrated))
         if calibrated:
@@ -438,8 +439,6 @@ class LandmarkSLAM:
             s_t = 1e-6 if self.cfg.sensor == "bearing" else 0.5
             g.add(gtsam.PriorFactorPoint2(ODO_KEY, gtsam.Point2(1.0, 1.0),
                                           gtsam.noiseModel.Diagonal.Sigmas(np.array([s_t, 0.5]))))
-        model = _measurement_noise(self.cfg, self.params, self.range_span, raw_units=scaled, noise=noise)
-        g.push_back(self._measurement_factors(active, model, scaled))
         for j in np.unique(self.m_lm[active]) if len(active) else ():
             if int(j) in self.lm_init:
                 g.push_back(self._landmark_prior(int(j)))
@@ -447,6 +446,54 @@ class LandmarkSLAM:
             g.add(gtsam.PriorFactorPoint2(SCALE_KEY, gtsam.Point2(0.0, 1.0),
                                           gtsam.noiseModel.Diagonal.Sigmas(np.array([5.0, 0.5]))))
         return g
+
+    def build_graph(self, n_poses: int, active: np.ndarray, scaled: bool = False,
+                    noise: str | None = None, calibrated: bool = False) -> gtsam.NonlinearFactorGraph:
+        """Prior + odometry over the first ``n_poses`` keyframes + the active measurements
+        (``scaled``: range factors with the offset/scale variable SCALE_KEY and a weak prior on it).
+        Once mixture-adaptive has tuned its per-component mixtures (``self.tuned``), the
+        measurements are the per-component factors of ``component_graph``."""
+        if self.tuned is not None and noise is None:
+            return self.component_graph(self.tuned, n_poses, active, scaled, calibrated)[0]
+        g = self._base_graph(n_poses, active, scaled, calibrated)
+        model = _measurement_noise(self.cfg, self.params, self.range_span, raw_units=scaled, noise=noise)
+        g.push_back(self._measurement_factors(active, model, scaled))
+        return g
+
+    def components(self) -> tuple[str, ...]:
+        """The measured components of a reading: ("bearing",), ("range",) or ("bearing", "range")."""
+        return {"range": ("range",), "bearing": ("bearing",), "range-bearing": ("bearing", "range")}[self.cfg.sensor]
+
+    def component_noises(self) -> list[GaussianUniform]:
+        """The nominal per-component mixtures (the start of mixture-adaptive's EM): one
+        GaussianUniform per component, uniform over 2 pi (bearing) or the range span (range)."""
+        p = self.params
+        return [GaussianUniform([p.bearing_sigma], p.inlier_weight, 1.0 / (2 * np.pi)) if comp == "bearing"
+                else GaussianUniform([p.range_sigma], p.inlier_weight, 1.0 / self.range_span)
+                for comp in self.components()]
+
+    def component_graph(self, noises, n_poses: int, active: np.ndarray, scaled: bool = False,
+                        calibrated: bool = False) -> tuple[gtsam.NonlinearFactorGraph, list[list[int]]]:
+        """``_base_graph`` + one factor per component of each active reading (gtsam's
+        BearingFactor2D, RangeFactor2D, or ``scaled_range_factor``), component c carrying
+        ``noises[c].model()``, so a reading's range and bearing are outliers independently;
+        returns the graph and the factor indices of each component (slam.selftune's ``build``)."""
+        g = self._base_graph(n_poses, active, scaled, calibrated)
+        p = self.params
+        groups = []
+        for comp, nz in zip(self.components(), noises):
+            model = nz.model()
+            lo = g.size()
+            for k in active:
+                i, j = int(self.m_pose[k]), int(self.m_lm[k])
+                if comp == "bearing":
+                    g.add(gtsam.BearingFactor2D(X(i), L(j), gtsam.Rot2(self.m_b[k]), model))
+                elif scaled:
+                    g.add(scaled_range_factor(X(i), L(j), float(self.m_r[k]), model))
+                else:
+                    g.add(gtsam.RangeFactor2D(X(i), L(j), (self.m_r[k] - p.range_offset) / p.range_scale, model))
+            groups.append(list(range(lo, g.size())))
+        return g, groups
 
     # -- landmark initialisation ------------------------------------------------------
     def _try_initialise(self, j: int, queue: list[int], poses: np.ndarray) -> np.ndarray | None:
@@ -500,7 +547,8 @@ class LandmarkSLAM:
         c = self.cfg
         walk = _Walk(poses=self.log.dead_reckoning(), values=gtsam.Values())
         walk.values.insert(X(0), gtsam.Pose2(*walk.poses[0]))
-        walk.inc = Incremental() if (c.incremental or c.smoothing.frontend == "isam2") else None
+        walk.inc = (Incremental() if (c.incremental or c.smoothing.frontend == "isam2")
+                    and c.noise != "mixture-adaptive" else None)
         if walk.inc is not None:
             walk.inc.update(self._prior(), walk.values)
         walk.model = _measurement_noise(c, self.params, self.range_span, noise=self.frontend_noise)
@@ -567,7 +615,12 @@ class LandmarkSLAM:
 
     def _smooth_chunk(self, walk: "_Walk", hi: int, new_f: gtsam.NonlinearFactorGraph,
                       new_values: gtsam.Values) -> gtsam.Values:
-        """One iSAM2 update; when iSAM2 meets an indeterminate system, damped batch LM from then on."""
+        """One iSAM2 update; when iSAM2 meets an indeterminate system, damped batch LM from then on.
+        mixture-adaptive: no smoothing, the walk only triangulates along dead reckoning (its
+        start is dead reckoning + first sightings; slam.selftune does the rest)."""
+        if self.cfg.noise == "mixture-adaptive":
+            walk.values.insert(new_values)
+            return walk.values
         if walk.inc is not None:
             try:
                 walk.inc.update(new_f, new_values)
@@ -619,17 +672,44 @@ class LandmarkSLAM:
             values.insert(SCALE_KEY, gtsam.Point2(self.params.range_offset, self.params.range_scale))
         if cal:
             values.insert(ODO_KEY, gtsam.Point2(*self.params.odometry_scale))
+        if adaptive:
+            values, error = self._selftune(walk, values, active, scaled, cal)
+            if c.odometry.command_delays and "commands" in self.log.extra:
+                values, its = self._profile_command_delay(values, active, N, scaled, cal)
+                walk.iterations += its
+                values, error = self._batch(walk, values, active, scaled, cal)
+            return self.build_graph(N, active, scaled, calibrated=cal), values, error
         if c.odometry.command_delays and "commands" in self.log.extra:
             values, its = self._profile_command_delay(values, active, N, scaled, cal)
             walk.iterations += its
-        for rnd in range(c.em.rounds if adaptive else 1):
-            values, error = self._batch(walk, values, active, scaled, cal)
-            walk.history.append({"round": rnd, "error": error, **self._param_dict()})
-            if not adaptive or self.em_step(values, active, N, fit_scale=not scaled) < c.em.tol:
-                break
-        if adaptive:  # re-solve with the last M-step's parameters
-            values, error = self._batch(walk, values, active, scaled, cal)
+        values, error = self._batch(walk, values, active, scaled, cal)
+        walk.history.append({"round": 0, "error": error, **self._param_dict()})
         return self.build_graph(N, active, scaled, calibrated=cal), values, error
+
+    def _selftune(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray, scaled: bool,
+                  cal: bool) -> tuple[gtsam.Values, float]:
+        """mixture-adaptive: slam.selftune.selftune (graduated start, MAP-EM, per component) on
+        the per-component graph from the walk's start (dead reckoning + triangulated landmarks);
+        the tuned mixtures and calibration variables read back into ``tuned`` / ``params``."""
+        from slam.selftune import selftune
+        N = len(self.log.times)
+        st = selftune(lambda nzs: self.component_graph(nzs, N, active, scaled, cal), values,
+                      self.component_noises(), method="lm", max_rounds=self.cfg.em.rounds,
+                      max_iterations=self.cfg.smoothing.final_iterations)
+        self.tuned = list(st.noise)
+        p = self.params
+        for comp, nz in zip(self.components(), self.tuned):
+            setattr(p, f"{comp}_sigma", float(nz.sigma[0]))
+            p.inlier_weight = nz.w_inlier  # the range component's when there is one
+        if cal:
+            p.odometry_scale = tuple(float(v) for v in st.values.atPoint2(ODO_KEY))
+        if scaled:
+            ab = st.values.atPoint2(SCALE_KEY)
+            p.range_offset, p.range_scale = float(ab[0]), float(ab[1])
+        walk.iterations += sum(r.iterations for r in st.results)
+        for rnd, (ll, nzs) in enumerate(zip(st.loglik_history, st.noise_history)):
+            walk.history.append({"round": rnd, "loglik": ll, "noise": [repr(nz) for nz in nzs]})
+        return st.values, float(self.build_graph(N, active, scaled, calibrated=cal).error(st.values))
 
     def _batch(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray, scaled: bool,
                cal: bool) -> tuple[gtsam.Values, float]:
@@ -691,60 +771,6 @@ class LandmarkSLAM:
         return {"range_sigma": p.range_sigma, "bearing_sigma": p.bearing_sigma, "w": p.inlier_weight,
                 "a": p.range_offset, "b": p.range_scale, "odometry_rate": p.odometry_rate.tolist(),
                 "odometry_scale": list(p.odometry_scale), "command_delay": p.command_delay}
-
-    def em_step(self, values: gtsam.Values, active: np.ndarray, N: int, fit_scale: bool = True) -> float:
-        """One E+M step at the current estimate; returns the largest relative parameter change.
-
-        E: inlier responsibilities gamma of the Gaussian-uniform mixture (log_mixture).
-        M: w = mean gamma; sigma^2 = sum gamma e^2 / sum gamma; (a, b) = gamma-weighted LS fit of
-        z = a + b d; odometry: sigma_c^2 <- sigma_c^2 * mean(whitened residual_c^2)."""
-        c, p = self.cfg, self.params
-        old = np.array([p.range_sigma, p.bearing_sigma, p.inlier_weight, p.range_scale, *p.odometry_rate,
-                        *p.odometry_scale])
-        P = _poses_of(values, N)
-        Lm = np.array([values.atPoint2(L(int(j))) for j in self.m_lm[active]])
-        X_ = P[self.m_pose[active]]
-        d = Lm - X_[:, :2]
-        dist = np.hypot(d[:, 0], d[:, 1])
-        comps, sig = [], []
-        if c.sensor in ("range", "range-bearing"):
-            e_r = self.m_r[active] - (p.range_offset + p.range_scale * dist)
-            comps.append(e_r)
-            sig.append(p.range_sigma)
-        if c.sensor in ("bearing", "range-bearing"):
-            e_b = wrap_angle(self.m_b[active] - (np.arctan2(d[:, 1], d[:, 0]) - X_[:, 2]))
-            comps.append(e_b)
-            sig.append(p.bearing_sigma)
-        E = np.array(comps)
-        S = np.array(sig)[:, None]
-        dens = {"range": 1 / self.range_span, "bearing": 1 / (2 * np.pi),
-                "range-bearing": 1 / (2 * np.pi * self.range_span)}[c.sensor]
-        log_in = -0.5 * np.sum((E / S) ** 2, axis=0) - 0.5 * len(S) * np.log(2 * np.pi) - np.sum(np.log(S))
-        lw = np.log([p.inlier_weight, max(1 - p.inlier_weight, 1e-12)])
-        _, gam = log_mixture(lw, np.stack([log_in, np.full_like(log_in, np.log(dens))]))
-        g = gam[0]
-        p.inlier_weight = float(np.clip(g.mean(), 0.5, 0.999))
-        k = 0
-        if c.sensor in ("range", "range-bearing"):
-            if c.em.range_scale and fit_scale:
-                A = np.column_stack([np.ones_like(dist), dist]) * np.sqrt(g)[:, None]
-                ab, *_ = np.linalg.lstsq(A, self.m_r[active] * np.sqrt(g), rcond=None)
-                p.range_offset, p.range_scale = float(ab[0]), float(ab[1])
-                e_r = self.m_r[active] - (p.range_offset + p.range_scale * dist)
-            if c.em.sigmas:
-                p.range_sigma = float(max(np.sqrt(np.sum(g * e_r ** 2) / g.sum()), 1e-3))
-            k += 1
-        if c.sensor in ("bearing", "range-bearing") and c.em.sigmas:
-            p.bearing_sigma = float(max(np.sqrt(np.sum(g * E[k] ** 2) / g.sum()), 1e-4))
-        if c.em.odometry and N > 1:
-            rel = relative_pose(P[:-1], P[1:])
-            err = rel - self.odometry()
-            err[:, 2] = wrap_angle(err[:, 2])
-            w2 = np.mean((err / self.odometry_sigmas()) ** 2, axis=0)
-            p.odometry_rate = p.odometry_rate * np.sqrt(np.clip(w2, 1e-4, 1e4))
-        new = np.array([p.range_sigma, p.bearing_sigma, p.inlier_weight, p.range_scale, *p.odometry_rate,
-                        *p.odometry_scale])
-        return float(np.max(np.abs(new - old) / np.maximum(np.abs(old), 1e-12)))
 
 
 def _poses_of(values: gtsam.Values, n: int) -> np.ndarray:

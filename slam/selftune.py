@@ -199,7 +199,7 @@ def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
     on the residuals at ``initial``, so a start far from the optimum (dead reckoning) sits inside
     the inlier basin; EM then narrows it round by round as the estimate improves. ``prior_nu``:
     MAP-EM with a weak conjugate prior (factors.noise.SigmaPrior, ``prior_nu`` pseudo-residuals
-    at the starting sigma) against variance collapse; 0 = plain ML EM. ``posterior_variance``
+    at the sigma of the model given, not at the graduated start) against variance collapse; 0 = plain ML EM. ``posterior_variance``
     (default): the M-step takes E[r^2] = r^2 + J Sigma J^T (``residual_variances``), EM with
     the estimate as a latent variable (Laplace); without it an estimate that bends to fit the
     readings (one bearing per pose, a free heading) drives sigma to 0."""
@@ -249,11 +249,14 @@ def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
         bar = tqdm(total=int(max_rounds), desc="selftune", file=sys.stderr, leave=False)
 
     cur = noises0
+    # the prior sits at the sigmas of the models given (the user's nominal noise), not at the
+    # graduated start's width: nu pseudo-residuals of the wide spread would hold sigma up
+    # (sigma^2 >= nu s_wide^2 / n, e.g. 0.06 rad instead of 0.02 on MR.CLAM's bearings)
+    priors = [SigmaPrior(nz.sigma, prior_nu) if prior_nu > 0 else None for nz in cur]
     g, groups_ = build(cur)
     if graduated:
         cur = [wide_start(nz, residuals(g, idx, initial)) for nz, idx in zip(cur, groups_)]
         g, groups_ = build(cur)
-    priors = [SigmaPrior(nz.sigma, prior_nu) if prior_nu > 0 else None for nz in cur]
     res = optimize(g, initial, method, **optimize_kwargs)
     values = res.values
     rs = [residuals(g, idx, values) for idx in groups_]
