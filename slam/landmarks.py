@@ -11,10 +11,13 @@ The pipeline (``LandmarkSLAM.run``), one line per step:
     3. after each chunk, smooth: batch LM over the graph so far (warm start, ``frontend="lm"``) or
        one iSAM2 update (``frontend="isam2"``), both through slam/optimize.py;
     4. final batch LM over everything (skipped with ``incremental``: the iSAM2 estimate is the
-       result); with "mixture-adaptive", EM rounds (E-step: inlier responsibilities by
-       factors.mixture.log_mixture; M-step: sigma, inlier weight), each a warm-started LM;
-       optional self-calibration: range offset/scale and odometry scale as graph variables,
-       velocity-command delay by profile likelihood;
+       result); optional self-calibration: range offset/scale and odometry scale as graph
+       variables, velocity-command delay by profile likelihood. "mixture-adaptive" instead: the
+       walk does not smooth (its start is dead reckoning + the triangulated landmarks, the start a
+       GTSAM user has) and ``slam.selftune.selftune`` solves from it: graduated start (each
+       inlier component as wide as the residuals there), MAP-EM rounds each a warm LM, one
+       GaussianUniform per component (bearing and range factors apart, so a reading's range and
+       bearing are outliers independently); then the command-delay profile with the tuned noise;
     5. marginal covariances of the landmarks; a ``LandmarkResult`` with trajectory, landmarks,
        covariances, timings.
 
@@ -33,11 +36,11 @@ Noise models (``noise``): gaussian, huber, cauchy (gtsam's, with factors.noise.r
 documented constants: Huber 1.345, Cauchy 2.3849, Zhang 1997), mixture (Gaussian + uniform
 outliers, factors.noise.GaussianUniform, fixed weight), mixture-adaptive (the same, EM-tuned).
 All are gtsam.noiseModel.Robust wrappers of gtsam's built-in range / bearing / bearing-range
-factors (mixture: loss = -log p + const, IRLS weight = inlier responsibility). The redescending
-mixture needs a start inside its basin: the initialisation pass runs ``frontend_noise`` (default
-Cauchy for the mixtures). ``incremental`` with a mixture therefore ends with that front-end model
-and without EM. Each landmark carries a weak prior (``landmark_prior_sigma``, 100 m) at its
-triangulated start, keeping weakly observed directions determinate for iSAM2.
+factors (mixture: loss = -log p + const, IRLS weight = inlier responsibility). The fixed
+redescending mixture needs a start inside its basin: its walk runs ``frontend_noise`` (default
+Cauchy); mixture-adaptive needs none (graduated start, step 4). Each landmark carries a weak prior
+(``landmark_prior_sigma``, 100 m) at its triangulated start, keeping weakly observed directions
+determinate for iSAM2.
 """
 from __future__ import annotations
 
@@ -49,13 +52,11 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
 
-from factors.mixture import log_mixture
 from factors.noise import GaussianUniform, robust_model
 from factors.triangulate import (DegenerateGeometryError, intersect_rays, invert_range_bearing,
                                  trilaterate, wrap_angle)
 from slam.datasets.landmark_log import LandmarkLog
 from slam.optimize import Incremental, optimize
-from slam.se2 import relative_pose
 
 SENSORS = ("range", "bearing", "range-bearing")
 NOISES = ("gaussian", "huber", "cauchy", "mixture", "mixture-adaptive")
@@ -94,7 +95,7 @@ class Initialisation:
 class Smoothing:
     """The walk's smoothing and the final batch."""
     frontend: str = "lm"                # initialisation pass: growing batch "lm" or "isam2"
-    frontend_noise: str | None = None   # noise of that pass (None: the chosen one; mixtures -> cauchy)
+    frontend_noise: str | None = None   # noise of that pass (None: the chosen one; mixture -> cauchy)
     chunk: int = 1000                   # keyframes per smoothing update
     chunk_iterations: int = 4           # LM iterations per batch stage
     final_iterations: int = 100
@@ -102,12 +103,9 @@ class Smoothing:
 
 @dataclass
 class SelfTuning:
-    """EM of mixture-adaptive."""
+    """mixture-adaptive: slam.selftune rounds."""
     rounds: int = 8
-    tol: float = 1e-2                   # stop EM when no parameter changes by more (relative)
-    range_scale: bool = True            # fit z = a + b d
-    sigmas: bool = True                 # re-estimate the measurement sigmas
-    odometry: bool = False              # re-estimate the odometry sigmas
+    range_scale: bool = True            # fit z = a + b d (the scale / offset as a graph variable)
 
 
 # flat names (LandmarkConfig.of, suggested_config overrides) -> (group, field)
@@ -122,8 +120,7 @@ _FLAT = {"range_sigma": ("measurement", "range_sigma"), "bearing_sigma": ("measu
          "frontend": ("smoothing", "frontend"), "frontend_noise": ("smoothing", "frontend_noise"),
          "chunk": ("smoothing", "chunk"), "chunk_iterations": ("smoothing", "chunk_iterations"),
          "final_iterations": ("smoothing", "final_iterations"),
-         "em_rounds": ("em", "rounds"), "em_tol": ("em", "tol"), "estimate_range_scale": ("em", "range_scale"),
-         "em_sigmas": ("em", "sigmas"), "adapt_odometry": ("em", "odometry")}
+         "em_rounds": ("em", "rounds"), "estimate_range_scale": ("em", "range_scale")}
 
 
 @dataclass

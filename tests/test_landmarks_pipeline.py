@@ -84,6 +84,27 @@ def test_mixture_adaptive_recovers_range_scale_and_rejects_outliers():
     assert ev["landmark_rmse_aligned_m"] < 0.5 * plain["landmark_rmse_aligned_m"]
 
 
+def test_mixture_adaptive_per_component_from_dead_reckoning():
+    """mixture-adaptive = slam.selftune on one factor per component (bearing, range), from dead
+    reckoning + triangulation (no other loss first): corrupted ranges with their bearings kept are
+    outliers of the range component only; both sigmas come out near the truth from nominal ones
+    5x too wide, the first round is the graduated (wide) start."""
+    from slam.landmarks import LandmarkSLAM
+    log = _world_log(5, sigma_r=0.05, sigma_b=0.01, odo_sigma=(0.02, 0.01, 0.005))
+    rng = np.random.default_rng(1)
+    bad = rng.random(len(log.meas_range)) < 0.2
+    log.meas_range = np.where(bad, rng.uniform(0.1, 12.0, len(bad)), log.meas_range)
+    slam = LandmarkSLAM(log, LandmarkConfig.of(sensor="range-bearing", noise="mixture-adaptive", range_sigma=0.25,
+                                               bearing_sigma=0.05, chunk=40, odometry_rate=(0.02, 0.01, 0.005),
+                                               estimate_range_scale=False, marginals=False))
+    res = slam.run()
+    bearing, rng_ = slam.tuned
+    assert abs(bearing.sigma[0] - 0.01) < 0.004 and abs(rng_.sigma[0] - 0.05) < 0.02
+    assert bearing.w_inlier > 0.97 and 0.7 < rng_.w_inlier < 0.88
+    assert "w_inlier=0.5," in res.history[0]["noise"][0]  # graduated start: half inliers, wide sigma
+    assert evaluate(log, res)["ate_rmse_aligned_m"] < 0.1
+
+
 def test_straight_line_range_only_stays_uninitialised_not_nan():
     n = 60
     poses = np.column_stack([np.linspace(-10, 10, n), np.full(n, -11.0), np.zeros(n)])
