@@ -17,7 +17,8 @@ The pipeline (``LandmarkSLAM.run``), one line per step:
        GTSAM user has) and ``slam.selftune.selftune`` solves from it: graduated start (each
        inlier component as wide as the residuals there), MAP-EM rounds each a warm LM, one
        GaussianUniform per component (bearing and range factors apart, so a reading's range and
-       bearing are outliers independently); then the command-delay profile with the tuned noise;
+       bearing are outliers independently); then, with the tuned noise, the odometry heading rate
+       by marginal likelihood over a grid (``heading_rates``) and the command-delay profile;
     5. marginal covariances of the landmarks; a ``LandmarkResult`` with trajectory, landmarks,
        covariances, timings.
 
@@ -79,6 +80,8 @@ class OdometryModel:
     prior_sigmas: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)  # on the first pose
     calibrate: bool = False             # batch: odometry scale (k_t, k_r) as a variable of the graph
     command_delays: tuple[float, ...] = ()  # velocity-command logs: profile the execution delay (s)
+    heading_rates: tuple[float, ...] = ()   # mixture-adaptive: heading rates (rad/sqrt(s)) profiled by
+                                            # marginal likelihood after EM (``_profile_heading_rate``)
 
 
 @dataclass
@@ -114,6 +117,7 @@ _FLAT = {"range_sigma": ("measurement", "range_sigma"), "bearing_sigma": ("measu
          "odometry_rate": ("odometry", "rate"), "odometry_floor": ("odometry", "floor"),
          "odometry_noise": ("odometry", "noise"), "prior_sigmas": ("odometry", "prior_sigmas"),
          "calibrate_odometry": ("odometry", "calibrate"), "command_delays": ("odometry", "command_delays"),
+         "heading_rates": ("odometry", "heading_rates"),
          "init_min_obs": ("init", "min_obs"), "init_max_std": ("init", "max_std"),
          "init_min_spread": ("init", "min_spread"), "init_window": ("init", "window"),
          "landmark_prior_sigma": ("init", "landmark_prior_sigma"),
@@ -671,6 +675,8 @@ class LandmarkSLAM:
             values.insert(ODO_KEY, gtsam.Point2(*self.params.odometry_scale))
         if adaptive:
             values, error = self._selftune(walk, values, active, scaled, cal)
+            if c.odometry.heading_rates:
+                values, error = self._profile_heading_rate(walk, values, active, scaled, cal)
             if c.odometry.command_delays and "commands" in self.log.extra:
                 values, its = self._profile_command_delay(values, active, N, scaled, cal)
                 walk.iterations += its
@@ -707,6 +713,35 @@ class LandmarkSLAM:
         for rnd, (ll, nzs) in enumerate(zip(st.loglik_history, st.noise_history)):
             walk.history.append({"round": rnd, "loglik": ll, "noise": [repr(nz) for nz in nzs]})
         return st.values, float(self.build_graph(N, active, scaled, calibrated=cal).error(st.values))
+
+    def _profile_heading_rate(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray, scaled: bool,
+                              cal: bool) -> tuple[gtsam.Values, float]:
+        """Maximum marginal likelihood (Laplace) of the odometry heading rate over the grid
+        ``odometry.heading_rates``, the measurement mixtures held at their EM values: at each
+        rate a warm LM to x*, scored log p(z | rate) ~ -error(x*) - 0.5 log det H(x*)
+        - sum_i log sigma_i (the odometry factors' normalisers; slam.selftune.log_det_information).
+        (EM of the rate, E[r^2] = r^2 + J Sigma J^T, stays where it starts on Plaza: each step
+        changes it by < 1e-3, the plain-EM slowness of a weakly identified variance.)"""
+        from slam.selftune import log_det_information
+        N = len(self.log.times)
+        rate = self.params.odometry_rate.copy()
+        best = None
+        for h in self.cfg.odometry.heading_rates:
+            self.params.odometry_rate = np.array([rate[0], rate[1], float(h)])
+            graph = self.build_graph(N, active, scaled, calibrated=cal)
+            r = optimize(graph, values, "lm", max_iterations=self.cfg.smoothing.final_iterations)
+            walk.iterations += r.iterations
+            ld = log_det_information(graph, r.values)
+            if ld is None:
+                continue
+            score = -r.final_error - 0.5 * ld - float(np.sum(np.log(self.odometry_sigmas()[:N - 1])))
+            walk.history.append({"heading_rate": float(h), "log_evidence": score, "error": r.final_error})
+            if best is None or score > best[0]:
+                best = (score, float(h), r.values, r.final_error)
+        if best is None:
+            raise RuntimeError(f"{self.log.name}: the information matrix is singular at every heading rate")
+        self.params.odometry_rate = np.array([rate[0], rate[1], best[1]])
+        return best[2], best[3]
 
     def _batch(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray, scaled: bool,
                cal: bool) -> tuple[gtsam.Values, float]:
@@ -784,6 +819,11 @@ def run_landmark_slam(log: LandmarkLog, config: LandmarkConfig | None = None) ->
 
 
 # ----------------------------------------------------------------------------- defaults per kind of log
+# heading rates (rad per sqrt(s)) profiled on Plaza logs: a log-spaced grid over 1.5 decades around
+# 0.01 (the per-step floor of 1e-3 rad makes the lowest ones equal at 10 Hz)
+PLAZA_HEADING_RATES = (0.002, 0.005, 0.01, 0.02, 0.05)
+
+
 def suggested_config(log: LandmarkLog, **overrides) -> LandmarkConfig:
     """The defaults of the log's kind (slam.datasets.registry: plaza, mrclam, victoria), one set
     for every log of that kind and every sensor; ``overrides`` (LandmarkConfig fields) win.
@@ -791,9 +831,10 @@ def suggested_config(log: LandmarkLog, **overrides) -> LandmarkConfig:
     MR.CLAM: velocity-command odometry (rate per sqrt(s) (0.01, 0.005, 0.03); EM on the data at the
     converged estimate agrees: benchmarks/outlier_stress.py), calibrated odometry scales and
     command delay (profile likelihood), iSAM2 front end over chunks of 20 keyframes. Victoria:
-    the file's own sigmas. Plaza: the range scale is a variable (ranges read ~7 % long) and the
-    front end already uses the Gaussian-uniform mixture (Cauchy lets the long ranges bend the
-    early map)."""
+    the file's own sigmas. Plaza: the range scale is a variable (ranges read ~7 % long), the
+    fixed-noise front end uses the Gaussian-uniform mixture (Cauchy lets the long ranges bend the
+    early map), and the odometry heading rate is chosen by marginal likelihood over
+    ``PLAZA_HEADING_RATES`` after EM (from 0.01 rad/sqrt(s), the grid's middle; no ground truth)."""
     kind = _kind_of(log)
     kw: dict = {}
     if kind == "mrclam":
@@ -801,7 +842,7 @@ def suggested_config(log: LandmarkLog, **overrides) -> LandmarkConfig:
                   estimate_range_scale=False, calibrate_odometry=True, command_delays=(0.0, 0.1, 0.2, 0.3),
                   init_min_obs=6, init_max_std=0.5, init_min_spread=0.2)
     elif kind == "plaza":
-        kw.update(frontend_noise="mixture")
+        kw.update(frontend_noise="mixture", odometry_rate=(0.05, 0.02, 0.01), heading_rates=PLAZA_HEADING_RATES)
     elif kind == "victoria":
         kw.update(range_sigma=log.range_sigma or 0.6, bearing_sigma=log.bearing_sigma or 0.2,
                   odometry_rate=(1.0, 1.0, 1.0), estimate_range_scale=False,

@@ -107,15 +107,10 @@ def _loglik(graph, groups, values, noises, rs) -> float:
     return lp - other
 
 
-def residual_variances(graph: gtsam.NonlinearFactorGraph, groups: list[list[int]], values: gtsam.Values,
-                       samples: int = 32, seed: int = 0) -> list[np.ndarray] | None:
-    """Var(h_i(x)) = J_i Sigma J_i^T for each factor of each group, (n, dim) per group: the part
-    of E[r_i^2] that the estimate's own uncertainty adds. Sigma = H^-1, H = A^T A of the graph
-    linearised at ``values`` (gtsam's whitened sparse Jacobian A); estimated from ``samples``
-    draws dx = H^-1 A^T e, e ~ N(0, I) (so Cov dx = H^-1, pose-landmark cross-covariances kept,
-    no marginal formed), seeded; J_i is the unwhitened Jacobian. None when H is singular."""
+def _whitened_jacobian(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values):
+    """gtsam's whitened sparse Jacobian A of ``graph`` at ``values`` (scipy CSC), with each key's
+    column offset and dimension."""
     from scipy import sparse
-    from scipy.sparse.linalg import splu
 
     lin = graph.linearize(values)
     ij = lin.sparseJacobian_()
@@ -128,6 +123,34 @@ def residual_variances(graph: gtsam.NonlinearFactorGraph, groups: list[list[int]
         col += dims[k]
     rows = int(ij[0].max()) if ij.shape[1] else 0
     A = sparse.csc_matrix((ij[2], (ij[0].astype(int) - 1, ij[1].astype(int) - 1)), shape=(rows, col + 1))[:, :col]
+    return A, offset, dims
+
+
+def log_det_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> float | None:
+    """log det H, H = A^T A (the Gauss-Newton information at ``values``): the Laplace evidence
+    log p(z) ~ -error(x*) - 0.5 log det H + sum of the factors' normalisers. None when singular."""
+    from scipy.sparse.linalg import splu
+
+    A, _, _ = _whitened_jacobian(graph, values)
+    try:
+        lu = splu((A.T @ A).tocsc())
+    except RuntimeError:
+        return None
+    d = np.abs(lu.U.diagonal())
+    return float(np.sum(np.log(d))) if np.all(d > 0) and np.all(np.isfinite(d)) else None
+
+
+def residual_variances(graph: gtsam.NonlinearFactorGraph, groups: list[list[int]], values: gtsam.Values,
+                       samples: int = 32, seed: int = 0) -> list[np.ndarray] | None:
+    """Var(h_i(x)) = J_i Sigma J_i^T for each factor of each group, (n, dim) per group: the part
+    of E[r_i^2] that the estimate's own uncertainty adds. Sigma = H^-1, H = A^T A of the graph
+    linearised at ``values`` (gtsam's whitened sparse Jacobian A); estimated from ``samples``
+    draws dx = H^-1 A^T e, e ~ N(0, I) (so Cov dx = H^-1, pose-landmark cross-covariances kept,
+    no marginal formed), seeded; J_i is the unwhitened Jacobian. None when H is singular."""
+    from scipy.sparse.linalg import splu
+
+    A, offset, dims = _whitened_jacobian(graph, values)
+    rows = A.shape[0]
     H = (A.T @ A).tocsc()
     try:
         lu = splu(H)

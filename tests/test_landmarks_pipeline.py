@@ -156,7 +156,7 @@ def test_cli_on_a_victoria_style_file(tmp_path, capsys):
 
 def test_plaza2_range_only_meets_targets():
     """Real data (gtsam wheel, no download): Plaza 2 range-only, aligned path <= 0.4 m, mean beacon
-    error <= 0.3 m, raw path error below dead reckoning's."""
+    error <= 0.3 m, raw path error below dead reckoning's, the heading rate by marginal likelihood."""
     from slam.datasets.registry import load_dataset
     log = load_dataset("plaza2")
     res = run_landmark_slam(log, suggested_config(log, sensor="range", noise="mixture-adaptive", marginals=False))
@@ -165,6 +165,11 @@ def test_plaza2_range_only_meets_targets():
     assert ev["landmark_mean_error_aligned_m"] <= 0.3
     assert ev["ate_rmse_m"] < ev["dead_reckoning_ate_rmse_m"]
     assert abs(res.noise.range_scale - 1.07) < 0.01  # README: ranges read ~7 % long
+    # heading rate by marginal likelihood over the grid (no ground truth): the best scored one
+    from slam.landmarks import PLAZA_HEADING_RATES
+    prof = [h for h in res.history if "log_evidence" in h]
+    assert [h["heading_rate"] for h in prof] == list(PLAZA_HEADING_RATES)
+    assert res.noise.odometry_rate[2] == max(prof, key=lambda h: h["log_evidence"])["heading_rate"]
 
 
 def _numeric_jacobian(f, v, keys_dims, eps=1e-6):

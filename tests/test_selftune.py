@@ -195,3 +195,19 @@ def test_graduated_selftune_converges_from_dead_reckoning():
     fb, fr = grad.noise
     assert fr.w_inlier == pytest.approx(0.8, abs=0.08)   # 20 % range outliers found
     assert fb.w_inlier > 0.95                             # bearings were kept clean
+
+
+def test_log_det_information_matches_dense_gauss_newton_hessian():
+    import gtsam
+    from slam.selftune import log_det_information
+    g = gtsam.NonlinearFactorGraph()
+    g.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(0, 0, 0), gtsam.noiseModel.Diagonal.Sigmas(np.array([0.1, 0.2, 0.05]))))
+    v = gtsam.Values()
+    v.insert(0, gtsam.Pose2(0.01, -0.02, 0.003))
+    for i in range(1, 4):
+        g.add(gtsam.BetweenFactorPose2(i - 1, i, gtsam.Pose2(1.0, 0.1, 0.2),
+                                       gtsam.noiseModel.Diagonal.Sigmas(np.array([0.05, 0.03, 0.01 * i]))))
+        v.insert(i, gtsam.Pose2(i * 1.0, 0.1 * i, 0.2 * i + 0.01))
+    A, _ = g.linearize(v).jacobian()
+    sign, ref = np.linalg.slogdet(A.T @ A)
+    assert sign > 0 and abs(log_det_information(g, v) - ref) < 1e-8 * max(1.0, abs(ref))
