@@ -14,7 +14,9 @@ The pipeline (``LandmarkSLAM.run``), one line per step:
        result); optional self-calibration: range offset/scale and odometry scale as graph
        variables, velocity-command delay by profile likelihood. "mixture-adaptive" instead: the
        walk does not smooth (its start is dead reckoning + the triangulated landmarks, the start a
-       GTSAM user has) and ``slam.selftune.selftune`` solves from it: graduated start (each
+       GTSAM user has), or with ``adaptive_walk`` (an option) smooths chunk by chunk with the fixed
+       nominal mixture (the same GaussianUniform family, no other loss; later landmarks are then
+       triangulated along the smoothed path), and ``slam.selftune.selftune`` solves from it: graduated start (each
        inlier component as wide as the residuals there), MAP-EM rounds each a warm LM, one
        GaussianUniform per component (bearing and range factors apart, so a reading's range and
        bearing are outliers independently); then, with the tuned noise, the odometry heading rate
@@ -102,6 +104,7 @@ class Smoothing:
     chunk: int = 1000                   # keyframes per smoothing update
     chunk_iterations: int = 4           # LM iterations per batch stage
     final_iterations: int = 100
+    adaptive_walk: bool = False         # mixture-adaptive: smooth the walk with the nominal mixture
 
 
 @dataclass
@@ -124,6 +127,7 @@ _FLAT = {"range_sigma": ("measurement", "range_sigma"), "bearing_sigma": ("measu
          "frontend": ("smoothing", "frontend"), "frontend_noise": ("smoothing", "frontend_noise"),
          "chunk": ("smoothing", "chunk"), "chunk_iterations": ("smoothing", "chunk_iterations"),
          "final_iterations": ("smoothing", "final_iterations"),
+         "adaptive_walk": ("smoothing", "adaptive_walk"),
          "em_rounds": ("em", "rounds"), "estimate_range_scale": ("em", "range_scale")}
 
 
@@ -549,7 +553,7 @@ class LandmarkSLAM:
         walk = _Walk(poses=self.log.dead_reckoning(), values=gtsam.Values())
         walk.values.insert(X(0), gtsam.Pose2(*walk.poses[0]))
         walk.inc = (Incremental() if (c.incremental or c.smoothing.frontend == "isam2")
-                    and c.noise != "mixture-adaptive" else None)
+                    and (c.noise != "mixture-adaptive" or c.smoothing.adaptive_walk) else None)
         if walk.inc is not None:
             walk.inc.update(self._prior(), walk.values)
         walk.model = _measurement_noise(c, self.params, self.range_span, noise=self.frontend_noise)
@@ -618,8 +622,9 @@ class LandmarkSLAM:
                       new_values: gtsam.Values) -> gtsam.Values:
         """One iSAM2 update; when iSAM2 meets an indeterminate system, damped batch LM from then on.
         mixture-adaptive: no smoothing, the walk only triangulates along dead reckoning (its
-        start is dead reckoning + first sightings; slam.selftune does the rest)."""
-        if self.cfg.noise == "mixture-adaptive":
+        start is dead reckoning + first sightings; slam.selftune does the rest), unless
+        ``adaptive_walk`` (then the walk's noise is ``frontend_noise``, "mixture" for MR.CLAM)."""
+        if self.cfg.noise == "mixture-adaptive" and not self.cfg.smoothing.adaptive_walk:
             walk.values.insert(new_values)
             return walk.values
         if walk.inc is not None:
@@ -830,7 +835,9 @@ def suggested_config(log: LandmarkLog, **overrides) -> LandmarkConfig:
 
     MR.CLAM: velocity-command odometry (rate per sqrt(s) (0.01, 0.005, 0.03); EM on the data at the
     converged estimate agrees: benchmarks/outlier_stress.py), calibrated odometry scales and
-    command delay (profile likelihood), iSAM2 front end over chunks of 20 keyframes. Victoria:
+    command delay (profile likelihood), iSAM2 front end over chunks of 20 keyframes (not run by
+    mixture-adaptive: ``adaptive_walk`` with the nominal mixture helps robot 1 range-only, 0.82 ->
+    0.35 m, but costs robots 2 and 3, 0.29 -> 0.80 and 0.33 -> 0.80 m; BENCHMARKS.md). Victoria:
     the file's own sigmas. Plaza: the range scale is a variable (ranges read ~7 % long), the
     fixed-noise front end uses the Gaussian-uniform mixture (Cauchy lets the long ranges bend the
     early map), and the odometry heading rate is chosen by marginal likelihood over

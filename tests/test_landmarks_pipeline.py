@@ -84,7 +84,8 @@ def test_mixture_adaptive_recovers_range_scale_and_rejects_outliers():
     assert ev["landmark_rmse_aligned_m"] < 0.5 * plain["landmark_rmse_aligned_m"]
 
 
-def test_mixture_adaptive_per_component_from_dead_reckoning():
+@pytest.mark.parametrize("adaptive_walk", [False, True])
+def test_mixture_adaptive_per_component_from_dead_reckoning(adaptive_walk):
     """mixture-adaptive = slam.selftune on one factor per component (bearing, range), from dead
     reckoning + triangulation (no other loss first): corrupted ranges with their bearings kept are
     outliers of the range component only; both sigmas come out near the truth from nominal ones
@@ -96,7 +97,8 @@ def test_mixture_adaptive_per_component_from_dead_reckoning():
     log.meas_range = np.where(bad, rng.uniform(0.1, 12.0, len(bad)), log.meas_range)
     slam = LandmarkSLAM(log, LandmarkConfig.of(sensor="range-bearing", noise="mixture-adaptive", range_sigma=0.25,
                                                bearing_sigma=0.05, chunk=40, odometry_rate=(0.02, 0.01, 0.005),
-                                               estimate_range_scale=False, marginals=False))
+                                               estimate_range_scale=False, marginals=False,
+                                               adaptive_walk=adaptive_walk, frontend_noise="mixture"))
     res = slam.run()
     bearing, rng_ = slam.tuned
     assert abs(bearing.sigma[0] - 0.01) < 0.004 and abs(rng_.sigma[0] - 0.05) < 0.02
