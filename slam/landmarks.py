@@ -55,6 +55,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
 
+from factors.custom import SensorFactor, register
 from factors.noise import GaussianUniform, robust_model
 from factors.triangulate import (DegenerateGeometryError, intersect_rays, invert_range_bearing,
                                  trilaterate, wrap_angle)
@@ -242,7 +243,7 @@ SCALE_KEY = gtsam.symbol("s", 0)  # Point2 (a, b): measured range = a + b * true
 
 
 def scaled_range_factor(pose_key: int, point_key: int, z: float, model, bearing: float | None = None,
-                        scale_key: int = SCALE_KEY) -> gtsam.CustomFactor:
+                        scale_key: int = SCALE_KEY) -> SensorFactor:
     """Range (or bearing + range) with an unknown offset a and scale b: h = a + b ||l - t||.
 
     Residual (range) r = a + b d - z, d = ||q||, q = R^T (l - t); Jacobians in gtsam's Pose2
@@ -281,13 +282,18 @@ def scaled_range_factor(pose_key: int, point_key: int, z: float, model, bearing:
             return np.array([wrap_angle(np.arctan2(qy, qx) - bearing), r])
         return np.array([r])
 
-    return gtsam.CustomFactor(model, [pose_key, point_key, scale_key], err)
+    return SensorFactor(model, [pose_key, point_key, scale_key], "landmarks.scaled_range",
+                        {"z": float(z), "bearing": None if bearing is None else float(bearing)}, err)
+
+
+register("landmarks.scaled_range",
+         lambda keys, model, z, bearing: scaled_range_factor(keys[0], keys[1], z, model, bearing, keys[2]))
 
 
 ODO_KEY = gtsam.symbol("k", 0)  # Point2 (k_t, k_r): true motion = (k_t dx, k_t dy, k_r dtheta)
 
 
-def calibrated_odometry_factor(key1: int, key2: int, odo, model, cal_key: int = ODO_KEY) -> gtsam.CustomFactor:
+def calibrated_odometry_factor(key1: int, key2: int, odo, model, cal_key: int = ODO_KEY) -> SensorFactor:
     """Odometry with unknown scales: e = (R1^T (t2 - t1) - k_t (dx, dy), wrap(th2 - th1 - k_r dth)).
 
     To first order this is BetweenFactorPose2's error; Jacobians in gtsam's Pose2 tangent:
@@ -311,7 +317,12 @@ def calibrated_odometry_factor(key1: int, key2: int, odo, model, cal_key: int = 
             H[2] = HK
         return np.array([qx - k[0] * dx, qy - k[0] * dy, float(wrap_angle(d - k[1] * dth))])
 
-    return gtsam.CustomFactor(model, [key1, key2, cal_key], err)
+    return SensorFactor(model, [key1, key2, cal_key], "landmarks.calibrated_odometry",
+                        {"odo": np.array([dx, dy, dth])}, err)
+
+
+register("landmarks.calibrated_odometry",
+         lambda keys, model, odo: calibrated_odometry_factor(keys[0], keys[1], odo, model, keys[2]))
 
 
 @dataclass
