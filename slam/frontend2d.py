@@ -38,13 +38,23 @@ class FrontEndConfig:
     beams: int = 361                  # at most this many beams per scan are matched (every k-th)
     alpha: float = 0.1                # tempering of the beam product for the covariances
     info_beams: int = 180             # a match's information is capped at that of this many beams
-    local_keyframes: int = 12         # local map = last N keyframes
-    local_radius: float = 12.0        # ... cropped to this radius around the robot (m)
+    local_keyframes: int = 12         # local map = last N keyframes, cropped to local_radius
     recover_below: float = 0.5        # inlier fraction below which a correlative search re-matches
     recover_window_xy: float = 0.3    # (m, half width)
     recover_window_th: float = 0.4    # (rad, half width)
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # edge sigma floor (m, m, rad)
     odometry_factors: bool = True     # odometry increments in the graph, noise learned by EM
+
+    @property
+    def local_radius(self) -> float:
+        """Crop radius of the local map around the keyframe it is built at (m): usable range +
+        keyframe distance + field clamp. Every end point of a scan matched against the map lies
+        within ``usable_range`` of a robot at most ``kf_distance`` from that keyframe, and map
+        points farther than ``max_dist`` from an end point do not change its likelihood: the crop
+        changes no match. A smaller crop turns the beams beyond it into outliers (big rooms,
+        long corridors: below ``recover_below``, wrong recoveries) and pulls the end points near
+        its edge towards the robot."""
+        return self.usable_range + self.kf_distance + self.max_dist
 
 
 def transform(pose: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -99,19 +109,33 @@ class LocalMap:
         that of ``info_beams`` beams, since neighbouring beams of a dense scan are correlated."""
         return max(1.0, n_points / self.cfg.info_beams)
 
-    def match(self, pts: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def match(self, pts: np.ndarray, guess: np.ndarray,
+              prior: GaussianUniform | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(pose, covariance): LM on the tempered NLL from ``guess``; a correlative search around
-        it first when the match is poor (fast turn, slip). Covariance = (J^T J)^-1 * info_scale."""
+        it when the match is poor (fast turn, slip). Covariance = (J^T J)^-1 * info_scale.
+
+        ``prior``: noise of the odometry step (``OdometryNoise.model``). The recovery search then
+        keeps the candidate of highest posterior, NLL(x) - log p_odo(Logmap(guess^-1 (+) x)), not
+        of highest likelihood alone: where the scan likelihood is flat or multi-modal (corridor,
+        sparse beams) an ML search picks a wrong optimum; with the odometry's Gaussian-uniform
+        noise a slip far outside its Gaussian costs only the uniform part."""
         t0 = time.perf_counter()
         core = ScanToMap(self.field, pts, self.residual)
         m = refine(core, guess, iterations=15)
         if m.inlier_fraction < self.cfg.recover_below:
-            m = self._recover(core, pts, guess, m)
+            m = self._recover(core, pts, guess, m, prior)
         self.stats["match_s"] += time.perf_counter() - t0
         return m.pose, m.covariance * self.info_scale(pts.shape[0])
 
-    def _recover(self, core: ScanToMap, pts: np.ndarray, guess: np.ndarray, m):
+    def _recover(self, core: ScanToMap, pts: np.ndarray, guess: np.ndarray, m,
+                 prior: GaussianUniform | None = None):
         c = self.cfg
+
+        def cost(r) -> float:   # negative log posterior (up to a constant)
+            if prior is None:
+                return r.nll
+            return r.nll - float(prior.logpdf(logmap(relative_pose(guess, r.pose))[0][None])[0])
+
         self.stats["recoveries"] += 1
         if self._grid is None:
             pad = int(np.ceil(c.recover_window_xy / c.resolution)) + 2
@@ -119,10 +143,12 @@ class LocalMap:
         cands, _ = correlative_search(self._grid, pts[:: max(1, pts.shape[0] // 60)], guess,
                                       window_xy=c.recover_window_xy, window_th=c.recover_window_th,
                                       step_th=0.01, step_cells=2, top=3)
+        best = cost(m)
         for cand in cands:
             m2 = refine(core, cand, iterations=20)
-            if m2.nll < m.nll:
-                m = m2
+            c2 = cost(m2)
+            if c2 < best:
+                m, best = m2, c2
         return m
 
 

@@ -169,7 +169,7 @@ class LaserSLAM:
     def match(self, pts: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         if not self.local_map.ready or pts.shape[0] < 10:
             return guess, None
-        return self.local_map.match(pts, guess)
+        return self.local_map.match(pts, guess, self.odometry_noise.model)
 
     def is_keyframe(self, pose: np.ndarray, last_kf: np.ndarray | None, pts: np.ndarray) -> bool:
         return moved_enough(pose, last_kf, self.cfg.front_end) and (pts.shape[0] >= 10 or last_kf is None)

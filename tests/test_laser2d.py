@@ -284,3 +284,64 @@ def test_odometry_noise_is_learned_by_em():
     np.testing.assert_allclose(on.fitted.sigma, sig, rtol=0.15)
     np.testing.assert_allclose(on.model.sigma, on.fitted.sigma / np.sqrt(fe.alpha))
     assert not on.fit_if_due()                                     # refits only when doubled
+
+
+def _hall_scan(pose, x_far: float = 16.0, half_width: float = 10.0, x_back: float = -2.0, n: int = 181):
+    """A laser at ``pose`` inside the rectangular hall [x_back, x_far] x [-half_width, half_width]
+    (ray-cast; most returns 10-20 m away, as in a hospital hall)."""
+    from slam.datasets.carmen import LaserScan
+    a = -np.pi / 2 + np.pi * np.arange(n) / (n - 1)
+    d = np.c_[np.cos(a + pose[2]), np.sin(a + pose[2])]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tx = np.where(d[:, 0] > 0, (x_far - pose[0]) / d[:, 0], (x_back - pose[0]) / d[:, 0])
+        ty = np.where(d[:, 1] > 0, (half_width - pose[1]) / d[:, 1], (-half_width - pose[1]) / d[:, 1])
+    r = np.fmin(np.where(tx > 0, tx, np.inf), np.where(ty > 0, ty, np.inf))
+    return LaserScan(stamp="0.000000", time=0.0, ranges=r, angles=a, max_range=81.9,
+                     pose=np.asarray(pose, float), odom=np.asarray(pose, float))
+
+
+def test_local_map_covers_the_usable_range_in_a_big_hall():
+    """End points up to the usable range (20 m) find the local map's walls: a crop of the map
+    smaller than the range made the far beams outliers (fr-clinic: 78 recoveries in 700 scans)."""
+    from factors.scan import ScanToMap
+    from slam.frontend2d import FrontEndConfig, LocalMap, scan_end_points
+    fe = FrontEndConfig()
+    assert fe.local_radius >= fe.usable_range + fe.kf_distance
+    s = np.arange(-10.0, 16.0, 0.01)
+    walls = np.r_[np.c_[np.full(2000, 16.0), np.linspace(-10, 10, 2000)],
+                  np.c_[s, np.full_like(s, 10.0)], np.c_[s, np.full_like(s, -10.0)]]
+    lm = LocalMap(fe)
+    lm.rebuild([np.zeros(3)], [walls], np.zeros(3))
+    truth = np.array([0.2, 0.05, 0.01])
+    pts = scan_end_points(_hall_scan(truth), fe)
+    assert np.mean(np.hypot(pts[:, 0], pts[:, 1]) > 12.0) > 0.5      # most beams are far
+    assert ScanToMap(lm.field, pts, lm.residual).inlier_fraction(truth) > 0.9
+    pose, _ = lm.match(pts, truth + np.array([0.03, -0.03, 0.005]))
+    assert lm.stats["recoveries"] == 0
+    assert np.hypot(*(pose[:2] - truth[:2])) < 0.02 and abs(pose[2] - truth[2]) < 0.002
+
+
+def test_recovery_search_keeps_the_odometry_along_a_corridor():
+    """The recovery search maximises the posterior (scan NLL + odometry noise), not the scan
+    likelihood alone: a corridor whose map holds a partly seen door post at the odometry's pose
+    and a fully seen one 0.25 m further (a doubled post): the scan likelihood prefers the far
+    one, the posterior the near one."""
+    from factors.noise import GaussianUniform
+    from slam.frontend2d import FrontEndConfig, LocalMap, scan_end_points
+    fe = FrontEndConfig(recover_below=1.01)                        # always run the recovery search
+    xs = np.arange(-25.0, 25.0, 0.01)
+    post = lambda x, y0: np.c_[np.full(40, x), np.linspace(y0, 1.0125, 40)]
+    walls = np.r_[np.c_[xs, np.full_like(xs, 1.0125)], np.c_[xs, np.full_like(xs, -1.0125)],
+                  post(2.0, 0.85), post(2.25, 0.6)]
+    pts = np.r_[scan_end_points(_corridor_scan(), fe), post(2.0, 0.6)]
+    prior = GaussianUniform(np.array([0.05, 0.05, 0.01]), 0.9, 1.0, dim=3)
+    guess = np.array([0.02, 0.0, 0.0])
+    out = {}
+    for name, p in (("likelihood", None), ("posterior", prior)):
+        lm = LocalMap(fe)
+        lm.rebuild([np.zeros(3)], [walls], np.zeros(3))
+        out[name], _ = lm.match(pts, guess, p)
+        assert lm.stats["recoveries"] == 1
+    assert abs(out["likelihood"][0] - 0.25) < 0.03                 # the ML optimum: the far post
+    assert abs(out["posterior"][0]) < 0.03                         # with the odometry: the near one
+    assert abs(out["posterior"][1]) < 0.01 and abs(out["posterior"][2]) < 0.005    # across: the walls
