@@ -51,9 +51,9 @@ class FrontEndConfig:
         keyframe distance + field clamp. Every end point of a scan matched against the map lies
         within ``usable_range`` of a robot at most ``kf_distance`` from that keyframe, and map
         points farther than ``max_dist`` from an end point do not change its likelihood: the crop
-        changes no match. A smaller crop turns the beams beyond it into outliers (big rooms,
-        long corridors: below ``recover_below``, wrong recoveries) and pulls the end points near
-        its edge towards the robot."""
+        changes no match. A smaller crop (it was 12 m) turns the beams beyond it into outliers
+        (big halls, long corridors, fr-clinic: most beams, so the match looks poor and the
+        recovery search runs) and pulls the end points near its edge towards the robot."""
         return self.usable_range + self.kf_distance + self.max_dist
 
 
@@ -66,9 +66,12 @@ def transform(pose: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 def scan_end_points(scan: LaserScan, cfg: FrontEndConfig, dense: bool = False) -> np.ndarray:
     """Robot-frame end points of one scan (its own angles / beam count / max range), every
-    k-th beam so that about ``cfg.beams`` remain (all of them if ``dense``)."""
+    k-th beam so that about ``cfg.beams`` remain (all of them if ``dense``). Readings within
+    3 hit sigmas of the sensor's maximum range are no-returns blurred by the range noise (the
+    beam model's max-range mass, Thrun et al. eq. 6.6, seen through its hit noise), not walls."""
     sub = 1 if dense else max(1, scan.ranges.size // cfg.beams)
-    return scan_points(scan.ranges, scan.angles, max_range=min(scan.max_range, cfg.usable_range),
+    rmax = min(scan.max_range - 3.0 * cfg.sigma, cfg.usable_range)
+    return scan_points(scan.ranges, scan.angles, max_range=rmax,
                        min_range=0.05, subsample=sub)
 
 
