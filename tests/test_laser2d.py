@@ -345,3 +345,15 @@ def test_recovery_search_keeps_the_odometry_along_a_corridor():
     assert abs(out["likelihood"][0] - 0.25) < 0.03                 # the ML optimum: the far post
     assert abs(out["posterior"][0]) < 0.03                         # with the odometry: the near one
     assert abs(out["posterior"][1]) < 0.01 and abs(out["posterior"][2]) < 0.005    # across: the walls
+
+
+def test_readings_at_the_maximum_range_blurred_by_noise_are_no_returns():
+    """A no-return seen through the range noise (14.98 m of a 15 m laser) is not a wall."""
+    from slam.datasets.carmen import LaserScan
+    from slam.frontend2d import FrontEndConfig, scan_end_points
+    fe = FrontEndConfig()
+    r = np.array([3.0, 14.98, 15.0, 14.5, 81.91])
+    s = LaserScan(stamp="0.000000", time=0.0, ranges=r, angles=np.linspace(-0.5, 0.5, 5), max_range=15.0,
+                  pose=np.zeros(3), odom=np.zeros(3))
+    pts = scan_end_points(s, fe, dense=True)
+    np.testing.assert_allclose(np.hypot(pts[:, 0], pts[:, 1]), [3.0, 14.5])
