@@ -30,8 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from factors.scan import ScoreGrid, _pose_tuple
-from factors.validate import as_finite, positive_scalar
+from factors.scan import ScoreGrid, _pose_tuple, check_search_args
 
 
 class MultiResolutionGrid:
@@ -123,12 +122,7 @@ def search_with_stats(mrgrid: MultiResolutionGrid, points, center, *, window_xy:
     included) and ``lattice`` (poses of the exhaustive lattice)."""
     if not isinstance(mrgrid, MultiResolutionGrid):
         raise TypeError(f"mrgrid: expected a MultiResolutionGrid, got {type(mrgrid).__name__}")
-    pts = as_finite("points", points, ndim=2, nonempty=True)
-    if pts.shape[1] != 2:
-        raise ValueError(f"points: expected shape (n, 2), got {pts.shape}")
-    window_xy = float(as_finite("window_xy", window_xy, nonnegative=True, ndim=0))
-    window_th = float(as_finite("window_th", window_th, nonnegative=True, ndim=0))
-    step_th = positive_scalar("step_th", step_th)
+    pts, window_xy, window_th, step_th = check_search_args(points, window_xy, window_th, step_th)
     min_score = float(min_score)
     if np.isnan(min_score) or min_score == np.inf:
         raise ValueError(f"min_score: must be a number or -inf, got {min_score}")

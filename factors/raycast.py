@@ -44,6 +44,15 @@ class GridView:
         return self.occupied.shape
 
 
+def _check_poses(x, y, theta) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Finite sensor poses x, y, theta, broadcast to one shape (ValueError naming the argument)."""
+    x, y, theta = as_finite("x", x), as_finite("y", y), as_finite("theta", theta)
+    try:
+        return tuple(np.broadcast_arrays(x, y, theta))
+    except ValueError:
+        raise ValueError(f"x, y, theta: shapes {x.shape}, {y.shape}, {theta.shape} do not broadcast") from None
+
+
 def as_grid(grid, resolution=None, origin=None) -> GridView:
     """Accept a GridView, an (occupied, resolution, origin) triple, a bool array with
     ``resolution`` / ``origin`` given, or any object with attributes ``occupied`` (bool array or
@@ -93,13 +102,7 @@ def cast_rays(grid, x, y, theta, range_max: float, *, backend: str = "numpy",
         raise ValueError(f"backend: expected 'numpy' or 'open3d', got {backend!r}")
     g = as_grid(grid)
     R = positive_scalar("range_max", range_max)
-    x = as_finite("x", x)
-    y = as_finite("y", y)
-    theta = as_finite("theta", theta)
-    try:
-        x, y, theta = np.broadcast_arrays(x, y, theta)
-    except ValueError:
-        raise ValueError(f"x, y, theta: shapes {x.shape}, {y.shape}, {theta.shape} do not broadcast") from None
+    x, y, theta = _check_poses(x, y, theta)
     shape = x.shape
     res = g.resolution
     gx = ((x - g.origin[0]) / res).ravel()
@@ -502,13 +505,7 @@ def cast_cones(grid, x, y, theta, opening: float, range_max: float, *,
     half = 0.5 * positive_scalar("opening", opening)
     if half >= 0.5 * np.pi:
         raise ValueError(f"opening: must be below pi (a convex cone), got {opening}")
-    x = as_finite("x", x)
-    y = as_finite("y", y)
-    theta = as_finite("theta", theta)
-    try:
-        x, y, theta = np.broadcast_arrays(x, y, theta)
-    except ValueError:
-        raise ValueError(f"x, y, theta: shapes {x.shape}, {y.shape}, {theta.shape} do not broadcast") from None
+    x, y, theta = _check_poses(x, y, theta)
     shape = x.shape
     x, y, theta = x.ravel(), y.ravel(), theta.ravel()
     z = np.empty(x.size)

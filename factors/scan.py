@@ -408,6 +408,16 @@ class ScoreGrid:
         self.flat = self.table.ravel()
 
 
+def check_search_args(points, window_xy, window_th, step_th) -> tuple[np.ndarray, float, float, float]:
+    """Checked (points (n, 2), window_xy, window_th, step_th) of a correlative lattice search."""
+    pts = as_finite("points", points, ndim=2, nonempty=True)
+    if pts.shape[1] != 2:
+        raise ValueError(f"points: expected shape (n, 2), got {pts.shape}")
+    window_xy = float(as_finite("window_xy", window_xy, nonnegative=True, ndim=0))
+    window_th = float(as_finite("window_th", window_th, nonnegative=True, ndim=0))
+    return pts, window_xy, window_th, positive_scalar("step_th", step_th)
+
+
 def lattice_scores(grid: ScoreGrid, points: np.ndarray, center, *, window_xy: float, window_th: float,
                    step_th: float, step_cells: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """sum_k log p(d_k) of ``points`` at every pose of a (theta, y, x) lattice around ``center``.
@@ -416,12 +426,7 @@ def lattice_scores(grid: ScoreGrid, points: np.ndarray, center, *, window_xy: fl
     theta, vectorised over offsets and beams); theta rotates about the center's origin.
     Returns (thetas (T,), dx (M,), dy (M,), scores (T, M)).
     """
-    pts = as_finite("points", points, ndim=2, nonempty=True)
-    if pts.shape[1] != 2:
-        raise ValueError(f"points: expected shape (n, 2), got {pts.shape}")
-    window_xy = float(as_finite("window_xy", window_xy, nonnegative=True, ndim=0))
-    window_th = float(as_finite("window_th", window_th, nonnegative=True, ndim=0))
-    step_th = positive_scalar("step_th", step_th)
+    pts, window_xy, window_th, step_th = check_search_args(points, window_xy, window_th, step_th)
     if int(step_cells) != step_cells or step_cells < 1:
         raise ValueError(f"step_cells: must be an integer >= 1, got {step_cells!r}")
     step_cells = int(step_cells)
