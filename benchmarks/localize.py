@@ -124,15 +124,7 @@ def main() -> int:
     import amcl  # noqa: F401  (fail early: pip install amcl)
     out: dict = {"load_average_start": os.getloadavg()[0], "particles": [args.min_particles, args.particles]}
     for name in [n for n in args.only.split(",") if n]:
-        log_file, rel_file = RUNS[name]
-        log = read_carmen(dataset_path(*log_file.split("/")), max_scans=args.max_scans)
-        rel = read_relations(dataset_path(*rel_file.split("/")))
-        stamps = [s.stamp for s in log.scans]
-        rel = rel.within(stamps) if args.max_scans else rel
-        times = np.array([s.time for s in log.scans])
-        odo = np.array([s.pose for s in log.scans])
-        grid = OccupancyGrid.load(args.maps / f"{name}_map.yaml")
-        ref = read_reference(args.maps / f"{name}_traj.txt")
+        log, rel, stamps, times, odo, grid, ref = load_run(name, args)
         rows = {}
         for label, fn in (("AMCL (Nav2, C++)", lambda: run_amcl(grid, log.scans, odo, args.min_particles,
                                                                 args.particles, odo[0], False)),
@@ -156,8 +148,8 @@ def main() -> int:
     return 0
 
 
-def run_global(args) -> dict:
-    name = "intel"
+def load_run(name: str, args):
+    """(log, relations, stamps, times, odometry, map grid, reference) of one log of ``RUNS``."""
     log_file, rel_file = RUNS[name]
     log = read_carmen(dataset_path(*log_file.split("/")), max_scans=args.max_scans)
     rel = read_relations(dataset_path(*rel_file.split("/")))
@@ -167,6 +159,12 @@ def run_global(args) -> dict:
     odo = np.array([s.pose for s in log.scans])
     grid = OccupancyGrid.load(args.maps / f"{name}_map.yaml")
     ref = read_reference(args.maps / f"{name}_traj.txt")
+    return log, rel, stamps, times, odo, grid, ref
+
+
+def run_global(args) -> dict:
+    name = "intel"
+    log, rel, stamps, times, odo, grid, ref = load_run(name, args)
     res = {"ours": [], "amcl": None}
     for seed in range(args.global_seeds):
         run = run_ours(grid, log.scans, odo, args.min_particles, args.global_particles, None, "mcl", True, seed)
