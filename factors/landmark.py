@@ -251,55 +251,62 @@ def _beam_error(beam_range, T, three_d: bool):
     return f
 
 
+def _landmark_factor(kind: str, pose_key, point_key, noise, dim: int, body_T_sensor, pose_cls,
+                     measured: dict, native=None, native_with_transform=None, error=None):
+    """The one construction of every factor of this module: keys and noise checked, then gtsam's
+    own C++ factor (``native``; ``native_with_transform`` with a body_T_sensor) where one exists,
+    otherwise a SensorFactor whose callback ``error(*measured, T)`` is built here."""
+    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
+    m = as_noise_model(noise, dim)
+    T = _pose("body_T_sensor", body_T_sensor, pose_cls)
+    if T is None and native is not None:
+        return native(kx, kl, *measured.values(), m)
+    if T is not None and native_with_transform is not None:
+        return native_with_transform(kx, kl, *measured.values(), m, T)
+    return SensorFactor(m, [kx, kl], kind, {**measured, "body_T_sensor": T}, error(*measured.values(), T))
+
+
+_UNIT1 = gtsam.noiseModel.Unit.Create(1)   # the beam factors whiten themselves
+
+
+def _beam_range(beam_range):
+    from factors.noise import BeamRange
+    if not isinstance(beam_range, BeamRange):
+        raise TypeError(f"beam_range: expected factors.noise.BeamRange, got {type(beam_range).__name__}")
+    return beam_range
+
+
 # ------------------------------------------------------------------------------------------
 # 2D
 # ------------------------------------------------------------------------------------------
 def range_factor_2d(pose_key, point_key, measured, noise, body_T_sensor: gtsam.Pose2 | None = None):
     """Range from a Pose2 (or its sensor at body_T_sensor) to a Point2: error = |l - t| - z."""
-    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
-    z = _range_value("measured", measured)
-    m = as_noise_model(noise, 1)
-    T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose2)
-    if T is None:
-        return gtsam.RangeFactor2D(kx, kl, z, m)
-    return gtsam.RangeFactorWithTransform2D(kx, kl, z, m, T)
+    return _landmark_factor("range_factor_2d", pose_key, point_key, noise, 1, body_T_sensor, gtsam.Pose2,
+                            {"measured": _range_value("measured", measured)},
+                            gtsam.RangeFactor2D, gtsam.RangeFactorWithTransform2D)
 
 
 def bearing_factor_2d(pose_key, point_key, measured, noise, body_T_sensor: gtsam.Pose2 | None = None):
     """Bearing (radians or Rot2) from a Pose2 to a Point2: error = wrap(predicted - measured)."""
-    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
-    b = _rot2("measured", measured)
-    m = as_noise_model(noise, 1)
-    T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose2)
-    if T is None:
-        return gtsam.BearingFactor2D(kx, kl, b, m)
-    return SensorFactor(m, [kx, kl], "bearing_factor_2d", {"measured": b, "body_T_sensor": T},
-                        _bearing_2d_error(b, T))
+    return _landmark_factor("bearing_factor_2d", pose_key, point_key, noise, 1, body_T_sensor, gtsam.Pose2,
+                            {"measured": _rot2("measured", measured)},
+                            gtsam.BearingFactor2D, error=_bearing_2d_error)
 
 
 def bearing_range_factor_2d(pose_key, point_key, bearing, range, noise,
                             body_T_sensor: gtsam.Pose2 | None = None):
     """Bearing and range (Thrun et al. table 6.4 measurement) from a Pose2 to a Point2."""
-    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
-    b = _rot2("bearing", bearing)
-    z = _range_value("range", range)
-    m = as_noise_model(noise, 2)
-    T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose2)
-    if T is None:
-        return gtsam.BearingRangeFactor2D(kx, kl, b, z, m)
-    return SensorFactor(m, [kx, kl], "bearing_range_factor_2d",
-                        {"bearing": b, "range": z, "body_T_sensor": T}, _bearing_range_2d_error(b, z, T))
+    return _landmark_factor("bearing_range_factor_2d", pose_key, point_key, noise, 2, body_T_sensor,
+                            gtsam.Pose2, {"bearing": _rot2("bearing", bearing),
+                                          "range": _range_value("range", range)},
+                            gtsam.BearingRangeFactor2D, error=_bearing_range_2d_error)
 
 
 def beam_range_factor_2d(pose_key, point_key, beam_range, body_T_sensor: gtsam.Pose2 | None = None):
     """Exact beam-mixture range factor (factors.noise.BeamRange): 0.5 e^2 = -log p(z | z*) + c."""
-    from factors.noise import BeamRange
-    if not isinstance(beam_range, BeamRange):
-        raise TypeError(f"beam_range: expected factors.noise.BeamRange, got {type(beam_range).__name__}")
-    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
-    T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose2)
-    return SensorFactor(gtsam.noiseModel.Unit.Create(1), [kx, kl], "beam_range_factor_2d",
-                        {"beam_range": beam_range, "body_T_sensor": T}, _beam_error(beam_range, T, False))
+    return _landmark_factor("beam_range_factor_2d", pose_key, point_key, _UNIT1, 1, body_T_sensor, gtsam.Pose2,
+                            {"beam_range": _beam_range(beam_range)},
+                            error=lambda b, T: _beam_error(b, T, False))
 
 
 # ------------------------------------------------------------------------------------------
@@ -307,70 +314,49 @@ def beam_range_factor_2d(pose_key, point_key, beam_range, body_T_sensor: gtsam.P
 # ------------------------------------------------------------------------------------------
 def range_factor_3d(pose_key, point_key, measured, noise, body_T_sensor: gtsam.Pose3 | None = None):
     """Range from a Pose3 (or its sensor at body_T_sensor) to a Point3."""
-    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
-    z = _range_value("measured", measured)
-    m = as_noise_model(noise, 1)
-    T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose3)
-    if T is None:
-        return gtsam.RangeFactor3D(kx, kl, z, m)
-    return gtsam.RangeFactorWithTransform3D(kx, kl, z, m, T)
+    return _landmark_factor("range_factor_3d", pose_key, point_key, noise, 1, body_T_sensor, gtsam.Pose3,
+                            {"measured": _range_value("measured", measured)},
+                            gtsam.RangeFactor3D, gtsam.RangeFactorWithTransform3D)
 
 
 def bearing_factor_3d(pose_key, point_key, measured, noise, body_T_sensor: gtsam.Pose3 | None = None):
     """Bearing (Unit3 or a direction 3-vector, sensor frame) from a Pose3 to a Point3;
     error = Unit3 localCoordinates(measured, predicted) (2-D)."""
-    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
-    b = _unit3("measured", measured)
-    m = as_noise_model(noise, 2)
-    T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose3)
-    if T is None:
-        return gtsam.BearingFactor3D(kx, kl, b, m)
-    return SensorFactor(m, [kx, kl], "bearing_factor_3d", {"measured": b, "body_T_sensor": T},
-                        _bearing_3d_error(b, T))
+    return _landmark_factor("bearing_factor_3d", pose_key, point_key, noise, 2, body_T_sensor, gtsam.Pose3,
+                            {"measured": _unit3("measured", measured)},
+                            gtsam.BearingFactor3D, error=_bearing_3d_error)
 
 
 def bearing_range_factor_3d(pose_key, point_key, bearing, range, noise,
                             body_T_sensor: gtsam.Pose3 | None = None):
     """Bearing (Unit3) and range from a Pose3 to a Point3; error = [Unit3 local (2), range]."""
-    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
-    b = _unit3("bearing", bearing)
-    z = _range_value("range", range)
-    m = as_noise_model(noise, 3)
-    T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose3)
-    if T is None:
-        return gtsam.BearingRangeFactor3D(kx, kl, b, z, m)
-    return SensorFactor(m, [kx, kl], "bearing_range_factor_3d",
-                        {"bearing": b, "range": z, "body_T_sensor": T}, _bearing_range_3d_error(b, z, T))
+    return _landmark_factor("bearing_range_factor_3d", pose_key, point_key, noise, 3, body_T_sensor,
+                            gtsam.Pose3, {"bearing": _unit3("bearing", bearing),
+                                          "range": _range_value("range", range)},
+                            gtsam.BearingRangeFactor3D, error=_bearing_range_3d_error)
 
 
 def azimuth_elevation_range_factor_3d(pose_key, point_key, azimuth, elevation, range, noise,
                                       body_T_sensor: gtsam.Pose3 | None = None):
     """(azimuth, elevation, range) of a Point3 in the (sensor) frame of a Pose3, the measurement of
     factors.detection.Detection3D; error [wrap(az - az_m), el - el_m, r - r_m] (CustomFactor)."""
-    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
     az = float(azimuth)
     el = float(elevation)
     if not math.isfinite(az):
         raise ValueError(f"azimuth: must be finite, got {azimuth!r}")
     if not math.isfinite(el) or abs(el) > math.pi / 2:
         raise ValueError(f"elevation: must be in [-pi/2, pi/2], got {elevation!r}")
-    z = _range_value("range", range)
-    m = as_noise_model(noise, 3)
-    T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose3)
-    return SensorFactor(m, [kx, kl], "azimuth_elevation_range_factor_3d",
-                        {"azimuth": az, "elevation": el, "range": z, "body_T_sensor": T},
-                        _azelr_error(az, el, z, T))
+    return _landmark_factor("azimuth_elevation_range_factor_3d", pose_key, point_key, noise, 3,
+                            body_T_sensor, gtsam.Pose3,
+                            {"azimuth": az, "elevation": el, "range": _range_value("range", range)},
+                            error=_azelr_error)
 
 
 def beam_range_factor_3d(pose_key, point_key, beam_range, body_T_sensor: gtsam.Pose3 | None = None):
     """Exact beam-mixture range factor, Pose3 / Point3."""
-    from factors.noise import BeamRange
-    if not isinstance(beam_range, BeamRange):
-        raise TypeError(f"beam_range: expected factors.noise.BeamRange, got {type(beam_range).__name__}")
-    kx, kl = _check_key("pose_key", pose_key), _check_key("point_key", point_key)
-    T = _pose("body_T_sensor", body_T_sensor, gtsam.Pose3)
-    return SensorFactor(gtsam.noiseModel.Unit.Create(1), [kx, kl], "beam_range_factor_3d",
-                        {"beam_range": beam_range, "body_T_sensor": T}, _beam_error(beam_range, T, True))
+    return _landmark_factor("beam_range_factor_3d", pose_key, point_key, _UNIT1, 1, body_T_sensor, gtsam.Pose3,
+                            {"beam_range": _beam_range(beam_range)},
+                            error=lambda b, T: _beam_error(b, T, True))
 
 
 # ------------------------------------------------------------------------------------------
