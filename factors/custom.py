@@ -100,3 +100,29 @@ def spec(factor) -> tuple[str, dict[str, Any]] | None:
     finally:
         _PROBE.on = False
     return None
+
+
+class ScanPairCore:
+    """Shared part of the 2D and 3D scan-to-scan cores: the first scan's field is the map of a
+    scan-to-map core ``inner`` (in the first scan's frame), scoring the second scan's points."""
+
+    inner: Any
+
+    def __repr__(self) -> str:
+        return repr(self.inner).replace(type(self.inner).__name__, type(self).__name__, 1)
+
+    @property
+    def field(self):
+        """The first scan's distance field (in its frame)."""
+        return self.inner.field
+
+    @property
+    def points(self):
+        """The second scan's end points (in its frame)."""
+        return self.inner.points
+
+    @property
+    def dim(self) -> int:
+        """Rows of the error: one per used point of the second scan."""
+        return self.inner.dim
+

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from factors.custom import SensorFactor, register
+from factors.custom import ScanPairCore, SensorFactor, register
 from factors.fields import DistanceField, EndPointModel
 from factors.validate import as_finite, positive_scalar, same_length
 
@@ -227,7 +227,7 @@ def make_scan_to_map_factor(key: int, core: ScanToMap) -> gtsam.CustomFactor:
 
 
 # ---------------------------------------------------------------------- scan-to-scan
-class ScanToScan:
+class ScanToScan(ScanPairCore):
     """Field of the first scan's end points (first robot frame) scoring the second scan.
 
     error(x1, x2) = ScanToMap(field_1, points_2).error(x1^-1 x2); Jacobians by the chain rule
@@ -251,19 +251,6 @@ class ScanToScan:
         self.inner = ScanToMap(field, points_second, residual)
         return self
 
-    def __repr__(self) -> str:
-        return repr(self.inner).replace("ScanToMap", "ScanToScan", 1)
-
-    @property
-    def field(self) -> DistanceField:
-        """The first scan's distance field (its robot frame)."""
-        return self.inner.field
-
-    @property
-    def points(self) -> np.ndarray:
-        """The second scan's end points (its robot frame)."""
-        return self.inner.points
-
     @property
     def residual(self) -> EndPointResidual:
         """The per-beam whitened residual (end-point model and tempering)."""
@@ -282,11 +269,6 @@ class ScanToScan:
     def factor(self, key1: int, key2: int) -> gtsam.CustomFactor:
         """The gtsam factor on two Pose2 keys (a factors.custom.SensorFactor)."""
         return make_scan_to_scan_factor(key1, key2, self)
-
-    @property
-    def dim(self) -> int:
-        """Rows of the error: one per used beam of the second scan."""
-        return self.inner.dim
 
     def error_vector(self, pose1, pose2, jacobian: bool = True):
         """(e, de/dxi_1, de/dxi_2) at poses x1, x2 (Pose2 or (x, y, theta))."""

@@ -28,7 +28,7 @@ from typing import Sequence
 import gtsam
 import numpy as np
 
-from factors.custom import SensorFactor, register
+from factors.custom import ScanPairCore, SensorFactor, register
 from factors.fields3d import (DistanceField, EndPointModel3D, LikelihoodField3D, NearestPlaneField,
                               _points, voxel_downsample)
 from factors.validate import positive_scalar
@@ -139,7 +139,7 @@ class ScanToMap3D:
         return len(self.points) * float(self.model.logpdf(np.zeros(1))[0])
 
 
-class ScanToScan3D:
+class ScanToScan3D(ScanPairCore):
     """The numeric core of the Pose3 scan-to-scan factor: the second scan's points scored in the
     first scan's field (in frame 1): q = T_1^-1 T_2 p; error = -log-likelihood of scan 2 given
     scan 1, up to a constant. The field defaults to a NearestPlaneField of ``points_first``."""
@@ -162,24 +162,6 @@ class ScanToScan3D:
         """Arguments of ``from_field`` rebuilding this core (factors.io)."""
         i = self.inner
         return {"field": i.field, "points_second": i.points, "sigma": i.sigma, "w_hit": i.w_hit}
-
-    def __repr__(self) -> str:
-        return repr(self.inner).replace("ScanToMap3D", "ScanToScan3D", 1)
-
-    @property
-    def field(self) -> DistanceField:
-        """The first scan's distance field (its frame)."""
-        return self.inner.field
-
-    @property
-    def points(self) -> np.ndarray:
-        """The second scan's points (its sensor frame)."""
-        return self.inner.points
-
-    @property
-    def dim(self) -> int:
-        """Rows of the error: one per point of the second scan."""
-        return self.inner.dim
 
     def factor(self, key1: int, key2: int) -> gtsam.CustomFactor:
         """The gtsam factor on two Pose3 keys (a factors.custom.SensorFactor)."""
