@@ -409,6 +409,15 @@ def raycast(occupied, resolution, origin, poses, angles, range_max: float, *,
 
 
 # --------------------------------------------------------------------------------------------
+def _slab(p: float, d: float, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Entry / exit ray parameters of the slabs lo <= p + t d < hi (one axis of the slab method)."""
+    if d != 0:
+        ta, tb = (lo - p) / d, (hi - p) / d
+        return np.minimum(ta, tb), np.maximum(ta, tb)
+    ok = (p >= lo) & (p < hi)
+    return np.where(ok, -np.inf, np.inf), np.where(ok, np.inf, -np.inf)
+
+
 def cast_ray_reference(grid, x: float, y: float, theta: float, range_max: float) -> float:
     """Brute-force reference for ONE ray: exact ray / axis-aligned box intersection with every
     occupied cell (slab method), nearest entry distance, clipped at ``range_max``."""
@@ -422,20 +431,8 @@ def cast_ray_reference(grid, x: float, y: float, theta: float, range_max: float)
     inside = (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
     if inside.any():
         return 0.0
-    d = np.array([np.cos(theta), np.sin(theta)])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        if d[0] != 0:
-            ta, tb = (x0 - x) / d[0], (x1 - x) / d[0]
-            txl, txh = np.minimum(ta, tb), np.maximum(ta, tb)
-        else:
-            ok = (x >= x0) & (x < x1)
-            txl, txh = np.where(ok, -np.inf, np.inf), np.where(ok, np.inf, -np.inf)
-        if d[1] != 0:
-            ta, tb = (y0 - y) / d[1], (y1 - y) / d[1]
-            tyl, tyh = np.minimum(ta, tb), np.maximum(ta, tb)
-        else:
-            ok = (y >= y0) & (y < y1)
-            tyl, tyh = np.where(ok, -np.inf, np.inf), np.where(ok, np.inf, -np.inf)
+    txl, txh = _slab(x, np.cos(theta), x0, x1)
+    tyl, tyh = _slab(y, np.sin(theta), y0, y1)
     tl = np.maximum(txl, tyl)
     th = np.minimum(txh, tyh)
     hit = (tl <= th) & (th > 0)

@@ -5,6 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
+from slam.plots import save_png
+
 
 def plot_particles(path: str | Path, grid, snapshots: dict, poses: np.ndarray,
                    reference: np.ndarray | None = None, title: str = "") -> Path:
@@ -36,12 +38,7 @@ def plot_particles(path: str | Path, grid, snapshots: dict, poses: np.ndarray,
     axes[0, 0].legend(loc="upper right", fontsize=7)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_png(fig, path)
 
 
 def snapshot_indices(n: int, global_start: bool) -> tuple[int, ...]:

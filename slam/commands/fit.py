@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from factors.beam import BeamFit, BeamMixture
+from slam.plots import save_png
 
 
 def register(sub) -> None:
@@ -152,12 +153,7 @@ def plot_beam_fit(path: Path, z: np.ndarray, z_exp: np.ndarray, model: BeamMixtu
     ax.set_title(f"near the expected range: sigma_hit={s:.4g}")
     ax.legend(fontsize=8)
     fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_png(fig, path)
 
 
 def format_table(rows: list[tuple[str, list]], header: list[str]) -> str:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from slam.plots import save_png
 from slam.commands._common import (add_progress_arg, add_trajectory_args, check_input_file, check_output_dir,
                                    check_outputs, native_output_in_errors, native_stdout_to_stderr, quiet_open3d,
                                    write_trajectory_arg)
@@ -101,10 +102,7 @@ def _plot_trajectories(path: Path, gt, result) -> Path:
     ax.set_ylabel("y [m]")
     ax.set_title(f"simulated LiDAR loop: {len(result.loops)} loop closures (green)")
     ax.legend()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_png(fig, path, dpi=120, tight=False)
 
 
 def run(args: argparse.Namespace) -> int:
