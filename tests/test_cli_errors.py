@@ -69,12 +69,18 @@ def test_directory_as_log(tmp_path, capsys):
     fails(capsys, ["laser", "--log", tmp_path, "--no-progress"], "--log", "is a directory")
 
 
-def test_directory_as_measurement_file(shared_data, tmp_path, capsys, never_run):
+def _linked_mrclam7(shared_data, tmp_path):
+    """A folder of links to MR.CLAM Dataset 7's files, for a test to damage one of them."""
     src = shared_data("utias_mrclam", "MRCLAM_Dataset7")
     dst = tmp_path / "MRCLAM_Dataset7"
     dst.mkdir()
     for f in src.iterdir():
         (dst / f.name).symlink_to(f)
+    return dst
+
+
+def test_directory_as_measurement_file(shared_data, tmp_path, capsys, never_run):
+    dst = _linked_mrclam7(shared_data, tmp_path)
     (dst / "Robot1_Measurement.dat").unlink()
     (dst / "Robot1_Measurement.dat").mkdir()
     fails(capsys, ["landmarks", "--dataset", dst, "--no-progress"], "Robot1_Measurement.dat", "directory")
@@ -173,14 +179,11 @@ def test_unexpected_exception_is_one_line(monkeypatch, capsys):
 
 
 def test_truncated_gz_measurement_file(shared_data, tmp_path, capsys, never_run):
-    src = shared_data("utias_mrclam", "MRCLAM_Dataset7")
-    dst = tmp_path / "MRCLAM_Dataset7"
-    dst.mkdir()
-    for f in src.iterdir():
-        (dst / f.name).symlink_to(f)
+    dst = _linked_mrclam7(shared_data, tmp_path)
     odo = dst / "Robot1_Odometry.dat.gz"
+    data = odo.read_bytes()
     odo.unlink()
-    odo.write_bytes((src / "Robot1_Odometry.dat.gz").read_bytes()[:5000])
+    odo.write_bytes(data[:5000])
     fails(capsys, ["landmarks", "--dataset", dst, "--no-progress"], "Robot1_Odometry.dat.gz", "EOFError")
 
 
