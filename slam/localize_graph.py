@@ -3,7 +3,9 @@ factors, started from MCL's estimate once MCL has converged.
 
     MCL (slam.localize) until its cloud is compact (the filter's own convergence test); MCL
     keeps running beside the smoother and restarts it at its estimate when the two part by
-    more than ``restart_m`` (odometry that slipped further than its factors allow)
+    more than ``restart_m`` and the scan is more likely at MCL's estimate than at the
+    smoother's pose (odometry that slipped further than its factors allow; where MCL's
+    estimate is the worse one, e.g. off along a corridor, the smoother keeps its pose)
     prior         PriorFactorPose2 at MCL's estimate, MCL's covariance
     for each later scan:
         odometry      BetweenFactorPose2 of the odometry increment; its covariance is the motion
@@ -32,7 +34,7 @@ import numpy as np
 
 from factors.detection import wrap_angle
 from factors.fields import DistanceField
-from factors.scan import scan_to_map_factor
+from factors.scan import ScanToMap, make_scan_to_map_factor
 from slam.localize import MCL, LocalizationResult, MotionNoise
 from slam.se2 import compose, relative_pose
 
@@ -47,7 +49,8 @@ class GraphConfig:
     min_sigma_xy: float = 0.002      # floors of the odometry factor (m, rad): a still robot
     min_sigma_theta: float = 0.001
     relinearize_threshold: float = 0.01
-    restart_m: float = 0.2           # restart at MCL's estimate when farther than this (m)
+    restart_m: float = 0.2           # restart at MCL's estimate when farther than this (m) and
+                                     # the scan fits MCL's estimate better (scan_nll)
     smoother: str = "batch"            # "batch" (LM over the window) or "incremental" (iSAM2)
     progress: bool = True
 
@@ -56,7 +59,8 @@ def odometry_covariance(increment: np.ndarray, noise: MotionNoise, floor_xy: flo
                         floor_theta: float) -> np.ndarray:
     """Covariance of a relative pose (dx, dy, dtheta) under the odometry motion model (table 5.6):
     rot1, trans, rot2 independent with the variances of sample_motion_model_odometry, propagated
-    through dx = t cos rot1, dy = t sin rot1, dtheta = rot1 + rot2; plus the floors."""
+    through dx = t cos rot1, dy = t sin rot1, dtheta = rot1 + rot2; plus the rotation-caused
+    translation variance alpha4 (rot1^2 + rot2^2) across the direction of travel, and the floors."""
     dx, dy, dth = increment
     t = float(np.hypot(dx, dy))
     r1 = 0.0 if t < 0.01 else float(np.arctan2(dy, dx))
@@ -70,7 +74,14 @@ def odometry_covariance(increment: np.ndarray, noise: MotionNoise, floor_xy: flo
     J = np.array([[-t * np.sin(r1), np.cos(r1), 0.0],
                   [t * np.cos(r1), np.sin(r1), 0.0],
                   [1.0, 0.0, 1.0]])
-    return J @ D @ J.T + np.diag([floor_xy ** 2, floor_xy ** 2, floor_theta ** 2])
+    # the translation noise of a rotation (alpha4) in every direction, not only along the
+    # heading: a turn on the spot also shifts the laser sideways (a rotation centre off the
+    # sensor), which the propagated table 5.6 gives no variance at t = 0
+    side = np.array([-np.sin(r1), np.cos(r1)])
+    lateral = a.alpha4 * (r1n ** 2 + r2n ** 2) * np.outer(side, side)
+    cov = J @ D @ J.T
+    cov[:2, :2] += lateral
+    return cov + np.diag([floor_xy ** 2, floor_xy ** 2, floor_theta ** 2])
 
 
 class GraphLocalizer:
@@ -97,11 +108,19 @@ class GraphLocalizer:
             return gtsam.IncrementalFixedLagSmoother(self.cfg.lag - 0.5, params)
         return gtsam.BatchFixedLagSmoother(self.cfg.lag - 0.5)
 
-    def _scan_factor(self, key: int, ranges: np.ndarray, angles: np.ndarray):
+    def _scan_core(self, ranges: np.ndarray, angles: np.ndarray) -> ScanToMap:
         sub = max(1, int(np.ceil(ranges.size / self.cfg.beams)))
-        return scan_to_map_factor(key, self.field, ranges, angles, max_range=self.range_max,
-                                  sigma=self.sigma, z_hit=self.z_hit, alpha=self.cfg.alpha,
-                                  subsample=sub, min_range=self.min_range)
+        return ScanToMap.from_scan(self.field, ranges, angles, max_range=self.range_max,
+                                   sigma=self.sigma, z_hit=self.z_hit, alpha=self.cfg.alpha,
+                                   subsample=sub, min_range=self.min_range)
+
+    def _scan_factor(self, key: int, ranges: np.ndarray, angles: np.ndarray):
+        return make_scan_to_map_factor(key, self._scan_core(ranges, angles))
+
+    def scan_nll(self, poses, ranges: np.ndarray, angles: np.ndarray) -> list[float]:
+        """-alpha sum_k log p(z_k | x, m) of the scan factor's model at each of ``poses``."""
+        core = self._scan_core(ranges, angles)
+        return [core.nll(p) for p in poses]
 
     def start(self, i: int, pose: np.ndarray, cov: np.ndarray, odo: np.ndarray,
               ranges: np.ndarray, angles: np.ndarray) -> np.ndarray:
@@ -118,12 +137,16 @@ class GraphLocalizer:
         return self._update(g, v, odo)
 
     def _add_scan(self, g, k: int, ranges, angles) -> None:
-        used = (ranges < self.range_max) & (ranges > self.min_range)
-        if used.sum() >= 10:
+        if _usable(self, ranges):
             g.add(self._scan_factor(X(k), ranges, angles))
 
-    def step(self, odo: np.ndarray, ranges: np.ndarray, angles: np.ndarray) -> np.ndarray:
-        """Add one scan: odometry factor from the previous pose, scan-to-map factor, update."""
+    def step(self, odo: np.ndarray, ranges: np.ndarray, angles: np.ndarray,
+             guess: np.ndarray | None = None) -> np.ndarray:
+        """Add one scan: odometry factor from the previous pose, scan-to-map factor, update.
+        The new pose starts at the odometry's prediction, or at ``guess`` (MCL's estimate) if
+        the scan is more likely there: the scan factor's basin is a few sigma_hit wide, so an
+        odometry slip of a few centimetres (a turn on the spot that also translates) would
+        otherwise leave LM in a wrong local optimum that the odometry factors then keep."""
         inc = relative_pose(self.last_odo, odo)[0]
         self.k += 1
         k = self.k
@@ -132,8 +155,13 @@ class GraphLocalizer:
         g.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), gtsam.Pose2(*inc),
                                        gtsam.noiseModel.Gaussian.Covariance(cov)))
         self._add_scan(g, k, ranges, angles)
+        init = compose(self.last_pose, inc)[0]
+        if guess is not None and _usable(self, ranges):
+            at_guess, at_init = self.scan_nll([guess, init], ranges, angles)
+            if at_guess < at_init:
+                init = np.asarray(guess, dtype=float)
         v = gtsam.Values()
-        v.insert(X(k), gtsam.Pose2(*compose(self.last_pose, inc)[0]))
+        v.insert(X(k), gtsam.Pose2(*init))
         return self._update(g, v, odo)
 
     def _update(self, g, v, odo: np.ndarray) -> np.ndarray:
@@ -154,7 +182,8 @@ def run_graph(mcl: MCL, localizer: GraphLocalizer, scans: list, odometry: np.nda
               ) -> LocalizationResult:
     """MCL until converged, then the fixed-lag smoother (see module doc). MCL keeps running
     beside it: when the smoother's newest pose is more than ``restart_m`` from MCL's (converged)
-    estimate, the smoother restarts there (a slip the odometry factors could not follow).
+    estimate and the scan's likelihood is higher at MCL's estimate, the smoother restarts there
+    (a slip the odometry factors could not follow).
     ``snapshots``: MCL's particles at those scans."""
     t0 = time.perf_counter()
     n = len(scans)
@@ -183,8 +212,9 @@ def run_graph(mcl: MCL, localizer: GraphLocalizer, scans: list, odometry: np.nda
                 first = i
                 localizer.start(i, est, covs[i], odometry[i], s.ranges, s.angles)
         else:
-            poses[i] = localizer.step(odometry[i], s.ranges, s.angles)
-            if conv[i] and np.hypot(*(poses[i, :2] - est[:2])) > localizer.cfg.restart_m:
+            poses[i] = localizer.step(odometry[i], s.ranges, s.angles, guess=est if conv[i] else None)
+            if conv[i] and np.hypot(*(poses[i, :2] - est[:2])) > localizer.cfg.restart_m \
+                    and _scan_prefers(localizer, est, poses[i], s):
                 restarts += 1
                 poses[i] = localizer.start(i, est, covs[i], odometry[i], s.ranges, s.angles)
         if i in snapshots:
@@ -195,6 +225,19 @@ def run_graph(mcl: MCL, localizer: GraphLocalizer, scans: list, odometry: np.nda
                               time.perf_counter() - t0, snaps,
                               {"updates": mcl.updates, "injected": mcl.injected,
                                "graph_from_scan": first, "graph_restarts": restarts})
+
+
+def _usable(localizer: GraphLocalizer, ranges: np.ndarray) -> bool:
+    """At least 10 beams of the scan carry an end point."""
+    return int(((ranges < localizer.range_max) & (ranges > localizer.min_range)).sum()) >= 10
+
+
+def _scan_prefers(localizer: GraphLocalizer, mcl_pose: np.ndarray, graph_pose: np.ndarray, scan) -> bool:
+    """True when the scan is more likely at MCL's estimate than at the smoother's pose."""
+    if not _usable(localizer, scan.ranges):
+        return True                 # nothing to judge by: trust the filter
+    at_mcl, at_graph = localizer.scan_nll([mcl_pose, graph_pose], scan.ranges, scan.angles)
+    return at_mcl < at_graph
 
 
 __all__ = ["GraphConfig", "GraphLocalizer", "odometry_covariance", "run_graph"]
