@@ -20,15 +20,30 @@ from slam.se2 import relative_pose
 
 def test_odometry_covariance_is_the_motion_models():
     """The covariance of (dx, dy, dtheta) given to the odometry factor matches the spread of moves
-    drawn by sample_motion_model_odometry (small noise: the linearisation holds)."""
+    drawn by sample_motion_model_odometry (small noise: the linearisation holds), plus the
+    rotation-caused translation variance alpha4 (rot1^2 + rot2^2) across the direction of travel."""
     rng = np.random.default_rng(0)
     noise = MotionNoise(0.002, 0.001, 0.003, 0.002, slip_fraction=0.0)
     a, b = np.array([0.3, -0.2, 0.4]), np.array([0.62, 0.05, 0.9])
     moves = sample_motion_model_odometry(np.tile(a, (200_000, 1)), a, b, noise, rng)
     d = relative_pose(np.tile(a, (len(moves), 1)), moves)
     d[:, 2] = wrap_angle(d[:, 2])
-    cov = odometry_covariance(relative_pose(a, b)[0], noise, 0.0, 0.0)
-    np.testing.assert_allclose(np.cov(d.T), cov, rtol=0.03, atol=5e-6)   # 4 sampling sigmas
+    inc = relative_pose(a, b)[0]
+    cov = odometry_covariance(inc, noise, 0.0, 0.0)
+    r1 = np.arctan2(inc[1], inc[0])
+    r2 = wrap_angle(inc[2] - r1)
+    side = np.array([-np.sin(r1), np.cos(r1)])
+    lateral = np.zeros((3, 3))
+    lateral[:2, :2] = noise.alpha4 * (r1 ** 2 + r2 ** 2) * np.outer(side, side)
+    np.testing.assert_allclose(np.cov(d.T) + lateral, cov, rtol=0.03, atol=5e-6)   # 4 sampling sigmas
+
+
+def test_odometry_covariance_of_a_turn_on_the_spot_spreads_sideways():
+    """A pure rotation gets translation variance alpha4 rot^2 in x and y (not a 0-wide lateral
+    direction that would pin the pose when the laser shifts during the turn)."""
+    noise = MotionNoise(0.2, 0.2, 0.2, 0.2)
+    cov = odometry_covariance(np.array([0.0, 0.0, 0.1]), noise, 0.0, 0.0)
+    np.testing.assert_allclose(np.diag(cov)[:2], [0.2 * 0.01, 0.2 * 0.01], rtol=1e-12)
 
 
 def test_graph_localization_tracks_a_simulated_run():
