@@ -34,7 +34,7 @@ from scipy.special import logsumexp, ndtri
 
 from factors.detection import wrap_angle
 from factors.fields import DistanceField
-from slam.se2 import relative_pose
+from slam.se2 import compose, relative_pose
 
 
 # ---------------------------------------------------------------------- configuration
@@ -488,6 +488,25 @@ def run_mcl(mcl: MCL, scans: list, odometry: np.ndarray, *, start=None, start_co
                               {"updates": mcl.updates, "injected": mcl.injected})
 
 
+def kidnapped(scans: list, odometry: np.ndarray, at: int, to: int) -> tuple[list, np.ndarray, np.ndarray]:
+    """The kidnapped robot: scans[:at] followed by scans[to:], the robot carried from where it
+    was at scan ``at - 1`` to where it is at scan ``to`` without its odometry noticing (a zero
+    increment there; every other increment is the log's own). Returns (scans, odometry,
+    order) with ``order`` the original index of each scan (for the reference)."""
+    n = len(scans)
+    if not 0 < int(at) < int(to) < n:
+        raise ValueError(f"kidnapped: need 0 < at < to < {n} scans, got at={at}, to={to}")
+    odometry = np.asarray(odometry, dtype=float)
+    order = np.r_[np.arange(0, at), np.arange(to, n)]
+    inc = relative_pose(odometry[order[:-1]], odometry[order[1:]])
+    inc[at - 1] = 0.0                                  # the jump the odometry did not see
+    out = np.empty((order.size, 3))
+    out[0] = odometry[0]
+    for k in range(1, order.size):
+        out[k] = compose(out[k - 1:k], inc[k - 1:k])[0]
+    return [scans[i] for i in order], out, order
+
+
 # ---------------------------------------------------------------------- the measurement model
 @dataclass
 class SensorConfig:
@@ -684,4 +703,4 @@ def calibrate(model, free: FreeSpace, scans: list, odometry: np.ndarray, cfg: Lo
 __all__ = ["MotionNoise", "ParticleCount", "Recovery", "MCLConfig", "MCL", "FreeSpace",
            "sample_motion_model_odometry", "low_variance_resample", "kld_bound", "kld_sample",
            "weighted_estimate", "cluster_estimate", "run_mcl", "LocalizationResult", "Scan",
-           "SensorConfig", "map_distance_field", "make_model", "fit_model", "LocalizeConfig", "Localization", "localize", "calibrate"]
+           "kidnapped", "SensorConfig", "map_distance_field", "make_model", "fit_model", "LocalizeConfig", "Localization", "localize", "calibrate"]

@@ -144,7 +144,7 @@ class GraphLocalizer:
              guess: np.ndarray | None = None) -> np.ndarray:
         """Add one scan: odometry factor from the previous pose, scan-to-map factor, update.
         The new pose starts at the odometry's prediction, or at ``guess`` (MCL's estimate) if
-        the scan is more likely there: the scan factor's basin is a few sigma_hit wide, so an
+        the two are more than sigma_hit apart and the scan is more likely there: the scan factor's basin is a few sigma_hit wide, so an
         odometry slip of a few centimetres (a turn on the spot that also translates) would
         otherwise leave LM in a wrong local optimum that the odometry factors then keep."""
         inc = relative_pose(self.last_odo, odo)[0]
@@ -156,7 +156,7 @@ class GraphLocalizer:
                                        gtsam.noiseModel.Gaussian.Covariance(cov)))
         self._add_scan(g, k, ranges, angles)
         init = compose(self.last_pose, inc)[0]
-        if guess is not None and _usable(self, ranges):
+        if guess is not None and np.hypot(*(guess[:2] - init[:2])) > self.sigma and _usable(self, ranges):
             at_guess, at_init = self.scan_nll([guess, init], ranges, angles)
             if at_guess < at_init:
                 init = np.asarray(guess, dtype=float)

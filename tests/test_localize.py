@@ -10,10 +10,10 @@ from factors.fields import DistanceField, EndPointModel
 from factors.grid import OccupancyGrid
 from factors.particles import LikelihoodFieldBatch
 from slam.datasets.simulated import dead_reckoning, room_world, simulate_laser
-from slam.localize import (MCL, FreeSpace, MCLConfig, MotionNoise, ParticleCount, Recovery, Scan,
+from slam.localize import (MCL, FreeSpace, MCLConfig, MotionNoise, ParticleCount, Recovery, Scan, kidnapped,
                            kld_bound, kld_sample, low_variance_resample, run_mcl,
                            sample_motion_model_odometry)
-from slam.se2 import compose
+from slam.se2 import compose, relative_pose
 
 
 def test_motion_model_noise_free_is_the_odometry_increment():
@@ -115,31 +115,23 @@ def test_global_localization_in_a_simulated_world(sim_world):
 
 def test_kidnapped_robot_triggers_random_particles(sim_world):
     """The robot is carried 10 m away (the odometry does not notice): augmented MCL's averages
-    w_fast / w_slow see the likelihood drop and inject random particles; never while tracking."""
+    w_fast / w_slow see the likelihood drop and inject random particles; never while tracking.
+    (Recovery itself is tested on Intel scans, test_localize_graph: this world is nearly point
+    symmetric, the filter may settle on the mirror pose.)"""
     sim, odo, scans, model, free = sim_world
     cfg = MCLConfig(seed=1, progress=False, motion=MotionNoise(0.1, 0.1, 0.1, 0.1),
                     recovery=Recovery(enabled=True))
-    order = np.r_[np.arange(0, 150), np.arange(250, len(scans))]
+    kid_scans, kid_odo, order = kidnapped(scans, odo, 150, 250)
     truth = sim.poses[order]
-    kid_scans = [scans[i] for i in order]
-    kid_odo = _odometry_without_jump(odo, order)
     assert np.hypot(*(truth[150, :2] - truth[149, :2])) > 3.0
+    np.testing.assert_allclose(kid_odo[150], kid_odo[149])          # the odometry saw no jump
+    np.testing.assert_allclose(relative_pose(kid_odo[150], kid_odo[151]), relative_pose(odo[250], odo[251]),
+                               atol=1e-12)
     before = run_mcl(MCL(model, free, cfg), kid_scans[:150], kid_odo[:150], start=truth[0])
     assert np.hypot(*(before.poses[:, :2] - truth[:150, :2]).T).max() < 0.3
     assert before.stats["injected"] == 0
     after = run_mcl(MCL(model, free, cfg), kid_scans[:200], kid_odo[:200], start=truth[0])
     assert after.stats["injected"] > 1000
-
-
-def _odometry_without_jump(odo: np.ndarray, order: np.ndarray) -> np.ndarray:
-    """Odometry of the reordered scans, as a robot that did not notice being carried: the jump
-    between order[k-1] and order[k] is replaced by a zero increment."""
-    from slam.se2 import relative_pose
-    out = [odo[order[0]]]
-    for a, b in zip(order[:-1], order[1:]):
-        inc = relative_pose(odo[a], odo[b]) if b == a + 1 else np.zeros((1, 3))
-        out.append(compose(out[-1], inc)[0])
-    return np.array(out)
 
 
 def test_bad_config_is_named():

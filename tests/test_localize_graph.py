@@ -136,3 +136,30 @@ def test_cli_beam_model(shared_data, intel_map, capsys):
                  "--model", "beam", "--reference", str(intel_map / "ref.tum"), "--json", "--no-progress"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["model"] == "beam" and out["lost_fraction"] == 0.0 and out["ref_rmse_m"] < 0.1
+
+
+def test_kidnapped_robot_recovers_on_intel_scans(shared_data, intel_map):
+    """Intel scans 0-199, then the robot carried 6.8 m to where it is at scan 400 without its
+    odometry noticing: augmented MCL (random particles at max(0, 1 - w_fast / w_slow), 5000
+    particles) injects only after the jump and is back within 0.5 m of our laser SLAM's pose
+    within 100 scans, and stays there."""
+    from factors.grid import OccupancyGrid
+    from slam.commands.localize import read_reference, reference_at
+    from slam.datasets.carmen import read_carmen
+    from slam.localize import LocalizeConfig, ParticleCount, Recovery, kidnapped, localize
+    log = read_carmen(shared_data("intel_lab", "intel.clf.bz2"), max_scans=600)
+    odo = np.array([s.pose for s in log.scans])
+    times, poses = read_reference(intel_map / "ref.tum")
+    ref = reference_at(times, poses, np.array([s.time for s in log.scans]))
+    scans, kid_odo, order = kidnapped(log.scans, odo, 200, 400)
+    assert np.hypot(*(ref[400, :2] - ref[199, :2])) > 5.0
+    cfg = LocalizeConfig(mcl=MCLConfig(count=ParticleCount(500, 5000), recovery=Recovery(enabled=True),
+                                       progress=False))
+    grid = OccupancyGrid.load(intel_map / "map.yaml")
+    before = localize(grid, scans[:200], kid_odo[:200], cfg, start=kid_odo[0]).result
+    assert before.stats["injected"] == 0
+    res = localize(grid, scans, kid_odo, cfg, start=kid_odo[0]).result
+    err = np.hypot(*(res.poses[:, :2] - ref[order, :2]).T)
+    assert err[:200].max() < 0.5 and err[200] > 5.0
+    off = np.flatnonzero(err[200:] > 0.5)
+    assert res.stats["injected"] > 0 and off[-1] + 1 < 100, f"recovered after {off[-1] + 1} scans"
