@@ -10,7 +10,8 @@ factors, started from MCL's estimate once MCL has converged.
     for each later scan:
         odometry      BetweenFactorPose2 of the odometry increment; its covariance is the motion
                       model of Thrun et al. table 5.6 (alpha1..4 on rot1, trans, rot2) mapped to
-                      (dx, dy, dtheta) by the Jacobian of the increment
+                      (dx, dy, dtheta) by the Jacobian of the increment, with MCL's heavy tail
+                      (slip_fraction of the moves slip_scale times wider) as a scale mixture
         scan-to-map   factors.scan.scan_to_map_factor: the likelihood field of the map,
                       0.5 ||e||^2 = -alpha sum_k log p(z_k | x, m) + const
         update        gtsam.BatchFixedLagSmoother (LM over the window) over the last ``lag``
@@ -34,7 +35,8 @@ import numpy as np
 
 from factors.detection import wrap_angle
 from factors.fields import DistanceField
-from factors.scan import ScanToMap, make_scan_to_map_factor
+from factors.noise import ScaleMixture
+from factors.scan import ScanToMap, ScoreGrid, correlative_search, make_scan_to_map_factor, refine
 from slam.localize import MCL, LocalizationResult, MotionNoise
 from slam.se2 import compose, relative_pose
 
@@ -51,6 +53,9 @@ class GraphConfig:
     relinearize_threshold: float = 0.01
     restart_m: float = 0.2           # restart at MCL's estimate when farther than this (m) and
                                      # the scan fits MCL's estimate better (scan_nll)
+    min_inliers: float = 0.5         # below this inlier share at the start pose: correlative search
+    search_xy: float = 1.0           # the search window's cap (m, rad): bounds its cost
+    search_th: float = 0.5
     smoother: str = "batch"            # "batch" (LM over the window) or "incremental" (iSAM2)
     progress: bool = True
 
@@ -99,6 +104,21 @@ class GraphLocalizer:
         self.last_odo: np.ndarray | None = None
         self.last_pose: np.ndarray | None = None
         self.estimates: dict[int, np.ndarray] = {}
+        self.searches = 0
+        self._score = None
+        f = motion.slip_fraction
+        self._slip = ScaleMixture(1.0, [1.0, motion.slip_scale], [1.0 - f, f], dim=3) if f > 0 else None
+
+    def _odometry_noise(self, inc: np.ndarray):
+        """The odometry factor's noise: odometry_covariance, with the motion model's heavy tail
+        (a share ``slip_fraction`` of the moves ``slip_scale`` times wider, as MCL samples them)
+        as a Gaussian scale mixture on its whitened norm (factors.noise.ScaleMixture)."""
+        cov = odometry_covariance(inc, self.motion, self.cfg.min_sigma_xy, self.cfg.min_sigma_theta)
+        base = gtsam.noiseModel.Gaussian.Covariance(cov)
+        m = self.motion
+        if m.slip_fraction <= 0:
+            return base
+        return self._slip.model(base=base)
 
     def _new_smoother(self):
         if self.cfg.smoother == "incremental":
@@ -143,26 +163,52 @@ class GraphLocalizer:
     def step(self, odo: np.ndarray, ranges: np.ndarray, angles: np.ndarray,
              guess: np.ndarray | None = None) -> np.ndarray:
         """Add one scan: odometry factor from the previous pose, scan-to-map factor, update.
-        The new pose starts at the odometry's prediction, or at ``guess`` (MCL's estimate) if
-        the two are more than sigma_hit apart and the scan is more likely there: the scan factor's basin is a few sigma_hit wide, so an
-        odometry slip of a few centimetres (a turn on the spot that also translates) would
-        otherwise leave LM in a wrong local optimum that the odometry factors then keep."""
+
+        The scan factor's basin is a few sigma_hit wide, so an odometry slip of a few
+        centimetres (a turn on the spot that also translates, a robot backing up while its
+        odometry reports forward motion) would leave LM at the prediction with every beam an
+        outlier, a wrong optimum the odometry factors then keep. So the new pose starts at the
+        odometry's prediction, or at ``guess`` (MCL's estimate) if the two are more than
+        sigma_hit apart and the scan is more likely there; and where fewer than half of the
+        beams are inliers at that start (``min_inliers``), at the best pose of a correlative
+        search over the odometry factor's heavy-tail 3-sigma region (``_search``)."""
         inc = relative_pose(self.last_odo, odo)[0]
         self.k += 1
         k = self.k
         g = gtsam.NonlinearFactorGraph()
-        cov = odometry_covariance(inc, self.motion, self.cfg.min_sigma_xy, self.cfg.min_sigma_theta)
-        g.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), gtsam.Pose2(*inc),
-                                       gtsam.noiseModel.Gaussian.Covariance(cov)))
-        self._add_scan(g, k, ranges, angles)
+        g.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), gtsam.Pose2(*inc), self._odometry_noise(inc)))
         init = compose(self.last_pose, inc)[0]
-        if guess is not None and np.hypot(*(guess[:2] - init[:2])) > self.sigma and _usable(self, ranges):
-            at_guess, at_init = self.scan_nll([guess, init], ranges, angles)
-            if at_guess < at_init:
+        if _usable(self, ranges):
+            core = self._scan_core(ranges, angles)
+            g.add(make_scan_to_map_factor(X(k), core))
+            if guess is not None and np.hypot(*(guess[:2] - init[:2])) > self.sigma \
+                    and core.nll(guess) < core.nll(init):
                 init = np.asarray(guess, dtype=float)
+            if core.inlier_fraction(init) < self.cfg.min_inliers:
+                init = self._search(core, init, inc)
         v = gtsam.Values()
         v.insert(X(k), gtsam.Pose2(*init))
         return self._update(g, v, odo)
+
+    def _search(self, core: ScanToMap, init: np.ndarray, inc: np.ndarray) -> np.ndarray:
+        """Correlative search (factors.scan.correlative_search) of the scan around ``init`` over
+        3 sigma of the odometry factor's wide component (slip_scale x its covariance; at most
+        ``search_xy`` m / ``search_th`` rad), angular step = one map cell at the median end-point
+        range; the best lattice pose refined by LM (factors.scan.refine). Returns it if the
+        scan is more likely there than at ``init``, else ``init``."""
+        self.searches += 1
+        if self._score is None:
+            self._score = ScoreGrid(self.field, core.residual.model)
+        cov = odometry_covariance(inc, self.motion, self.cfg.min_sigma_xy, self.cfg.min_sigma_theta)
+        wide = max(1.0, self.motion.slip_scale if self.motion.slip_fraction > 0 else 1.0)
+        w_xy = min(3.0 * wide * float(np.sqrt(max(cov[0, 0], cov[1, 1]))) + self.field.resolution,
+                   self.cfg.search_xy)
+        w_th = min(3.0 * wide * float(np.sqrt(cov[2, 2])), self.cfg.search_th)
+        step_th = self.field.resolution / max(float(np.median(np.hypot(*core.points.T))), self.field.resolution)
+        poses, _ = correlative_search(self._score, core.points, init, window_xy=w_xy, window_th=w_th,
+                                      step_th=step_th)
+        best = refine(core, poses[0]).pose
+        return best if core.nll(best) < core.nll(init) else init
 
     def _update(self, g, v, odo: np.ndarray) -> np.ndarray:
         stamps = gtsam.FixedLagSmootherKeyTimestampMap()
@@ -224,7 +270,8 @@ def run_graph(mcl: MCL, localizer: GraphLocalizer, scans: list, odometry: np.nda
     return LocalizationResult([s.stamp for s in scans], poses, covs, count, conv,
                               time.perf_counter() - t0, snaps,
                               {"updates": mcl.updates, "injected": mcl.injected,
-                               "graph_from_scan": first, "graph_restarts": restarts})
+                               "graph_from_scan": first, "graph_restarts": restarts,
+                               "graph_searches": localizer.searches})
 
 
 def _usable(localizer: GraphLocalizer, ranges: np.ndarray) -> bool:
