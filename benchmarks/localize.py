@@ -3,12 +3,20 @@ Nav2 AMCL (the ``amcl`` package: Nav2's C++ AMCL, its beam model) in the same ru
 map, scans, odometry and particle budget.
 
     .venv/bin/python benchmarks/localize.py --maps DIR [--only intel,fr079] [--particles 2000]
-                     [--min-particles 500] [--max-scans N] [--global-seeds 10] [--global-particles 20000]
-                     [--no-amcl-global] [--json FILE]
+                     [--min-particles 500] [--max-scans N] [--global-seeds 10] [--global-particles 50000]
+                     [--kidnap-seeds 5] [--kidnap 1000,5000,2000] [--no-amcl-global] [--json FILE]
 
-``DIR`` holds our own maps and laser SLAM trajectories (the reference), made by
-    python -m slam laser --log data/intel_lab/intel.clf.bz2 --map DIR/intel_map --trajectory DIR/intel_traj.txt
-    python -m slam laser --log data/fr079/fr079.clf.bz2 --map DIR/fr079_map --trajectory DIR/fr079_traj.txt
+``DIR`` holds our own maps and laser SLAM trajectories (the reference) and that run's JSON (its
+relations error: the 1.2x target), made by
+    python -m slam laser --log data/intel_lab/intel.clf.bz2 --map DIR/intel_map --trajectory DIR/intel_traj.txt \
+        --relations data/intel_lab/intel.relations --json > DIR/intel_laser.json
+    python -m slam laser --log data/fr079/fr079.clf.bz2 --map DIR/fr079_map --trajectory DIR/fr079_traj.txt \
+        --relations data/fr079/fr079.relations --json > DIR/fr079_laser.json
+Kidnapped robot (``--kidnap-seeds``): Intel scans [0, AT) then [TO, TO + AFTER), the robot carried
+from its pose at scan AT - 1 to that at scan TO without its odometry noticing
+(slam.localize.kidnapped); known start; the global-localization settings (augmented MCL,
+``--global-particles``); "recovered after" = scans after the jump until the estimate is within
+0.5 m of the reference for good.
 Relations: the Kümmerle et al. files in data/. AMCL gets Nav2's default parameters (laser: z_hit
 0.5, z_short 0.05, z_max 0.05, z_rand 0.5, sigma_hit 0.2, lambda_short 0.1, 60 beams; motion:
 alpha1..5 = 0.2, differential), the same known start N(odometry[0], diag(0.1, 0.1, 0.05)^2) as
@@ -38,7 +46,14 @@ from slam.localize import LocalizeConfig, MCLConfig, ParticleCount, Recovery, lo
 
 RUNS = {"intel": ("intel_lab/intel.clf.bz2", "intel_lab/intel.relations"),
         "fr079": ("fr079/fr079.clf.bz2", "fr079/fr079.relations")}
-SLAM_RELATIONS = {"intel": 0.0217, "fr079": 0.0464}   # our laser SLAM on the same logs (BENCHMARKS.md)
+
+
+def slam_relations(maps: Path, name: str) -> float | None:
+    """Relations error of the laser SLAM run that made the map (DIR/{name}_laser.json)."""
+    f = maps / f"{name}_laser.json"
+    if not f.exists():
+        return None
+    return float(json.loads(f.read_text())["trans_err_mean_m"])
 
 
 # ---------------------------------------------------------------------- AMCL
@@ -117,7 +132,9 @@ def main() -> int:
     ap.add_argument("--min-particles", type=int, default=500)
     ap.add_argument("--max-scans", type=int, default=None)
     ap.add_argument("--global-seeds", type=int, default=0, help="global localization on Intel, this many seeds")
-    ap.add_argument("--global-particles", type=int, default=20000)
+    ap.add_argument("--global-particles", type=int, default=50000)
+    ap.add_argument("--kidnap-seeds", type=int, default=0, help="kidnapped robot on Intel, this many seeds")
+    ap.add_argument("--kidnap", default="1000,5000,2000", help="AT,TO,AFTER scans of the kidnapping")
     ap.add_argument("--no-amcl-global", action="store_true")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
@@ -138,7 +155,10 @@ def main() -> int:
             print(f"{name} {label}: {json.dumps(rows[label])}", file=sys.stderr, flush=True)
         out[name] = {"scans": len(times), "duration_s": float(times[-1] - times[0]), "rows": rows,
                      "load_average": os.getloadavg()[0]}
+        out[name]["slam_relations_m"] = slam_relations(args.maps, name)
         print_table(name, out[name])
+    if args.kidnap_seeds:
+        out["kidnapped"] = run_kidnapped(args)
     if args.global_seeds:
         out["global"] = run_global(args)
     out["load_average_end"] = os.getloadavg()[0]
@@ -189,6 +209,48 @@ def run_global(args) -> dict:
     return res
 
 
+def run_kidnapped(args) -> dict:
+    """The kidnapped robot on Intel (module doc): ours over ``--kidnap-seeds`` seeds, AMCL once."""
+    from slam.localize import kidnapped
+    at, to, after = (int(v) for v in args.kidnap.split(","))
+    sub = argparse.Namespace(**{**vars(args), "max_scans": to + after})
+    log, rel, stamps, times, odo, grid, ref = load_run("intel", sub)
+    scans, kodo, order = kidnapped(log.scans, odo, at, to)
+    ktimes = times[order]
+    rp = reference_at(ref[0], ref[1], ktimes)
+    jump = float(np.hypot(*(rp[at, :2] - rp[at - 1, :2])))
+
+    def recovery(poses: np.ndarray) -> dict:
+        err = np.hypot(*(poses[:, :2] - rp[:, :2]).T)
+        off = np.flatnonzero(err[at:] > LOST_M)
+        return {"lost_before": int((err[:at] > LOST_M).sum()),
+                "recovered_after": int(off[-1] + 1) if off.size else 0,
+                "recovered": bool(not off.size or off[-1] + 1 < len(err) - at)}
+
+    res = {"at": at, "to": to, "after": after, "jump_m": jump, "ours": [], "amcl": None}
+    for seed in range(args.kidnap_seeds):
+        run = run_ours(grid, scans, kodo, args.min_particles, args.global_particles, kodo[0], "mcl", True, seed)
+        r = {**recovery(run["poses"]), "ms_per_scan": 1e3 * run["seconds"] / len(scans)}
+        res["ours"].append(r)
+        print(f"kidnapped seed {seed}: {json.dumps(r)}", file=sys.stderr, flush=True)
+    if not args.no_amcl_global:
+        run = run_amcl(grid, scans, kodo, args.min_particles, args.global_particles, kodo[0], True)
+        res["amcl"] = {**recovery(run["poses"]), "ms_per_scan": 1e3 * run["update_seconds"] / len(scans)}
+        print(f"kidnapped AMCL: {json.dumps(res['amcl'])}", file=sys.stderr, flush=True)
+    print(f"\n### Kidnapped robot, Intel: scans 0-{at - 1}, then from scan {to} (a {jump:.1f} m jump the "
+          f"odometry does not see), {after} scans after; up to {args.global_particles} particles, augmented MCL\n")
+    print("| run | lost before the jump | recovered after (scans) | ms/scan |")
+    print("|---|---|---|---|")
+    for s, m in enumerate(res["ours"]):
+        rec = m["recovered_after"] if m["recovered"] else f"not within {after}"
+        print(f"| ours MCL seed {s} | {m['lost_before']} | {rec} | {m['ms_per_scan']:.2f} |")
+    if res["amcl"] is not None:
+        m = res["amcl"]
+        rec = m["recovered_after"] if m["recovered"] else f"not within {after}"
+        print(f"| AMCL | {m['lost_before']} | {rec} | {m['ms_per_scan']:.2f} |")
+    return res
+
+
 def print_table(name: str, r: dict) -> None:
     rows = r["rows"]
     amcl_row = rows["AMCL (Nav2, C++)"]
@@ -201,8 +263,14 @@ def print_table(name: str, r: dict) -> None:
               f"{m['ref_rmse_m']:.3f} | {m['lost']} ({100 * m['lost_fraction']:.2f} %) | {m['ms_per_scan']:.2f} | "
               f"{m['realtime']:.0f} | {m['trans_mean_m'] / amcl_row['trans_mean_m']:.2f} | "
               f"{m['ms_per_scan'] / amcl_row['ms_per_scan']:.2f} |")
-    print(f"\nour laser SLAM on this log: {SLAM_RELATIONS[name]} m (target: within 1.2x = "
-          f"{1.2 * SLAM_RELATIONS[name]:.4f} m)")
+    slam = r.get("slam_relations_m")
+    if slam is None:
+        print(f"\nour laser SLAM on this log: no {name}_laser.json in --maps")
+        return
+    best = min(rows["ours MCL"]["trans_mean_m"], rows["ours graph"]["trans_mean_m"])
+    print(f"\nour laser SLAM on this log (the run that made the map): {slam:.4f} m (target: within 1.2x = "
+          f"{1.2 * slam:.4f} m); ours graph / SLAM = {rows['ours graph']['trans_mean_m'] / slam:.2f}, "
+          f"ours MCL / SLAM = {rows['ours MCL']['trans_mean_m'] / slam:.2f} (best {best / slam:.2f})")
 
 
 if __name__ == "__main__":

@@ -68,6 +68,29 @@ def test_graph_localization_tracks_a_simulated_run():
     assert np.abs(wrap_angle(res.poses[:, 2] - sim.poses[:, 2])).max() < 0.03
 
 
+def test_smoother_follows_the_scans_through_an_odometry_slip():
+    """Odometry that reports 0.2 m forward per scan while the robot stands still (FR079's robot
+    backing up): the prediction leaves the scan factor's basin (every beam an outlier); the
+    correlative search over the odometry's heavy-tail region puts the pose back on the scans
+    (no MCL beside it); without the search the smoother follows the odometry."""
+    w = room_world(1)
+    laser = BeamMixture(0.94, 0.02, 0.02, 0.02, sigma_hit=0.02, lambda_short=0.5, range_max=25.0)
+    sim = simulate_laser(1, w, n_beams=181, range_max=25.0, step=0.1, laps=0.1,
+                         odometry_sigma=(0.0, 0.0, 0.0), model=laser)
+    f = map_distance_field(w.to_grid(), 2.0)
+    pose = sim.poses[5]
+    fake = np.array([pose + [0.2 * k * np.cos(pose[2]), 0.2 * k * np.sin(pose[2]), 0.0] for k in range(6)])
+    out = {}
+    for label, min_inliers in (("search", 0.5), ("none", 0.0)):
+        loc = GraphLocalizer(f, 0.02, 0.95, 25.0, MotionNoise(), GraphConfig(progress=False, min_inliers=min_inliers))
+        loc.start(0, pose, np.diag([0.01, 0.01, 0.005]) ** 2, fake[0], sim.ranges[5], sim.angles)
+        for k in range(1, 6):
+            p = loc.step(fake[k], sim.ranges[5], sim.angles)
+        out[label] = (np.hypot(*(p[:2] - pose[:2])), loc.searches)
+    assert out["search"][0] < 0.05 and out["search"][1] >= 1        # the scan alone: 0.034 m off
+    assert out["none"][0] > 0.3 and out["none"][1] == 0
+
+
 def test_map_field_penalises_end_points_inside_obstacles():
     """Plain DistanceField is 0 all through a thick obstacle; the map field grows with the depth
     below the obstacle's surface layer, and equals the plain field outside."""

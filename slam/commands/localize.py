@@ -127,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
            "particles_mean": float(np.mean(res.particles[res.particles > 0])) if (res.particles > 0).any() else 0.0,
            "particles_max": int(res.particles.max()), "injected": int(res.stats.get("injected", 0)),
            "calibration": loc.calibration.get("params"), "graph_from_scan": res.stats.get("graph_from_scan"),
-           "graph_restarts": res.stats.get("graph_restarts")}
+           "graph_restarts": res.stats.get("graph_restarts"), "graph_searches": res.stats.get("graph_searches")}
     conv = np.asarray(res.converged, bool)
     out["filter_converged_after_scans"] = _stays(conv)
     out.update(trans_err_mean_m=None, trans_err_std_m=None, rot_err_mean_deg=None, rot_err_std_deg=None,
