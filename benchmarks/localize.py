@@ -268,7 +268,7 @@ def print_table(name: str, r: dict) -> None:
         print(f"\nour laser SLAM on this log: no {name}_laser.json in --maps")
         return
     best = min(rows["ours MCL"]["trans_mean_m"], rows["ours graph"]["trans_mean_m"])
-    print(f"\nour laser SLAM on this log (the run that made the map): {slam:.4f} m (target: within 1.2x = "
+    print(f"\nour laser SLAM on this whole log (the run that made the map): {slam:.4f} m (target: within 1.2x = "
           f"{1.2 * slam:.4f} m); ours graph / SLAM = {rows['ours graph']['trans_mean_m'] / slam:.2f}, "
           f"ours MCL / SLAM = {rows['ours MCL']['trans_mean_m'] / slam:.2f} (best {best / slam:.2f})")
 

@@ -36,7 +36,7 @@ import numpy as np
 from factors.detection import wrap_angle
 from factors.fields import DistanceField, EndPointModel
 from factors.noise import ScaleMixture
-from factors.scan import ScanToMap, ScoreGrid, lattice_scores, make_scan_to_map_factor, refine
+from factors.scan import ScanToMap, ScoreGrid, correlative_search, make_scan_to_map_factor, refine
 from slam.localize import MCL, LocalizationResult, MotionNoise
 from slam.se2 import compose, relative_pose
 
@@ -191,13 +191,14 @@ class GraphLocalizer:
         return self._update(g, v, odo)
 
     def _search(self, core: ScanToMap, init: np.ndarray, inc: np.ndarray) -> np.ndarray:
-        """Correlative search of the posterior around ``init`` (the odometry's prediction):
-        alpha sum_k log p(z_k | x) (factors.scan.lattice_scores, the hit sigma at least one cell
-        for nearest-cell lookups) + log p_odo(x) (the odometry factor's density: its covariance
-        with the heavy tail), over 3 sigma of the tail's wide component (at most ``search_xy`` m
-        / ``search_th`` rad), angular step = one map cell at the median end-point range; the best
-        lattice pose refined by LM on the scan (factors.scan.refine). Returns it if the scan is
-        more likely there than at ``init``, else ``init``."""
+        """Correlative search (factors.scan.correlative_search) of the scan around ``init`` (the
+        odometry's prediction) over 3 sigma of the odometry factor's wide component (slip_scale x
+        its covariance; at most ``search_xy`` m / ``search_th`` rad), angular step = one map cell
+        at the median end-point range, lattice scores with the hit sigma at least one cell
+        (nearest-cell lookups); the best lattice pose refined by LM on the scan
+        (factors.scan.refine). Returns it if the scan is more likely there than at ``init``,
+        else ``init``. It only chooses LM's start: the smoother then weighs it against the
+        odometry factors (the posterior)."""
         self.searches += 1
         if self._score is None:
             m = core.residual.model
@@ -211,19 +212,9 @@ class GraphLocalizer:
                    self.cfg.search_xy)
         w_th = min(3.0 * wide * float(np.sqrt(cov[2, 2])), self.cfg.search_th)
         step_th = self.field.resolution / max(float(np.median(np.hypot(*core.points.T))), self.field.resolution)
-        ths, dx, dy, sc = lattice_scores(self._score, core.points, init, window_xy=w_xy, window_th=w_th,
-                                         step_th=step_th)
-        c, s = np.cos(init[2]), np.sin(init[2])
-        r = np.empty((ths.size, dx.size, 3))          # offsets in the prediction's frame
-        r[..., 0] = (c * dx + s * dy)[None, :]
-        r[..., 1] = (-s * dx + c * dy)[None, :]
-        r[..., 2] = (ths - init[2])[:, None]
-        white = np.linalg.solve(np.linalg.cholesky(cov), r.reshape(-1, 3).T).T
-        prior = self._slip.logpdf(white) if self._slip is not None else -0.5 * np.sum(white ** 2, axis=1)
-        post = core.residual.alpha * sc.ravel() + prior
-        ti, mi = np.unravel_index(int(np.argmax(post)), sc.shape)
-        lat = np.array([init[0] + dx[mi], init[1] + dy[mi], ths[ti]])
-        best = refine(core, lat).pose
+        poses, _ = correlative_search(self._score, core.points, init, window_xy=w_xy, window_th=w_th,
+                                      step_th=step_th)
+        best = refine(core, poses[0]).pose
         return best if core.nll(best) < core.nll(init) else init
 
     def _update(self, g, v, odo: np.ndarray) -> np.ndarray:
