@@ -6,6 +6,8 @@ The pipeline (``LandmarkSLAM.run``), one line per step:
        geometry is good enough to triangulate it (factors/triangulate.py):
          range-only    trilateration from well-spread poses (GDOP * sigma_r below a bound),
          bearing-only  ray intersection once the baseline is large (GDOP * sigma_b below a bound),
+         both from the SHORTEST recent stretch of readings with that geometry (dead reckoning
+         drifts little over it, so the ranges are consistent along it),
          range-bearing inversion of the first sighting;
        then the landmark and all its queued measurements enter the graph;
     3. after each chunk, smooth: batch LM over the graph so far (warm start, ``frontend="lm"``) or
@@ -19,8 +21,15 @@ The pipeline (``LandmarkSLAM.run``), one line per step:
        triangulated along the smoothed path), and ``slam.selftune.selftune`` solves from it: graduated start (each
        inlier component as wide as the residuals there), MAP-EM rounds each a warm LM, one
        GaussianUniform per component (bearing and range factors apart, so a reading's range and
-       bearing are outliers independently); then, with the tuned noise, the odometry heading rate
-       by marginal likelihood over a grid (``heading_rates``) and the command-delay profile;
+       bearing are outliers independently). Then, along the self-tuned path (up to
+       ``relocate_passes`` times): landmarks the walk left uninitialised are triangulated again,
+       and (range-only) every landmark is trilaterated afresh from all its readings and moved
+       when that raises its readings' likelihood (the mirror-image minima LM cannot leave);
+       if any was added or moved, selftune again. The odometry scales (``calibrate``) are held
+       at 1 until then and released for a last selftune (a graduated schedule: free scales
+       open wrong basins from a drifted start). Then, with the tuned noise, the odometry
+       heading rate by marginal likelihood over a grid (``heading_rates``) and the command-delay
+       profile;
     5. marginal covariances of the landmarks; a ``LandmarkResult`` with trajectory, landmarks,
        covariances, timings.
 
@@ -94,6 +103,10 @@ class Initialisation:
     max_std: float = 1.0                # accept when GDOP * sigma <= this (m)
     min_spread: float = 0.15            # smallest/largest singular value of the pose cloud (range-only)
     window: int = 400                   # newest queued measurements used to triangulate
+    shortest_stretch: bool = True       # range/bearing-only: the shortest recent stretch with good geometry
+    retriangulate: bool = True          # mixture-adaptive: landmarks left uninitialised by the walk are
+                                        # triangulated again along the self-tuned path, then selftune again
+    relocate_passes: int = 3            # mixture-adaptive: rounds of (re-triangulate, relocate, selftune)
     landmark_prior_sigma: float = 100.0  # m, weak prior at each landmark's triangulated start
 
 
@@ -125,6 +138,8 @@ _FLAT = {"range_sigma": ("measurement", "range_sigma"), "bearing_sigma": ("measu
          "init_min_obs": ("init", "min_obs"), "init_max_std": ("init", "max_std"),
          "init_min_spread": ("init", "min_spread"), "init_window": ("init", "window"),
          "landmark_prior_sigma": ("init", "landmark_prior_sigma"),
+         "init_shortest_stretch": ("init", "shortest_stretch"), "init_retriangulate": ("init", "retriangulate"),
+         "init_relocate_passes": ("init", "relocate_passes"),
          "frontend": ("smoothing", "frontend"), "frontend_noise": ("smoothing", "frontend_noise"),
          "chunk": ("smoothing", "chunk"), "chunk_iterations": ("smoothing", "chunk_iterations"),
          "final_iterations": ("smoothing", "final_iterations"),
@@ -239,6 +254,7 @@ def _measurement_noise(cfg: LandmarkConfig, p: NoiseParams, range_span: float, r
 
 
 # ------------------------------------------------- range scale/offset factor (private to this module)
+RELOCATE_GAIN = 0.5 * 13.8155  # nats: half the chi-square 99.9 % quantile of 2 dof (scipy.stats.chi2.ppf(0.999, 2))
 SCALE_KEY = gtsam.symbol("s", 0)  # Point2 (a, b): measured range = a + b * true range
 
 
@@ -514,15 +530,34 @@ class LandmarkSLAM:
     # -- landmark initialisation ------------------------------------------------------
     def _try_initialise(self, j: int, queue: list[int], poses: np.ndarray) -> np.ndarray | None:
         """Triangulate landmark j from its queued measurements at the current pose estimates, or
-        None while its geometry is not good enough."""
+        None while its geometry is not good enough. Range- and bearing-only use the SHORTEST
+        recent stretch of the queue whose geometry is good (suffixes of min_obs, 2 min_obs, ...
+        up to ``window`` readings): dead reckoning drifts little over a short stretch, so the
+        point is consistent with the poses it is seen from (``shortest_stretch``)."""
         c, p = self.cfg, self.params
         q = np.asarray(queue[-c.init.window:])
-        P = poses[self.m_pose[q]]
         if c.sensor == "range-bearing":
+            P = poses[self.m_pose[q]]
             pts = invert_range_bearing(P, (self.m_r[q] - p.range_offset) / p.range_scale, self.m_b[q])
             return np.median(pts, axis=0)
         if len(q) < c.init.min_obs:
             return None
+        lengths = [len(q)]
+        if c.init.shortest_stretch:
+            lengths = sorted({min(c.init.min_obs * 2 ** k, len(q)) for k in range(32)
+                              if c.init.min_obs * 2 ** (k - 1) < len(q)})
+        for n in lengths:
+            pt = self._triangulate(q[-n:], poses)
+            if pt is not None:
+                return pt
+        return None
+
+    def _triangulate(self, q: np.ndarray, poses: np.ndarray) -> np.ndarray | None:
+        """Trilateration (range-only) or ray intersection (bearing-only) of the readings q at
+        the current poses; None when the geometry is poor (GDOP * sigma > max_std, poses almost
+        on a line) or the ranges are inconsistent (drifted poses or outliers)."""
+        c, p = self.cfg, self.params
+        P = poses[self.m_pose[q]]
         try:
             if c.sensor == "range":
                 xy = P[:, :2]
@@ -687,10 +722,8 @@ class LandmarkSLAM:
         cal = c.odometry.calibrate
         if scaled:
             values.insert(SCALE_KEY, gtsam.Point2(self.params.range_offset, self.params.range_scale))
-        if cal:
-            values.insert(ODO_KEY, gtsam.Point2(*self.params.odometry_scale))
         if adaptive:
-            values, error = self._selftune(walk, values, active, scaled, cal)
+            values, active, error = self._self_tuned_solve(walk, values, active, scaled, cal)
             if c.odometry.heading_rates:
                 values, error = self._profile_heading_rate(walk, values, active, scaled, cal)
             if c.odometry.command_delays and "commands" in self.log.extra:
@@ -698,12 +731,38 @@ class LandmarkSLAM:
                 walk.iterations += its
                 values, error = self._batch(walk, values, active, scaled, cal)
             return self.build_graph(N, active, scaled, calibrated=cal), values, error
+        if cal:
+            values.insert(ODO_KEY, gtsam.Point2(*self.params.odometry_scale))
         if c.odometry.command_delays and "commands" in self.log.extra:
             values, its = self._profile_command_delay(values, active, N, scaled, cal)
             walk.iterations += its
         values, error = self._batch(walk, values, active, scaled, cal)
         walk.history.append({"round": 0, "error": error, **self._param_dict()})
         return self.build_graph(N, active, scaled, calibrated=cal), values, error
+
+    def _self_tuned_solve(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray, scaled: bool,
+                          cal: bool) -> tuple[gtsam.Values, np.ndarray, float]:
+        """mixture-adaptive's solve, a graduated schedule: selftune with the odometry scales held
+        at 1 (nuisance variables that open wrong basins from a drifted start: robot 4 range-only
+        ends at k_t = 1.2 with them free); up to ``relocate_passes`` rounds of re-triangulation
+        (``_retriangulate``; range-only also ``_relocate_landmarks``) each followed by selftune;
+        then, with ``cal``, the scales released and selftune once more from there."""
+        c = self.cfg
+        values, error = self._selftune(walk, values, active, scaled, False)
+        for _ in range(c.init.relocate_passes):
+            added, moved = [], []
+            if c.init.retriangulate and walk.queues:
+                values, active, added = self._retriangulate(walk, values, active)
+            if c.sensor == "range":
+                values, moved = self._relocate_landmarks(walk, values, active, scaled)
+            if not (added or moved):
+                break
+            values, error = self._selftune(walk, values, active, scaled, False)
+        if cal:
+            values = gtsam.Values(values)
+            values.insert(ODO_KEY, gtsam.Point2(*self.params.odometry_scale))
+            values, error = self._selftune(walk, values, active, scaled, True)
+        return values, active, error
 
     def _selftune(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray, scaled: bool,
                   cal: bool) -> tuple[gtsam.Values, float]:
@@ -729,6 +788,72 @@ class LandmarkSLAM:
         for rnd, (ll, nzs) in enumerate(zip(st.loglik_history, st.noise_history)):
             walk.history.append({"round": rnd, "loglik": ll, "noise": [repr(nz) for nz in nzs]})
         return st.values, float(self.build_graph(N, active, scaled, calibrated=cal).error(st.values))
+
+    def _retriangulate(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray
+                       ) -> tuple[gtsam.Values, np.ndarray, list[int]]:
+        """Landmarks the walk left uninitialised (their geometry along dead reckoning was never
+        consistent) triangulated again along the self-tuned path; those that succeed enter with
+        all their readings (start value, weak prior), the rest stay in ``walk.queues``
+        (reported as ``LandmarkResult.uninitialised``)."""
+        poses = _poses_of(values, len(self.log.times))
+        values = gtsam.Values(values)
+        added = []
+        for j in sorted(walk.queues):
+            pt = self._try_initialise(j, walk.queues[j], poses)
+            if pt is None:
+                continue
+            walk.landmarks[j] = pt
+            self.lm_init[j] = np.asarray(pt, float)
+            values.insert(L(j), gtsam.Point2(*pt))
+            walk.active.extend(walk.queues.pop(j))
+            added.append(j)
+        walk.history.append({"retriangulated": added, "uninitialised": sorted(walk.queues)})
+        return values, np.sort(np.asarray(walk.active, int)), added
+
+    def _relocate_landmarks(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray, scaled: bool
+                            ) -> tuple[gtsam.Values, list[int]]:
+        """Range-only: the landmark conditional p(z_j | poses, l_j) has several minima (the mirror
+        image across the poses' line, circles that meet twice), so LM from a start on the wrong
+        side stays there. With the poses held at the self-tuned estimate each landmark is
+        trilaterated afresh from ALL its readings (closed-form start, no initial guess; IRLS
+        weights = the tuned mixture's inlier responsibilities, factors.mixture.log_mixture) and
+        moved there when that raises sum_k log p(r_k) under the tuned mixture by more than
+        ``RELOCATE_GAIN`` (a likelihood-ratio test, 2 dof at 99.9 %: a landmark already at its
+        optimum gains ~1 nat from its own noise, not that)."""
+        nz = self.tuned[0]
+        p = self.params
+        poses = _poses_of(values, len(self.log.times))
+        values = gtsam.Values(values)
+        moved = []
+        act = np.asarray(active, int)
+        for j in sorted(walk.landmarks):
+            q = act[self.m_lm[act] == j]
+            if len(q) < self.cfg.init.min_obs:
+                continue
+            xy = poses[self.m_pose[q], :2]
+            z = self.m_r[q]
+            b, a = (p.range_scale, p.range_offset)
+
+            def loglik(pt):
+                return float(np.sum(nz.logpdf(a + b * np.hypot(*(pt[None] - xy).T) - z)))
+
+            cur = np.asarray(values.atPoint2(L(j)))
+            w = np.ones(len(q))
+            pt = None
+            try:
+                for _ in range(5):
+                    pt = trilaterate(xy, np.maximum((z - a) / b, 0.0), weights=w, max_rms=1e6).point
+                    g = nz.responsibilities(a + b * np.hypot(*(pt[None] - xy).T) - z)
+                    w = np.maximum(1.0 - g[-1], 1e-3)
+            except DegenerateGeometryError:
+                continue
+            if pt is not None and loglik(pt) > loglik(cur) + RELOCATE_GAIN:
+                values.update(L(j), gtsam.Point2(*pt))
+                self.lm_init[j] = np.asarray(pt, float)
+                walk.landmarks[j] = pt
+                moved.append(j)
+        walk.history.append({"relocated": moved})
+        return values, moved
 
     def _profile_heading_rate(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray, scaled: bool,
                               cal: bool) -> tuple[gtsam.Values, float]:

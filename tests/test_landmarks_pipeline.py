@@ -257,3 +257,80 @@ def test_victoria_batch_reaches_gtsam_optimum_error():
     log = load_victoria()
     res = run_landmark_slam(log, suggested_config(log, sensor="range-bearing", noise="gaussian", marginals=False))
     assert gtsam_graph_error(log, res.poses, res.landmarks) <= 2400
+
+
+def test_range_only_triangulates_on_the_shortest_well_spread_stretch():
+    """Dead reckoning with a heading bias: late in the loop the whole queue of a landmark's ranges
+    is inconsistent along it (no point fits), while the shortest recent stretch with good geometry
+    is not, and the point fits the poses of that stretch."""
+    from slam.landmarks import LandmarkSLAM
+    log = _world_log(6, laps=1.0)
+    log.odometry[:, 2] += 0.005  # heading drift: 0.005 rad per 0.5 m step
+    dr = log.dead_reckoning()
+    kw = dict(sensor="range", noise="gaussian", range_sigma=0.1, init_min_obs=6, init_max_std=0.5, marginals=False)
+    short = LandmarkSLAM(log, LandmarkConfig.of(**kw, init_shortest_stretch=True))
+    whole = LandmarkSLAM(log, LandmarkConfig.of(**kw, init_shortest_stretch=False))
+    j = int(np.bincount(short.m_lm).argmax())
+    q = [int(k) for k in np.flatnonzero(short.m_lm == j)]
+    found = 0
+    for end in range(len(q) // 2, len(q) + 1):
+        pt = short._try_initialise(j, q[:end], dr)
+        if pt is None or whole._try_initialise(j, q[:end], dr) is not None:
+            continue
+        found += 1
+        recent = np.asarray(q[end - 6:end])
+        fit = np.hypot(*(pt[None] - dr[short.m_pose[recent], :2]).T) - short.m_r[recent]
+        assert np.sqrt(np.mean(fit ** 2)) < 4 * 0.1  # the consistency bound, 4 sigma
+    assert found >= 3
+
+
+def test_retriangulate_adds_left_over_landmarks_along_the_smoothed_path():
+    """mixture-adaptive's re-triangulation: a landmark the walk left queued is triangulated along
+    the given (smoothed) path and enters with all its readings; one seen only from a straight line
+    (mirror ambiguity) stays uninitialised."""
+    import gtsam
+    from gtsam.symbol_shorthand import X
+    from slam.landmarks import LandmarkSLAM, _Walk
+    log = _world_log(7, laps=1.0)
+    slam = LandmarkSLAM(log, LandmarkConfig.of(sensor="range", noise="mixture-adaptive", range_sigma=0.1,
+                                               init_max_std=0.5, marginals=False))
+    values = gtsam.Values()
+    for i, p in enumerate(log.gt_poses):
+        values.insert(X(i), gtsam.Pose2(*p))
+    walk = _Walk(poses=log.gt_poses.copy(), values=values)
+    seen = np.flatnonzero(slam.m_lm == 0)
+    other = np.flatnonzero(slam.m_lm == 1)
+    heading = log.gt_poses[slam.m_pose[other], 2]
+    vals, counts = np.unique(np.round(heading, 6), return_counts=True)
+    line = other[np.round(heading, 6) == vals[counts.argmax()]][:12]  # seen from one straight side only
+    assert len(line) >= 8
+    walk.queues = {0: [int(k) for k in seen], 1: [int(k) for k in line]}
+    out, active, added = slam._retriangulate(walk, values, np.zeros(0, int))
+    assert added == [0] and sorted(walk.queues) == [1]
+    assert np.hypot(*(np.asarray(out.atPoint2(gtsam.symbol("l", 0))) - log.gt_landmarks[0])) < 1e-6
+    assert sorted(active.tolist()) == sorted(int(k) for k in seen)
+
+
+def test_relocate_moves_a_range_only_landmark_out_of_its_wrong_minimum():
+    """Range-only: a landmark started on the wrong side (a local minimum of its ranges) is moved
+    to the trilateration of all its readings along the path, because that raises its readings'
+    likelihood under the tuned mixture; landmarks already right stay where they are."""
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+    from factors.noise import GaussianUniform
+    from slam.landmarks import LandmarkSLAM, _Walk
+    log = _world_log(8, sigma_r=0.05, laps=1.0)
+    slam = LandmarkSLAM(log, LandmarkConfig.of(sensor="range", noise="mixture-adaptive", range_sigma=0.05,
+                                               marginals=False))
+    slam.tuned = [GaussianUniform([0.05], 0.95, 1.0 / slam.range_span)]
+    values = gtsam.Values()
+    for i, p in enumerate(log.gt_poses):
+        values.insert(X(i), gtsam.Pose2(*p))
+    wrong = log.gt_landmarks[0] + np.array([4.0, -3.0])
+    for j, p in log.gt_landmarks.items():
+        values.insert(L(j), gtsam.Point2(*(wrong if j == 0 else p)))
+    walk = _Walk(poses=log.gt_poses.copy(), values=values, landmarks=dict(log.gt_landmarks))
+    out, moved = slam._relocate_landmarks(walk, values, np.arange(len(slam.m_pose)), scaled=False)
+    assert moved == [0]
+    assert np.hypot(*(np.asarray(out.atPoint2(L(0))) - log.gt_landmarks[0])) < 0.05
+    assert np.allclose(np.asarray(out.atPoint2(L(1))), log.gt_landmarks[1])
