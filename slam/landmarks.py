@@ -23,8 +23,8 @@ The pipeline (``LandmarkSLAM.run``), one line per step:
        GaussianUniform per component (bearing and range factors apart, so a reading's range and
        bearing are outliers independently). Then, along the self-tuned path (up to
        ``relocate_passes`` times): landmarks the walk left uninitialised are triangulated again,
-       and (range-only) every landmark is trilaterated afresh from all its readings and moved
-       when that raises its readings' likelihood (the mirror-image minima LM cannot leave);
+       and every landmark is triangulated afresh from all its readings and moved when that
+       raises its readings' likelihood (e.g. range-only's mirror images, which LM cannot leave);
        if any was added or moved, selftune again. The odometry scales (``calibrate``) are held
        at 1 until then and released for a last selftune (a graduated schedule: free scales
        open wrong basins from a drifted start). Then, with the tuned noise, the odometry
@@ -745,7 +745,7 @@ class LandmarkSLAM:
         """mixture-adaptive's solve, a graduated schedule: selftune with the odometry scales held
         at 1 (nuisance variables that open wrong basins from a drifted start: robot 4 range-only
         ends at k_t = 1.2 with them free); up to ``relocate_passes`` rounds of re-triangulation
-        (``_retriangulate``; range-only also ``_relocate_landmarks``) each followed by selftune;
+        (``_retriangulate``, ``_relocate_landmarks``) each followed by selftune when it changed the map;
         then, with ``cal``, the scales released and selftune once more from there."""
         c = self.cfg
         values, error = self._selftune(walk, values, active, scaled, False)
@@ -753,8 +753,7 @@ class LandmarkSLAM:
             added, moved = [], []
             if c.init.retriangulate and walk.queues:
                 values, active, added = self._retriangulate(walk, values, active)
-            if c.sensor == "range":
-                values, moved = self._relocate_landmarks(walk, values, active, scaled)
+            values, moved = self._relocate_landmarks(walk, values, active)
             if not (added or moved):
                 break
             values, error = self._selftune(walk, values, active, scaled, False)
@@ -810,18 +809,16 @@ class LandmarkSLAM:
         walk.history.append({"retriangulated": added, "uninitialised": sorted(walk.queues)})
         return values, np.sort(np.asarray(walk.active, int)), added
 
-    def _relocate_landmarks(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray, scaled: bool
+    def _relocate_landmarks(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray
                             ) -> tuple[gtsam.Values, list[int]]:
-        """Range-only: the landmark conditional p(z_j | poses, l_j) has several minima (the mirror
-        image across the poses' line, circles that meet twice), so LM from a start on the wrong
-        side stays there. With the poses held at the self-tuned estimate each landmark is
-        trilaterated afresh from ALL its readings (closed-form start, no initial guess; IRLS
-        weights = the tuned mixture's inlier responsibilities, factors.mixture.log_mixture) and
-        moved there when that raises sum_k log p(r_k) under the tuned mixture by more than
-        ``RELOCATE_GAIN`` (a likelihood-ratio test, 2 dof at 99.9 %: a landmark already at its
-        optimum gains ~1 nat from its own noise, not that)."""
-        nz = self.tuned[0]
-        p = self.params
+        """The landmark conditional p(z_j | poses, l_j) can have several minima (range-only: the
+        mirror image across the poses' line, circles that meet twice; any sensor: a start pulled
+        by outliers), and LM from the wrong one stays there. With the poses held at the
+        self-tuned estimate each landmark is triangulated afresh from ALL its readings
+        (``_robust_point``: closed form, no initial guess) and moved there when that raises
+        sum_k log p(r_k) under the tuned per-component mixtures by more than ``RELOCATE_GAIN``
+        (a likelihood-ratio test, 2 dof at 99.9 %: a landmark already at its optimum gains ~1
+        nat from its own noise, not that)."""
         poses = _poses_of(values, len(self.log.times))
         values = gtsam.Values(values)
         moved = []
@@ -830,30 +827,59 @@ class LandmarkSLAM:
             q = act[self.m_lm[act] == j]
             if len(q) < self.cfg.init.min_obs:
                 continue
-            xy = poses[self.m_pose[q], :2]
-            z = self.m_r[q]
-            b, a = (p.range_scale, p.range_offset)
-
-            def loglik(pt):
-                return float(np.sum(nz.logpdf(a + b * np.hypot(*(pt[None] - xy).T) - z)))
-
+            pt = self._robust_point(q, poses)
             cur = np.asarray(values.atPoint2(L(j)))
-            w = np.ones(len(q))
-            pt = None
-            try:
-                for _ in range(5):
-                    pt = trilaterate(xy, np.maximum((z - a) / b, 0.0), weights=w, max_rms=1e6).point
-                    g = nz.responsibilities(a + b * np.hypot(*(pt[None] - xy).T) - z)
-                    w = np.maximum(1.0 - g[-1], 1e-3)
-            except DegenerateGeometryError:
-                continue
-            if pt is not None and loglik(pt) > loglik(cur) + RELOCATE_GAIN:
+            if pt is not None and self._conditional_loglik(q, poses, pt) > \
+                    self._conditional_loglik(q, poses, cur) + RELOCATE_GAIN:
                 values.update(L(j), gtsam.Point2(*pt))
                 self.lm_init[j] = np.asarray(pt, float)
                 walk.landmarks[j] = pt
                 moved.append(j)
         walk.history.append({"relocated": moved})
         return values, moved
+
+    def _component_residuals(self, q: np.ndarray, poses: np.ndarray, pt: np.ndarray) -> list[np.ndarray]:
+        """Residuals of readings q for a landmark at pt, one array per component (as the
+        factors of ``component_graph``: wrapped bearing, range a + b d - z in raw units)."""
+        P = poses[self.m_pose[q]]
+        g = pt[None] - P[:, :2]
+        out = []
+        for comp in self.components():
+            if comp == "bearing":
+                out.append(wrap_angle(np.arctan2(g[:, 1], g[:, 0]) - P[:, 2] - self.m_b[q]))
+            else:
+                out.append(self.params.range_offset + self.params.range_scale * np.hypot(g[:, 0], g[:, 1])
+                           - self.m_r[q])
+        return out
+
+    def _conditional_loglik(self, q: np.ndarray, poses: np.ndarray, pt: np.ndarray) -> float:
+        """sum_k log p(r_k) of readings q for a landmark at pt under the tuned mixtures."""
+        return float(sum(np.sum(nz.logpdf(r)) for nz, r in zip(self.tuned, self._component_residuals(q, poses, pt))))
+
+    def _robust_point(self, q: np.ndarray, poses: np.ndarray, iterations: int = 5) -> np.ndarray | None:
+        """The landmark from all readings q at the poses, with no initial guess: trilateration
+        (range), ray intersection (bearing) or the inversions' median (range-bearing), then
+        IRLS with the tuned mixtures' inlier responsibilities (factors.mixture.log_mixture) as
+        weights; None when the geometry is degenerate."""
+        p = self.params
+        P = poses[self.m_pose[q]]
+        if self.cfg.sensor == "range-bearing":
+            return np.median(invert_range_bearing(P, np.maximum((self.m_r[q] - p.range_offset) / p.range_scale, 0.0),
+                                                  self.m_b[q]), axis=0)
+        w = np.ones(len(q))
+        pt = None
+        try:
+            for _ in range(iterations):
+                if self.cfg.sensor == "range":
+                    pt = trilaterate(P[:, :2], np.maximum((self.m_r[q] - p.range_offset) / p.range_scale, 0.0),
+                                     weights=w, max_rms=1e6).point
+                else:
+                    pt = intersect_rays(P[:, :2], P[:, 2] + self.m_b[q], weights=w).point
+                g = self.tuned[0].responsibilities(self._component_residuals(q, poses, pt)[0])
+                w = np.maximum(1.0 - g[-1], 1e-3)
+        except DegenerateGeometryError:
+            return None
+        return pt
 
     def _profile_heading_rate(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray, scaled: bool,
                               cal: bool) -> tuple[gtsam.Values, float]:

@@ -330,7 +330,23 @@ def test_relocate_moves_a_range_only_landmark_out_of_its_wrong_minimum():
     for j, p in log.gt_landmarks.items():
         values.insert(L(j), gtsam.Point2(*(wrong if j == 0 else p)))
     walk = _Walk(poses=log.gt_poses.copy(), values=values, landmarks=dict(log.gt_landmarks))
-    out, moved = slam._relocate_landmarks(walk, values, np.arange(len(slam.m_pose)), scaled=False)
+    out, moved = slam._relocate_landmarks(walk, values, np.arange(len(slam.m_pose)))
     assert moved == [0]
     assert np.hypot(*(np.asarray(out.atPoint2(L(0))) - log.gt_landmarks[0])) < 0.05
     assert np.allclose(np.asarray(out.atPoint2(L(1))), log.gt_landmarks[1])
+
+
+def test_mixture_adaptive_releases_the_odometry_scales_last():
+    """The graduated schedule of mixture-adaptive: selftune with the odometry scales held at 1,
+    then released for a last selftune, which recovers a 5 % translation / 3 % rotation scale."""
+    log = _world_log(9, sigma_r=0.05, sigma_b=0.01, odo_sigma=(0.01, 0.005, 0.002))
+    log.odometry = log.odometry * np.array([1 / 1.05, 1 / 1.05, 1 / 1.03])
+    cfg = LandmarkConfig.of(sensor="range-bearing", noise="mixture-adaptive", range_sigma=0.1, bearing_sigma=0.02,
+                            chunk=40, odometry_rate=(0.02, 0.01, 0.005), estimate_range_scale=False,
+                            calibrate_odometry=True, marginals=False)
+    res = run_landmark_slam(log, cfg)
+    k_t, k_r = res.noise.odometry_scale
+    assert abs(k_t - 1.05) < 0.01 and abs(k_r - 1.03) < 0.01
+    tuned_runs = [i for i, h in enumerate(res.history) if h.get("round") == 0]
+    assert len(tuned_runs) == 2  # one selftune with the scales at 1, one with them free
+    assert evaluate(log, res)["ate_rmse_aligned_m"] < 0.1
