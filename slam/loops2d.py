@@ -63,6 +63,7 @@ class LoopConfig:
     coarse_res: float = 0.08          # coarse score grid cell (m)
     coarse_sigma: float = 0.12
     min_inliers: float = 0.75         # accept a match if its mean inlier responsibility >= this
+    overlap_quality: bool = True      # ... over the beams ending where the submap looked (SubmapView)
     max_sigma: float = 0.08           # reject a match whose lattice posterior std (m) exceeds this
     cov_window_xy: float = 0.4        # lattice around the match for that test (m, rad)
     cov_window_th: float = 0.1
@@ -183,6 +184,42 @@ def select_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: Loop
 
 
 # ---------------------------------------------------------------------- 3. search
+@dataclass
+class SubmapView:
+    """What the keyframes of a submap saw: each one's pose in the submap frame and its end
+    points in polar form (bearing-sorted), for the overlap test of a match (``seen``)."""
+    poses: np.ndarray               # (m, 3) keyframe poses in the submap frame
+    bearings: list[np.ndarray]      # per keyframe, sorted end-point bearings (rad)
+    ranges: list[np.ndarray]        # ... and their ranges (m)
+
+    @classmethod
+    def of(cls, poses: np.ndarray, points: list[np.ndarray]) -> "SubmapView":
+        bs, rs = [], []
+        for p in points:
+            b = np.arctan2(p[:, 1], p[:, 0])
+            o = np.argsort(b)
+            bs.append(b[o])
+            rs.append(np.hypot(p[o, 0], p[o, 1]))
+        return cls(np.asarray(poses, dtype=float).reshape(-1, 3), bs, rs)
+
+    def seen(self, pts: np.ndarray, margin: float) -> np.ndarray:
+        """(n,) bool: point (submap frame) lies inside the area some keyframe of the submap saw,
+        i.e. along one of its beams (nearest end-point bearing within 2 beam spacings) no farther
+        than that beam's end point + ``margin``. A scan beam ending elsewhere has no evidence in
+        the submap for or against it: it cannot count as an outlier of the match."""
+        out = np.zeros(pts.shape[0], bool)
+        for pose, b, r in zip(self.poses, self.bearings, self.ranges):
+            if b.size < 2:
+                continue
+            q = relative_pose(np.broadcast_to(pose, (pts.shape[0], 3)), np.c_[pts, np.zeros(pts.shape[0])])
+            qb, qr = np.arctan2(q[:, 1], q[:, 0]), np.hypot(q[:, 0], q[:, 1])
+            i = np.clip(np.searchsorted(b, qb), 1, b.size - 1)
+            near = np.where(np.abs(b[i - 1] - qb) < np.abs(b[i] - qb), i - 1, i)
+            tol = 2.0 * float(np.median(np.diff(b)))
+            out |= (np.abs(b[near] - qb) <= tol) & (qr <= r[near] + margin)
+        return out
+
+
 class LoopSearch:
     """Submaps of older keyframes (cached) and the correlative + LM match of a scan in them."""
 
@@ -195,6 +232,7 @@ class LoopSearch:
         # exhaustive search while the lattice is at most that of a 1.2 m / 0.35 rad window
         self._exhaustive_budget = (2 * 1.2 / cfg.coarse_res + 1) ** 2 * (2 * 0.35 / cfg.step_th + 1)
         self.stats = {"loop_s": 0.0, "loop_tries": 0, "loop_ambiguous": 0, "loop_weak": 0}
+        self.trace: list | None = None   # (k, j, inlier fraction, quality, seen share) per try, if a list
 
     def submap(self, j: int, kf_pose: list[np.ndarray], kf_points: list[np.ndarray], newest: int):
         """Likelihood field (fine) and score grid (coarse) of keyframes j +- submap, in j's frame."""
@@ -208,11 +246,12 @@ class LoopSearch:
         pad = int(np.ceil(c.max_window_xy / c.coarse_res)) + 2
         coarse_field = DistanceField.from_points(pts, c.coarse_res, margin=fe.max_dist, max_dist=fe.max_dist)
         grid = ScoreGrid(coarse_field, self.coarse.model, pad=pad)
+        view = SubmapView.of(rel, kf_points[lo:hi])
         if len(self._submaps) > 400:
-            _, old_grid = self._submaps.pop(next(iter(self._submaps)))
+            _, old_grid, _ = self._submaps.pop(next(iter(self._submaps)))
             self._multires.pop(id(old_grid), None)
-        self._submaps[j] = (fine, grid)
-        return fine, grid
+        self._submaps[j] = (fine, grid, view)
+        return fine, grid, view
 
     def _coarse(self, cand: Candidate, grid: ScoreGrid, pts: np.ndarray, guess: np.ndarray) -> np.ndarray:
         """Best lattice poses of the window: exhaustive (top 3) while the lattice is no larger than
@@ -238,12 +277,15 @@ class LoopSearch:
         coarse_pts = pts[:: max(1, pts.shape[0] // 60)]
         for cand in cands:
             self.stats["loop_tries"] += 1
-            fine, grid = self.submap(cand.j, kf_pose, kf_points, k)
+            fine, grid, view = self.submap(cand.j, kf_pose, kf_points, k)
             guess = relative_pose(kf_pose[cand.j], kf_pose[k])[0]
             poses = self._coarse(cand, grid, coarse_pts, guess)
             core = ScanToMap(fine, pts, self.fine)
             best = min((refine(core, p, iterations=20) for p in poses), key=lambda m: m.nll)
-            if best.inlier_fraction < c.min_inliers:
+            quality, seen_share = overlap_quality(core, view, best.pose, self.fe.max_dist)
+            if self.trace is not None:
+                self.trace.append((k, cand.j, best.inlier_fraction, quality, seen_share))
+            if (quality if c.overlap_quality else best.inlier_fraction) < c.min_inliers:
                 self.stats["loop_weak"] += 1
                 continue
             # ambiguity: the score surface around the match is a ridge (corridor), Olson 2009
@@ -256,10 +298,24 @@ class LoopSearch:
             # a false match lands anywhere in the window: uniform density there, in whitened units
             volume = (2 * cand.window_xy) ** 2 * 2 * cand.window_th
             whitened = math.sqrt(max(np.linalg.det(_with_floor(cov, c.floor)), 1e-300)) / volume
-            found.append(LoopClosure(cand.j, k, best.pose, cov, quality=best.inlier_fraction,
+            found.append(LoopClosure(cand.j, k, best.pose, cov, quality=quality,
                                      outlier_density=whitened))
         self.stats["loop_s"] += time.perf_counter() - t0
         return found
+
+
+def overlap_quality(core: ScanToMap, view: SubmapView, pose: np.ndarray, margin: float) -> tuple[float, float]:
+    """(quality, seen share) of a match: mean inlier responsibility over the beams whose end
+    points fall where the submap's keyframes looked (``SubmapView.seen``), and the share of such
+    beams. A revisit in the opposite direction or from a side corridor sees much that the submap
+    never saw; those beams are neither inliers nor outliers."""
+    w = transform(pose, core.points)
+    seen = view.seen(w, margin)
+    if not seen.any():
+        return 0.0, 0.0
+    d, _ = core.field.interpolate(w, check=False)
+    gamma = core.residual.model.logpdf_and_grad(d)[2]
+    return float(gamma[seen].mean()), float(seen.mean())
 
 
 def _with_floor(cov: np.ndarray, floor) -> np.ndarray:

@@ -357,3 +357,32 @@ def test_readings_at_the_maximum_range_blurred_by_noise_are_no_returns():
                   pose=np.zeros(3), odom=np.zeros(3))
     pts = scan_end_points(s, fe, dense=True)
     np.testing.assert_allclose(np.hypot(pts[:, 0], pts[:, 1]), [3.0, 14.5])
+
+
+def test_loop_match_quality_counts_only_beams_the_submap_could_see():
+    """A revisit from the other side: the submap keyframe (at the origin, facing +x) saw a wall
+    at x = 5; the new scan sees that wall and, behind itself, a wall at x = -5 the submap never
+    saw. At the true pose half its beams are outliers of the submap's field, but those beams end
+    where the submap never looked: the overlap quality is ~1, the plain inlier fraction ~0.5.
+    Beyond the wall (+ margin) and behind the keyframe is unseen; in front of the wall is seen."""
+    from factors.fields import DistanceField
+    from factors.scan import EndPointResidual, ScanToMap
+    from slam.frontend2d import FrontEndConfig
+    from slam.loops2d import SubmapView, overlap_quality
+    ys = np.linspace(-4.0, 4.0, 161)
+    seen_wall = np.c_[np.full_like(ys, 5.0), ys]
+    a = np.linspace(-np.pi / 2, np.pi / 2, 181)
+    r = 5.0 / np.cos(a)
+    kf = np.c_[r * np.cos(a), r * np.sin(a)][r < 6.4]               # what the keyframe saw (its frame)
+    view = SubmapView.of(np.zeros((1, 3)), [kf])
+    m = view.seen(np.array([[3.0, 0.0], [4.9, 2.0], [5.8, 0.0], [-3.0, 0.0], [2.0, 9.0]]), margin=0.5)
+    assert m.tolist() == [True, True, False, False, False]
+    scan = np.r_[seen_wall[::4], -seen_wall[::4]]                   # the new scan at the origin
+    fe = FrontEndConfig()
+    field = DistanceField.from_points(seen_wall, fe.resolution, margin=fe.max_dist, max_dist=fe.max_dist)
+    core = ScanToMap(field, scan, EndPointResidual.make(fe.sigma, fe.z_hit, fe.max_dist, 1e3, fe.alpha))
+    q, share = overlap_quality(core, view, np.zeros(3), fe.max_dist)
+    assert q > 0.95 and abs(share - 0.5) < 0.03
+    assert abs(core.inlier_fraction(np.zeros(3)) - 0.5) < 0.05
+    q_off, _ = overlap_quality(core, view, np.array([0.0, 0.0, 0.3]), fe.max_dist)   # wrong pose
+    assert q_off < 0.5
