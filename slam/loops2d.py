@@ -20,7 +20,7 @@
    std, Olson 2009).
 4. ``ClosureVerifier``: innovation gate against the bound (chi-square, ``k_sigma`` probability),
    then closures that would move the map by more than their own uncertainty wait until a second
-   closure confirms them: pairwise cycle consistency (z_a^-1 (+) T_ia^-1 T_ib (+) z_b against
+   closure, of another scan, confirms them: pairwise cycle consistency (z_a^-1 (+) T_ia^-1 T_ib (+) z_b against
    T_ka^-1 T_kb). One closure alone, e.g. in a symmetric corridor, never bends the map.
 In the smoother every closure carries the Gaussian-uniform mixture of ``factors.noise``.
 """
@@ -384,8 +384,10 @@ class ClosureVerifier:
         return out
 
     def _consistent(self, a: LoopClosure, b: LoopClosure, kf_pose, segment_bound) -> bool:
-        """Cycle i_a -> k_a -> k_b -> i_b -> i_a: z_a^-1 (+) T_ia^-1 T_ib (+) z_b vs T_ka^-1 T_kb."""
-        if a.i == b.i and a.j == b.j:
+        """Cycle i_a -> k_a -> k_b -> i_b -> i_a: z_a^-1 (+) T_ia^-1 T_ib (+) z_b vs T_ka^-1 T_kb.
+        Only closures of two different scans confirm each other: two matches of the same scan
+        (in overlapping submaps) share its aliasing, so their cycle is consistent by construction."""
+        if a.j == b.j:
             return False
         t_i = relative_pose(kf_pose[a.i], kf_pose[b.i])[0]
         t_k = relative_pose(kf_pose[a.j], kf_pose[b.j])[0]
