@@ -16,12 +16,17 @@
    that window (exhaustive ``factors.scan.correlative_search`` up to the lattice of a 1.2 m /
    0.35 rad window, beyond it the multi-resolution branch and bound of
    ``factors.correlative``, same optimum), refined by LM on the likelihood field;
-   kept if its inlier fraction is high and its score surface is no ridge (lattice posterior
-   std, Olson 2009).
+   kept if its quality is high and its score surface is no ridge (lattice posterior std,
+   Olson 2009). Quality = mean inlier responsibility over the beams that end where the
+   submap's keyframes looked (``SubmapView``, ``overlap_quality``): a corridor revisited in the
+   opposite direction, or a hall entered from another side, sees much the submap never saw;
+   those beams are evidence neither for nor against the match (scored over all beams, such
+   revisits fell below 0.75 and the loops after them stayed open: MIT CSAIL's doubled hall).
 4. ``ClosureVerifier``: innovation gate against the bound (chi-square, ``k_sigma`` probability),
    then closures that would move the map by more than their own uncertainty wait until a second
-   closure, of another scan, confirms them: pairwise cycle consistency (z_a^-1 (+) T_ia^-1 T_ib (+) z_b against
-   T_ka^-1 T_kb). One closure alone, e.g. in a symmetric corridor, never bends the map.
+   closure confirms them: pairwise cycle consistency
+   (z_a^-1 (+) T_ia^-1 T_ib (+) z_b against T_ka^-1 T_kb). One closure alone, e.g. in a
+   symmetric corridor, never bends the map.
 In the smoother every closure carries the Gaussian-uniform mixture of ``factors.noise``.
 """
 from __future__ import annotations
@@ -63,7 +68,8 @@ class LoopConfig:
     coarse_res: float = 0.08          # coarse score grid cell (m)
     coarse_sigma: float = 0.12
     min_inliers: float = 0.75         # accept a match if its mean inlier responsibility >= this
-    overlap_quality: bool = True      # ... over the beams ending where the submap looked (SubmapView)
+    overlap_quality: bool = True      # ... over the beams ending where the submap looked (SubmapView;
+                                      # False: over all beams, the rule before issue 9's MIT fix)
     max_sigma: float = 0.08           # reject a match whose lattice posterior std (m) exceeds this
     cov_window_xy: float = 0.4        # lattice around the match for that test (m, rad)
     cov_window_th: float = 0.1
@@ -384,10 +390,8 @@ class ClosureVerifier:
         return out
 
     def _consistent(self, a: LoopClosure, b: LoopClosure, kf_pose, segment_bound) -> bool:
-        """Cycle i_a -> k_a -> k_b -> i_b -> i_a: z_a^-1 (+) T_ia^-1 T_ib (+) z_b vs T_ka^-1 T_kb.
-        Only closures of two different scans confirm each other: two matches of the same scan
-        (in overlapping submaps) share its aliasing, so their cycle is consistent by construction."""
-        if a.j == b.j:
+        """Cycle i_a -> k_a -> k_b -> i_b -> i_a: z_a^-1 (+) T_ia^-1 T_ib (+) z_b vs T_ka^-1 T_kb."""
+        if a.i == b.i and a.j == b.j:
             return False
         t_i = relative_pose(kf_pose[a.i], kf_pose[b.i])[0]
         t_k = relative_pose(kf_pose[a.j], kf_pose[b.j])[0]

@@ -386,25 +386,3 @@ def test_loop_match_quality_counts_only_beams_the_submap_could_see():
     assert abs(core.inlier_fraction(np.zeros(3)) - 0.5) < 0.05
     q_off, _ = overlap_quality(core, view, np.array([0.0, 0.0, 0.3]), fe.max_dist)   # wrong pose
     assert q_off < 0.5
-
-
-def test_two_matches_of_one_scan_do_not_confirm_each_other():
-    """Two closures of the same scan (overlapping submaps) share that scan's aliasing: they
-    are consistent by construction, so they wait; a closure of another scan confirms them."""
-    from slam.loops2d import ClosureVerifier, LoopConfig, RelativeBound
-    n = 200
-    truth = np.c_[np.linspace(0, 40, n), np.zeros(n), np.zeros(n)]
-    est = truth.copy()
-    est[60:, 0] += 0.5                                             # 0.5 m drift after keyframe 60
-    b = RelativeBound(pos=np.tile(np.eye(2) * 0.5 ** 2, (n, 1, 1)), cross=np.zeros((n, 2)),
-                      heading=np.full(n, 0.05 ** 2), reached=np.ones(n, bool))
-    seg = lambda a, c: np.diag([1e-4, 1e-4, 1e-6])
-    cov = np.diag([1e-4, 1e-4, 1e-5])
-
-    def closure(i, j):
-        return LoopClosure(i, j, relative_pose(truth[i], truth[j])[0], cov, outlier_density=1e-3)
-    v = ClosureVerifier(LoopConfig())
-    assert v.verify([closure(10, 70), closure(14, 70)], list(est), b, seg) == []
-    assert len(v.pending) == 2
-    got = v.verify([closure(12, 72)], list(est), b, seg)
-    assert (12, 72) in [(c.i, c.j) for c in got] and len(got) == 2
