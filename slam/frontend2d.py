@@ -5,7 +5,12 @@ of the scan against the likelihood field of the last keyframes. Its covariance i
 Gauss-Newton Hessian of that tempered negative log-likelihood, Sigma = (J^T J)^-1: in a
 corridor the beams constrain the pose across the corridor, not along it, J^T J is nearly
 singular along it, and Sigma says so (tests/test_laser2d.py, simulated corridor). The edge
-noise adds a floor (``slam.posegraph.edge_noise``). Next to each match edge the graph holds the
+noise adds a floor (``slam.posegraph.edge_noise``). That tempered covariance weighs the graph's
+factors against each other (matches, odometry, closures share alpha); what the error of a match
+is, for the propagated uncertainty that drives the loop search and its gates, is
+``sandwich_covariance``: the cluster-robust sandwich of the untempered NLL, never below the
+model's covariance (measured against the Kümmerle relations: ``slam.relations_nees``,
+benchmarks/laser2d_nees.py; the tempered one is ~10x too wide in variance on Intel and FR079). Next to each match edge the graph holds the
 odometry increment with a noise learned from the log (``OdometryNoise``, EM): where the match
 is weak, the odometry carries the step. Every scan keeps its own beam angles,
 count and maximum range (ROBOTLASER1 logs change them from line to line): nothing here
@@ -42,6 +47,8 @@ class FrontEndConfig:
     recover_below: float = 0.5        # inlier fraction below which a correlative search re-matches
     recover_window_xy: float = 0.3    # (m, half width)
     recover_window_th: float = 0.4    # (rad, half width)
+    surface_incidence: float = 0.1745 # end points of one surface up to this grazing angle (rad,
+                                      # 10 deg, Borges & Aldon 2004): the sandwich's beam clusters
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # edge sigma floor (m, m, rad)
     odometry_factors: bool = True     # odometry increments in the graph, noise learned by EM
 
@@ -55,6 +62,19 @@ class FrontEndConfig:
         (big halls, long corridors, fr-clinic: most beams, so the match looks poor and the
         recovery search runs) and pulls the end points near its edge towards the robot."""
         return self.usable_range + self.kf_distance + self.max_dist
+
+
+@dataclass
+class FrontEndChain:
+    """What the front end claims about its own errors (read by ``slam.relations_nees``)."""
+    scan_kf: np.ndarray          # (N,) keyframe each scan is attached to
+    scan_rel: np.ndarray         # (N, 3) scan pose in that keyframe's frame
+    scan_cov: np.ndarray         # (N, 3, 3) graph (tempered) covariance of each scan's match, NaN: none
+    scan_honest: np.ndarray      # (N, 3, 3) sandwich covariance of each scan's match, NaN: none
+    step_cov: np.ndarray         # (K-1, 3, 3) keyframe step k-1 -> k, graph's (match + odometry factor)
+    step_honest: np.ndarray      # (K-1, 3, 3) ... sandwich match covariance + untempered odometry noise
+    odometry_steps: np.ndarray   # (K-1,) bool: the step carries an odometry factor (weak match)
+    floor: np.ndarray            # (3,) edge sigma floor (m, m, rad), in every step covariance
 
 
 def transform(pose: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -73,6 +93,22 @@ def scan_end_points(scan: LaserScan, cfg: FrontEndConfig, dense: bool = False) -
     rmax = min(scan.max_range - 3.0 * cfg.sigma, cfg.usable_range)
     return scan_points(scan.ranges, scan.angles, max_range=rmax,
                        min_range=0.05, subsample=sub)
+
+
+def surface_runs(pts: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
+    """(n,) label of the surface each end point lies on (``pts`` in beam order, sensor frame):
+    neighbours are on one surface when closer than the adaptive breakpoint distance of Borges &
+    Aldon (2004), r dphi / sin(lambda - dphi) + 3 sigma, lambda = ``cfg.surface_incidence`` (the
+    most grazing incidence still taken as one surface)."""
+    if pts.shape[0] < 2:
+        return np.zeros(pts.shape[0], int)
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    dphi = np.abs(wrap_angle(np.diff(np.arctan2(pts[:, 1], pts[:, 0]))))
+    lam = cfg.surface_incidence
+    gap = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    limit = np.minimum(r[:-1], r[1:]) * np.sin(dphi) / np.sin(np.maximum(lam - dphi, 1e-6)) + 3.0 * cfg.sigma
+    joined = (gap < limit) & (dphi < lam)
+    return np.r_[0, np.cumsum(~joined)]
 
 
 def moved_enough(pose: np.ndarray, last: np.ndarray | None, cfg: FrontEndConfig) -> bool:
@@ -111,6 +147,11 @@ class LocalMap:
         """Covariance inflation n / info_beams (>= 1): the information of one match is capped at
         that of ``info_beams`` beams, since neighbouring beams of a dense scan are correlated."""
         return max(1.0, n_points / self.cfg.info_beams)
+
+    def honest_covariance(self, pts: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        """Sandwich covariance of the match at ``pose`` (see ``sandwich_covariance``): what the
+        pose error of this match is, for the propagated uncertainty (loop search, gates)."""
+        return sandwich_covariance(ScanToMap(self.field, pts, self.residual), pose, surface_runs(pts, self.cfg))
 
     def match(self, pts: np.ndarray, guess: np.ndarray,
               prior: GaussianUniform | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -153,6 +194,43 @@ class LocalMap:
             if c2 < best:
                 m, best = m2, c2
         return m
+
+
+def sandwich_covariance(core: ScanToMap, pose: np.ndarray, clusters: np.ndarray) -> np.ndarray:
+    """Covariance of the M-estimate of a scan match, robust to errors shared by the beams of one
+    surface (the cluster-robust "sandwich", Liang & Zeger 1986): Sigma_s = H^-1 B H^-1 with
+    H = J^T J (Gauss-Newton Hessian of the matched NLL), B = sum_c G_c G_c^T, G_c = sum over the
+    beams i of surface c of g_i = J_i^T e_i (``clusters``: one label per beam, e.g.
+    ``surface_runs``). Returned: max(Sigma_s, Sigma_m) in the Loewner order (along each
+    generalised eigendirection the larger one), Sigma_m = (H / alpha)^-1 the model's covariance
+    of the untempered beam product: the sandwich measures the actual scatter (larger than the
+    model's where a wall or the map is off as a whole), the model's says what the geometry
+    cannot fix (along a corridor every g_i is ~0 and Sigma_s alone would claim certainty).
+    No tempering constant is left: H and B scale as alpha and alpha^2."""
+    e, J = core.error_vector(pose)
+    g = J * e[:, None]
+    lab = np.asarray(clusters)
+    if lab.shape != (e.size,):
+        raise ValueError(f"clusters: expected one label per beam ({e.size}), got shape {lab.shape}")
+    _, lab = np.unique(lab, return_inverse=True)
+    G = np.zeros((lab.max() + 1 if lab.size else 0, 3))
+    np.add.at(G, lab, g)
+    H = J.T @ J
+    Hi = np.linalg.inv(H + 1e-12 * (np.trace(H) + 1e-6) * np.eye(3))
+    S = Hi @ (G.T @ G) @ Hi
+    return loewner_max(core.residual.alpha * Hi, 0.5 * (S + S.T))
+
+
+def loewner_max(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """The larger of two covariances along each generalised eigendirection: with A = L L^T and
+    L^-1 B L^-T = V diag(w) V^T, returns L V diag(max(w, 1)) V^T L^T (>= A and >= B)."""
+    A = 0.5 * (A + A.T)
+    L = np.linalg.cholesky(A)
+    Li = np.linalg.inv(L)
+    w, V = np.linalg.eigh(Li @ B @ Li.T)
+    M = L @ V
+    out = (M * np.maximum(w, 1.0)) @ M.T
+    return 0.5 * (out + out.T)
 
 
 class OdometryNoise:

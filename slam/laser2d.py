@@ -29,7 +29,8 @@ import numpy as np
 from factors.detection import wrap_angle
 from factors.noise import GaussianUniform
 from slam.datasets.carmen import LaserScan
-from slam.frontend2d import FrontEndConfig, LocalMap, OdometryNoise, moved_enough, scan_end_points, transform
+from slam.frontend2d import (FrontEndChain, FrontEndConfig, LocalMap, OdometryNoise, moved_enough, scan_end_points,
+                             transform)
 from slam.loops2d import ClosureVerifier, LoopConfig, LoopSearch, relative_bound, select_candidates
 from slam.optimize import optimize
 from slam.posegraph import LoopClosure, edge_noise
@@ -76,6 +77,7 @@ class LaserResult:
     graph: gtsam.NonlinearFactorGraph | None = None
     values: gtsam.Values | None = None
     stats: dict = field(default_factory=dict)
+    chain: FrontEndChain | None = None  # the front end's claims (covariances), for slam.relations_nees
 
     @property
     def accepted_closures(self) -> int:
@@ -131,8 +133,12 @@ class LaserSLAM:
         self.kf_points: list[np.ndarray] = [] # robot-frame end points (all beams)
         self.kf_match_points: list[np.ndarray] = []   # ... subsampled as for matching
         self.chain_cov: list[np.ndarray] = [] # covariance (with floor) of the match edge k-1 -> k
+        self.chain_honest: list[np.ndarray] = []  # its sandwich covariance (with floor): the bound's
+        self.scan_cov: list[np.ndarray | None] = []     # match covariance of every scan (graph's)
+        self.scan_honest: list[np.ndarray | None] = []  # ... and its sandwich covariance
         self.odo_rel: list[np.ndarray] = []   # odometry increment k-1 -> k
         self.odo_info: list[np.ndarray] = []  # information of the odometry factor k-1 -> k (if any)
+        self.odo_honest: list[np.ndarray] = []  # ... of the EM fit itself (untempered)
         self.scan_kf: list[int] = []          # reference keyframe of each scan
         self.scan_rel: list[np.ndarray] = []  # pose of the scan in its keyframe's frame
         self.closures: list[LoopClosure] = []
@@ -167,9 +173,15 @@ class LaserSLAM:
         return pose if i == 0 else compose(pose, relative_pose(odo[i - 1], odo[i]))[0]
 
     def match(self, pts: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(pose, covariance of the graph edge); records both covariances of the scan's match."""
         if not self.local_map.ready or pts.shape[0] < 10:
-            return guess, None
-        return self.local_map.match(pts, guess, self.odometry_noise.model)
+            pose, cov, honest = guess, None, None
+        else:
+            pose, cov = self.local_map.match(pts, guess, self.odometry_noise.model)
+            honest = self.local_map.honest_covariance(pts, pose)
+        self.scan_cov.append(cov)
+        self.scan_honest.append(honest)
+        return pose, cov
 
     def is_keyframe(self, pose: np.ndarray, last_kf: np.ndarray | None, pts: np.ndarray) -> bool:
         return moved_enough(pose, last_kf, self.cfg.front_end) and (pts.shape[0] >= 10 or last_kf is None)
@@ -189,6 +201,8 @@ class LaserSLAM:
             return k
         noise = edge_noise(np.eye(3) * 1e-2 if cov is None else cov, fe.floor)
         self.chain_cov.append(noise.covariance())
+        honest = self.scan_honest[scan_index] if scan_index < len(self.scan_honest) else None
+        self.chain_honest.append(edge_noise(self.chain_cov[-1] if honest is None else honest, fe.floor).covariance())
         rel = relative_pose(self.kf_pose[k - 1], pose)[0]
         self.graph.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), _pose2(rel), noise))
         if fe.odometry_factors and self._odo is not None:
@@ -208,6 +222,7 @@ class LaserSLAM:
         if m is None:
             return
         info = np.diag(1.0 / m.sigma ** 2)
+        honest = np.diag(1.0 / self.odometry_noise.fitted.sigma ** 2)
         w = 1.0 / m.sigma
         for k in range(len(self.odo_info) + 1, len(self.kf_pose)):
             weaker = np.linalg.eigvalsh(w[:, None] * self.chain_cov[k - 1] * w[None, :])[-1] > 1.0
@@ -215,6 +230,7 @@ class LaserSLAM:
                 self.graph.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), _pose2(self.odo_rel[k - 1]), m.model()))
                 self.stats["odometry_factors"] += 1
             self.odo_info.append(info if weaker else np.zeros((3, 3)))
+            self.odo_honest.append(honest if weaker else np.zeros((3, 3)))
 
     def search_loops(self, k: int) -> list[LoopClosure]:
         c = self.cfg.loops
@@ -253,6 +269,19 @@ class LaserSLAM:
         self.scan_rel.append(relative_pose(self.kf_pose[k], pose)[0])
 
     # ------------------------------------------------------------------ uncertainty
+    def chain_covariances(self, honest: bool = True) -> np.ndarray:
+        """(K-1, 3, 3) covariance of each keyframe step k-1 -> k: match edge and odometry factor in
+        parallel (informations add). ``honest``: the sandwich covariances and the untempered EM
+        odometry noise (what the step's error is: tests/test_frontend_nees.py, benchmarks/
+        laser2d_nees.py), else the graph's tempered ones (their common scale only weighs the
+        graph's factors against each other)."""
+        cov = np.array(self.chain_honest if honest else self.chain_cov).reshape(-1, 3, 3)
+        info = self.odo_honest if honest else self.odo_info
+        if info:
+            m = len(info)
+            cov[:m] = np.linalg.inv(np.linalg.inv(cov[:m]) + np.array(info))
+        return cov
+
     def uncertainty(self, root: int):
         """Propagated covariance bound of keyframe ``root`` relative to every keyframe (slam.loops2d)."""
         n = len(self.kf_pose)
@@ -260,10 +289,7 @@ class LaserSLAM:
         chain = np.c_[np.arange(n - 1), np.arange(1, n)]
         edges = np.concatenate([chain, np.array([[lc.i, lc.j] for lc in acc], dtype=int).reshape(-1, 2)])
         fl = np.diag(np.asarray(self.cfg.loops.floor) ** 2)
-        chain_cov = np.array(self.chain_cov).reshape(-1, 3, 3)
-        if self.odo_info:                  # match and odometry edges in parallel: informations add
-            m = len(self.odo_info)
-            chain_cov[:m] = np.linalg.inv(np.linalg.inv(chain_cov[:m]) + np.array(self.odo_info))
+        chain_cov = self.chain_covariances(honest=True)
         covs = np.concatenate([chain_cov,
                                np.array([0.5 * (lc.covariance + lc.covariance.T) + fl for lc in acc]).reshape(-1, 3, 3)])
         return relative_bound(np.array(self.kf_pose), edges, covs, root)
@@ -342,7 +368,19 @@ class LaserSLAM:
         return LaserResult(stamps=[s.stamp for s in scans], poses=poses, odometry=odo, keyframes=list(self.kf_scan),
                            keyframe_poses=kp, loop_closures=self.closures, seconds=time.perf_counter() - t_start,
                            optimize_iterations=self.opt_iterations, graph=self._graph_with_closures(1.0),
-                           values=self.values, stats=stats)
+                           values=self.values, stats=stats, chain=self.chain_record())
+
+    def chain_record(self) -> FrontEndChain:
+        """The front end's claims: each scan's keyframe, offset and match covariances, each step's."""
+        def stack(covs):
+            return np.array([np.full((3, 3), np.nan) if c is None else c for c in covs]).reshape(-1, 3, 3)
+        steps = len(self.chain_cov)
+        odo = np.zeros(steps, bool)
+        odo[:len(self.odo_info)] = [bool(np.any(i)) for i in self.odo_info]
+        return FrontEndChain(np.asarray(self.scan_kf), np.asarray(self.scan_rel).reshape(-1, 3),
+                             stack(self.scan_cov), stack(self.scan_honest),
+                             self.chain_covariances(honest=False), self.chain_covariances(honest=True), odo,
+                             np.asarray(self.cfg.front_end.floor, dtype=float))
 
 
 def run_laser_slam(scans: list[LaserScan], config: LaserConfig | None = None,
