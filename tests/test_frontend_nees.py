@@ -189,3 +189,16 @@ def test_front_end_covariances_on_fr079_relations(shared_data):
     assert honest["n"] == graph["n"] > 100
     assert 1.0 < honest["nees_median"] < 4.0 and honest["above_95"] < 0.2
     assert graph["nees_mean"] < 0.3 * honest["nees_mean"]
+
+
+def test_cli_no_loops_runs_the_front_end_alone(shared_data, capsys):
+    """``sensor-slam laser --no-loops``: no closure is searched; the relations error is reported."""
+    import json
+
+    from slam.cli import main
+    rc = main(["laser", "--log", str(shared_data("intel_lab", "intel.clf.bz2")), "--relations",
+               str(shared_data("intel_lab", "intel.relations")), "--max-scans", "300", "--json", "--no-progress",
+               "--no-loops"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["loop_closure_candidates"] == 0 and out["relations"] > 0 and out["trans_err_mean_m"] < 0.05

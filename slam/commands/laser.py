@@ -23,6 +23,8 @@ def register(sub) -> None:
     p.add_argument("--odometry", choices=("flaser", "odom"), default="flaser",
                    help="odometry source: the laser lines' pose fields (raw logs) or the ODOM lines "
                         "(corrected logs, whose laser poses are already corrected)")
+    p.add_argument("--no-loops", action="store_true",
+                   help="front end alone: no loop closing (its drift, e.g. against --relations)")
     add_progress_arg(p)
     p.set_defaults(func=run)
 
@@ -42,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
         log = read_carmen(args.log, max_scans=args.max_scans)
     if not log.scans:
         raise ValueError(f"{args.log}: no FLASER / ROBOTLASER1 line")
-    cfg = LaserConfig(progress=args.progress, odometry=args.odometry)
+    cfg = LaserConfig(progress=args.progress, odometry=args.odometry, loop_closing=not args.no_loops)
     odo = None
     if args.odometry == "odom":
         odo = odometry_at_scans(log.scans, np.array([o.time for o in log.odometry]),
