@@ -176,8 +176,9 @@ def test_compound_matches_monte_carlo():
 
 def test_front_end_covariances_on_fr079_relations(shared_data):
     """FR079, first 600 scans, front end only: the relations say how wrong its relative poses are.
-    Measured (2026-12-15): NEES of the sandwich covariance mean 2.5 / median 1.6 (chi-square(3):
-    3 / 2.37), of the graph's tempered covariance 0.4 / 0.3 (10x too wide)."""
+    Measured (2026-12-15, 130 relations): NEES of the honest covariance mean 2.33 / median 1.29,
+    4.6 % above the chi-square(3) 95 % point (chi-square(3): 3 / 2.37 / 5 %); of the graph's
+    tempered covariance 0.45 / 0.30 (5x too wide in variance)."""
     from slam.datasets.carmen import read_carmen, read_relations
     from slam.laser2d import LaserConfig, run_laser_slam
     log = read_carmen(shared_data("fr079", "fr079.clf.bz2"), max_scans=600)
