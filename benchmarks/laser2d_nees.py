@@ -4,7 +4,7 @@ The front end alone (no loop closing, defaults otherwise) on the whole log; for 
 relation the normalised error NEES = e^T Sigma^-1 e of the front end's relative pose, Sigma the
 covariance it claims (``slam.relations_nees``). Two claims of the same run, side by side: the
 honest one (cluster-robust sandwich, ``slam.frontend2d.sandwich_covariance``, and the EM odometry
-noise; it drives the loop search and the closure gates) and the graph's tempered one
+noise) and the graph's tempered one (which also drives the loop search)
 ((J^T J)^-1 of the alpha-tempered NLL, capped information, odometry noise / sqrt(alpha)).
 chi-square(3): mean 3, median 2.37, 5 % above 7.81. Split: short (< 30 s) and long (> 120 s)
 relations; "odometry steps" = relations spanning a keyframe step where the match was weaker

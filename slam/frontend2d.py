@@ -6,11 +6,14 @@ Gauss-Newton Hessian of that tempered negative log-likelihood, Sigma = (J^T J)^-
 corridor the beams constrain the pose across the corridor, not along it, J^T J is nearly
 singular along it, and Sigma says so (tests/test_laser2d.py, simulated corridor). The edge
 noise adds a floor (``slam.posegraph.edge_noise``). That tempered covariance weighs the graph's
-factors against each other (matches, odometry, closures share alpha); what the error of a match
-is, for the propagated uncertainty that drives the loop search and its gates, is
-``sandwich_covariance``: the cluster-robust sandwich of the untempered NLL, never below the
-model's covariance (measured against the Kümmerle relations: ``slam.relations_nees``,
-benchmarks/laser2d_nees.py; the tempered one is ~10x too wide in variance on Intel and FR079). Next to each match edge the graph holds the
+factors against each other (matches, odometry, closures share alpha) and, for now, also drives
+the propagated uncertainty of the loop search. What the error of a match is, is
+``sandwich_covariance`` (recorded for every scan, ``FrontEndChain``): the cluster-robust
+sandwich of the untempered NLL, never below the model's covariance. Measured against the
+Kümmerle relations (``slam.relations_nees``, benchmarks/laser2d_nees.py): on FR079 its NEES is
+chi-square(3)-like, on Intel 2-3x too wide (the floor), the tempered one 5-10x too wide on both;
+on fr-clinic it is too narrow where moving objects drag the match along a corridor (a bias no
+beam covariance sees), so the loop search keeps the tempered one (BENCHMARKS.md). Next to each match edge the graph holds the
 odometry increment with a noise learned from the log (``OdometryNoise``, EM): where the match
 is weak, the odometry carries the step. Every scan keeps its own beam angles,
 count and maximum range (ROBOTLASER1 logs change them from line to line): nothing here

@@ -273,8 +273,7 @@ class LaserSLAM:
         """(K-1, 3, 3) covariance of each keyframe step k-1 -> k: match edge and odometry factor in
         parallel (informations add). ``honest``: the sandwich covariances and the untempered EM
         odometry noise (what the step's error is: tests/test_frontend_nees.py, benchmarks/
-        laser2d_nees.py), else the graph's tempered ones (their common scale only weighs the
-        graph's factors against each other)."""
+        laser2d_nees.py), else the graph's tempered ones."""
         cov = np.array(self.chain_honest if honest else self.chain_cov).reshape(-1, 3, 3)
         info = self.odo_honest if honest else self.odo_info
         if info:
@@ -289,7 +288,10 @@ class LaserSLAM:
         chain = np.c_[np.arange(n - 1), np.arange(1, n)]
         edges = np.concatenate([chain, np.array([[lc.i, lc.j] for lc in acc], dtype=int).reshape(-1, 2)])
         fl = np.diag(np.asarray(self.cfg.loops.floor) ** 2)
-        chain_cov = self.chain_covariances(honest=True)
+        # the graph's (tempered) step covariances: the honest ones (benchmarks/laser2d_nees.py) are
+        # 5-10x narrower in variance and right on Intel / FR079, but on fr-clinic they hid the
+        # drift that moving objects in corridors cause (0 of 4 closures instead of 1 of 3)
+        chain_cov = self.chain_covariances(honest=False)
         covs = np.concatenate([chain_cov,
                                np.array([0.5 * (lc.covariance + lc.covariance.T) + fl for lc in acc]).reshape(-1, 3, 3)])
         return relative_bound(np.array(self.kf_pose), edges, covs, root)
