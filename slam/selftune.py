@@ -3,8 +3,8 @@
 API
 ---
 ``selftune(graph, initial, noise, factor_indices=None, *, method="lm", max_rounds=10,
-           tol=1e-4, em_max_iter=100, graduated=True, prior_nu=2.0, posterior_variance=True,
-           progress=False, **optimize_kwargs) -> SelfTuneResult``
+           tol=1e-3, em_max_iter=100, graduated=True, prior_nu=2.0, posterior_variance=True,
+           x_iterations=2, variance_samples=8, progress=False, **optimize_kwargs) -> SelfTuneResult``
     ``noise`` may also be a list of models (e.g. one for bearing factors, one for range factors),
     ``factor_indices`` then a list of index lists; each group is refitted on its own residuals
     and ``SelfTuneResult.noise`` is the list of refitted models.
@@ -45,7 +45,7 @@ import gtsam
 import numpy as np
 
 from factors.noise import SigmaPrior
-from slam.optimize import OptimizeResult, optimize
+from slam.optimize import OptimizeResult, has_custom_factors, optimize
 
 
 @dataclass
@@ -96,44 +96,100 @@ def residuals(graph: gtsam.NonlinearFactorGraph, indices: list[int], values: gts
     return np.array([np.atleast_1d(graph.at(i).unwhitenedError(values)) for i in indices])
 
 
-def _loglik(graph, groups, values, noises, rs) -> float:
-    """Joint log-likelihood up to a parameter-free constant: mixture terms exactly, the other
-    factors through -error (their noise does not change)."""
-    mix_err = sum(graph.at(i).error(values) for idx in groups for i in idx)
-    other = graph.error(values) - mix_err
-    lp = 0.0
+def _sparse(lin: gtsam.GaussianFactorGraph, values: gtsam.Values, rows: int | None = None):
+    """gtsam's sparse Jacobian of ``lin``: (A as scipy CSC with columns in sorted-key order, b,
+    sorted keys, their dimensions); ``rows`` when known (trailing zero rows are not listed)."""
+    from scipy import sparse
+
+    ij = lin.sparseJacobian_()
+    keys = sorted(lin.keys())                       # sparseJacobian_'s column order: sorted keys
+    zero = values.zeroVectors()
+    dims = [int(zero.at(k).size) for k in keys]
+    col = int(sum(dims))
+    if rows is None:
+        rows = int(ij[0].max()) if ij.shape[1] else 0
+    Ab = sparse.csc_matrix((ij[2], (ij[0].astype(int) - 1, ij[1].astype(int) - 1)), shape=(rows, col + 1))
+    return Ab[:, :col], np.asarray(Ab[:, col].todense()).ravel(), keys, dims
+
+
+class _Probe:
+    """The mixture factors of a graph cloned with Unit noise: one C++ linearisation at x gives
+    every residual r_i = h_i(x) - z_i (= -b of the Unit JacobianFactor) and every unwhitened
+    Jacobian J_i, in place of a Python call per factor."""
+
+    def __init__(self, graph: gtsam.NonlinearFactorGraph, groups: list[list[int]]):
+        self.graph = gtsam.NonlinearFactorGraph()
+        self.blocks: list[tuple[int, int, int]] = []        # (first row, n factors, dim) per group
+        units: dict[int, object] = {}
+        row = 0
+        for idx in groups:
+            d = int(graph.at(idx[0]).dim()) if idx else 1
+            self.blocks.append((row, len(idx), d))
+            for i in idx:
+                f = graph.at(i)
+                if int(f.dim()) != d:
+                    raise ValueError(f"factor_indices: factor {i} has dimension {f.dim()}, its group {d}")
+                self.graph.add(f.cloneWithNewNoiseModel(units.setdefault(d, gtsam.noiseModel.Unit.Create(d))))
+                row += d
+        self.rows = row
+
+    @classmethod
+    def of(cls, graph: gtsam.NonlinearFactorGraph, groups: list[list[int]]) -> "_Probe | None":
+        """The probe, or None when gtsam cannot clone a factor (CustomFactors)."""
+        try:
+            return cls(graph, groups)
+        except RuntimeError:
+            return None
+
+    def linearize(self, values: gtsam.Values):
+        """(residuals (n, dim) per group, (unwhitened Jacobian J as CSR, sorted keys of its
+        columns, their dimensions)) at ``values``."""
+        A, b, keys, dims = _sparse(self.graph.linearize(values), values, self.rows)
+        rs = [-b[r0:r0 + n * d].reshape(n, d) for r0, n, d in self.blocks]
+        return rs, (A.tocsr(), keys, dims)
+
+
+def _loglik(other: gtsam.NonlinearFactorGraph, values, noises, rs) -> float:
+    """Joint log-likelihood up to a parameter-free constant: mixture terms exactly (their
+    logpdf on the residuals), the other factors through -error (their noise does not change)."""
+    lp = -float(other.error(values))
     for nz, r in zip(noises, rs):
         lp += float(np.sum(nz.logpdf(r if nz.dim > 1 else r[:, 0])))
-    return lp - other
+    return lp
+
+
+def _others(graph: gtsam.NonlinearFactorGraph, groups: list[list[int]]) -> gtsam.NonlinearFactorGraph:
+    """The factors of ``graph`` outside the mixture groups."""
+    mixed = {i for idx in groups for i in idx}
+    g = gtsam.NonlinearFactorGraph()
+    for i in range(graph.size()):
+        if i not in mixed:
+            g.add(graph.at(i))
+    return g
 
 
 def _whitened_jacobian(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values):
     """gtsam's whitened sparse Jacobian A of ``graph`` at ``values`` (scipy CSC), with each key's
     column offset and dimension."""
-    from scipy import sparse
-
-    lin = graph.linearize(values)
-    ij = lin.sparseJacobian_()
-    keys = sorted(lin.keys())                       # sparseJacobian_'s column order: sorted keys
-    zero = values.zeroVectors()
-    dims = {k: int(zero.at(k).size) for k in keys}
-    offset, col = {}, 0
-    for k in keys:
-        offset[k] = col
-        col += dims[k]
-    rows = int(ij[0].max()) if ij.shape[1] else 0
-    A = sparse.csc_matrix((ij[2], (ij[0].astype(int) - 1, ij[1].astype(int) - 1)), shape=(rows, col + 1))[:, :col]
+    A, _, keys, d = _sparse(graph.linearize(values), values)
+    dims = dict(zip(keys, d))
+    offset = dict(zip(keys, np.concatenate([[0], np.cumsum(d)[:-1]]).astype(int).tolist()))
     return A, offset, dims
+
+
+def _factorize(H):
+    """Sparse LU of the symmetric information H; the minimum-degree ordering on H's own pattern
+    (MMD_AT_PLUS_A) keeps the fill of a pose chain seeing a few landmarks ~4x below COLAMD's."""
+    from scipy.sparse.linalg import splu
+    return splu(H, permc_spec="MMD_AT_PLUS_A")
 
 
 def log_det_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> float | None:
     """log det H, H = A^T A (the Gauss-Newton information at ``values``): the Laplace evidence
     log p(z) ~ -error(x*) - 0.5 log det H + sum of the factors' normalisers. None when singular."""
-    from scipy.sparse.linalg import splu
-
     A, _, _ = _whitened_jacobian(graph, values)
     try:
-        lu = splu((A.T @ A).tocsc())
+        lu = _factorize((A.T @ A).tocsc())
     except RuntimeError:
         return None
     d = np.abs(lu.U.diagonal())
@@ -141,41 +197,37 @@ def log_det_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values)
 
 
 def residual_variances(graph: gtsam.NonlinearFactorGraph, groups: list[list[int]], values: gtsam.Values,
-                       samples: int = 32, seed: int = 0) -> list[np.ndarray] | None:
+                       samples: int = 32, seed: int = 0, probe=None) -> list[np.ndarray] | None:
     """Var(h_i(x)) = J_i Sigma J_i^T for each factor of each group, (n, dim) per group: the part
     of E[r_i^2] that the estimate's own uncertainty adds. Sigma = H^-1, H = A^T A of the graph
     linearised at ``values`` (gtsam's whitened sparse Jacobian A); estimated from ``samples``
     draws dx = H^-1 A^T e, e ~ N(0, I) (so Cov dx = H^-1, pose-landmark cross-covariances kept,
-    no marginal formed), seeded; J_i is the unwhitened Jacobian. None when H is singular."""
-    from scipy.sparse.linalg import splu
-
+    no marginal formed), seeded; J_i is the unwhitened Jacobian (all of them from one
+    linearisation of the Unit-noise clones, ``_Probe``). None when H is singular or a factor
+    cannot be cloned (CustomFactors). ``probe``: a ``_Probe.linearize(values)[1]`` to reuse."""
+    if probe is None:
+        p = _Probe.of(graph, groups)
+        if p is None:
+            return None
+        probe = p.linearize(values)[1]
+    J, jkeys, jdims = probe
     A, offset, dims = _whitened_jacobian(graph, values)
     rows = A.shape[0]
-    H = (A.T @ A).tocsc()
     try:
-        lu = splu(H)
+        lu = _factorize((A.T @ A).tocsc())
     except RuntimeError:
         return None
     rng = np.random.default_rng(int(seed))
     dx = lu.solve(np.asarray(A.T @ rng.standard_normal((rows, int(samples)))))   # (col, samples)
     if not np.isfinite(dx).all():
         return None
-    units: dict[int, object] = {}
-    out = []
+    cols = np.concatenate([np.arange(offset[k], offset[k] + d) for k, d in zip(jkeys, jdims)])
+    v = np.mean(np.asarray(J @ dx[cols]) ** 2, axis=1)
+    out, r0 = [], 0
     for idx in groups:
-        res = []
-        for i in idx:
-            f = graph.at(i)
-            d = int(f.dim())
-            unit = units.setdefault(d, gtsam.noiseModel.Unit.Create(d))
-            try:
-                lf = f.cloneWithNewNoiseModel(unit).linearize(values)
-            except RuntimeError:  # CustomFactors cannot be cloned by gtsam: no correction
-                return None
-            J, _ = lf.jacobian()
-            cols = np.concatenate([np.arange(offset[k], offset[k] + dims[k]) for k in lf.keys()])
-            res.append(np.mean((J @ dx[cols]) ** 2, axis=1))
-        out.append(np.array(res))
+        d = int(graph.at(idx[0]).dim()) if idx else 1
+        out.append(v[r0:r0 + len(idx) * d].reshape(len(idx), d))
+        r0 += len(idx) * d
     return out
 
 
@@ -213,8 +265,9 @@ def refit(noise, r: np.ndarray, prior=None, max_iter: int = 100, variance=None, 
 
 
 def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
-             method: str = "lm", max_rounds: int = 10, tol: float = 1e-4, em_max_iter: int = 100,
+             method: str = "lm", max_rounds: int = 10, tol: float = 1e-3, em_max_iter: int = 100,
              graduated: bool = True, prior_nu: float = 2.0, posterior_variance: bool = True,
+             x_iterations: int | None = 2, variance_samples: int = 8,
              progress: bool = False, verbose: bool = False, **optimize_kwargs) -> SelfTuneResult:
     """Alternate optimisation and EM refits of ``noise`` (see module docstring).
 
@@ -225,11 +278,21 @@ def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
     at the sigma of the model given, not at the graduated start) against variance collapse; 0 = plain ML EM. ``posterior_variance``
     (default): the M-step takes E[r^2] = r^2 + J Sigma J^T (``residual_variances``), EM with
     the estimate as a latent variable (Laplace); without it an estimate that bends to fit the
-    readings (one bearing per pose, a free heading) drives sigma to 0."""
+    readings (one bearing per pose, a free heading) drives sigma to 0; ``variance_samples``
+    draws estimate it. ``x_iterations``: optimiser iterations per round (generalised EM: a
+    round's x-step need only raise the likelihood, not reach its optimum, so EM refits the noise
+    while the estimate moves instead of after each full solve); the best round is then solved to
+    convergence at its noise (the last entry of ``results`` / ``loglik_history``); None: every
+    round to convergence. ``tol``: stop when a round raises the joint log-likelihood by less
+    than ``tol`` per mixture factor."""
     if int(max_rounds) < 1:
         raise ValueError(f"max_rounds: must be >= 1, got {max_rounds}")
     if not math.isfinite(tol) or tol < 0:
         raise ValueError(f"tol: must be a finite number >= 0, got {tol}")
+    if x_iterations is not None and int(x_iterations) < 1:
+        raise ValueError(f"x_iterations: must be >= 1 or None, got {x_iterations}")
+    if int(variance_samples) < 1:
+        raise ValueError(f"variance_samples: must be >= 1, got {variance_samples}")
     multi = isinstance(noise, (list, tuple))
     noises0 = list(noise) if multi else [noise]
     if not noises0:
@@ -271,34 +334,59 @@ def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
         from tqdm import tqdm
         bar = tqdm(total=int(max_rounds), desc="selftune", file=sys.stderr, leave=False)
 
+    fixed_aux = None
+    if not (callable(graph) and not isinstance(graph, gtsam.NonlinearFactorGraph)):
+        fixed_aux = (_Probe.of(graph, groups), _others(graph, groups))   # re-noising keeps both
+
+    def aux_of(g, groups_):
+        """(probe of the mixture factors or None, graph of the other factors)."""
+        return fixed_aux if fixed_aux is not None else (_Probe.of(g, groups_), _others(g, groups_))
+
+
+    def measure(g, groups_, aux, values):
+        """Residuals per group at ``values`` and the probe's Jacobian (None without a probe)."""
+        if aux[0] is None:
+            return [residuals(g, idx, values) for idx in groups_], None
+        return aux[0].linearize(values)
+
     cur = noises0
     # the prior sits at the sigmas of the models given (the user's nominal noise), not at the
     # graduated start's width: nu pseudo-residuals of the wide spread would hold sigma up
     # (sigma^2 >= nu s_wide^2 / n, e.g. 0.06 rad instead of 0.02 on MR.CLAM's bearings)
     priors = [SigmaPrior(nz.sigma, prior_nu) if prior_nu > 0 else None for nz in cur]
     g, groups_ = build(cur)
+    aux = aux_of(g, groups_)
+    if "python_loop" not in optimize_kwargs:   # the factor types stay: look once, not per solve
+        optimize_kwargs["python_loop"] = has_custom_factors(g)
+    round_kwargs = dict(optimize_kwargs)
+    if x_iterations is not None:
+        round_kwargs["max_iterations"] = min(int(x_iterations), int(optimize_kwargs.get("max_iterations", 100)))
     if graduated:
-        cur = [wide_start(nz, residuals(g, idx, initial)) for nz, idx in zip(cur, groups_)]
+        rs0, _ = measure(g, groups_, aux, initial)
+        cur = [wide_start(nz, r) for nz, r in zip(cur, rs0)]
         g, groups_ = build(cur)
-    res = optimize(g, initial, method, **optimize_kwargs)
+        aux = aux_of(g, groups_)
+    res = optimize(g, initial, method, **round_kwargs)
     values = res.values
-    rs = [residuals(g, idx, values) for idx in groups_]
+    rs, jac = measure(g, groups_, aux, values)
     n = max(sum(len(idx) for idx in groups_), 1)
-    hist = [_loglik(g, groups_, values, cur, rs)]
+    hist = [_loglik(aux[1], values, cur, rs)]
     noise_hist = [cur if multi else cur[0]]
     results = [res]
-    best = (hist[0], values, cur)
+    best = (hist[0], values, cur, res.converged)
     converged = False
     rounds = 0
     for _ in range(int(max_rounds)):
         rounds += 1
-        var = residual_variances(g, groups_, values) if posterior_variance else None
+        var = (residual_variances(g, groups_, values, samples=variance_samples, probe=jac)
+               if posterior_variance and jac is not None else None)
         new = [refit(nz, r, pr, em_max_iter, None if var is None else v, two_starts=graduated)
                for nz, r, pr, v in zip(cur, rs, priors, var or [None] * len(cur))]
         g, groups_ = build(new)
-        res = optimize(g, values, method, **optimize_kwargs)
-        rs = [residuals(g, idx, res.values) for idx in groups_]
-        ll = _loglik(g, groups_, res.values, new, rs)
+        aux = aux_of(g, groups_)
+        res = optimize(g, values, method, **round_kwargs)
+        rs, jac = measure(g, groups_, aux, res.values)
+        ll = _loglik(aux[1], res.values, new, rs)
         hist.append(ll)
         noise_hist.append(new if multi else new[0])
         results.append(res)
@@ -309,11 +397,23 @@ def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
             print(f"  selftune round {rounds}: loglik {ll:.9g} noise {new!r}", file=sys.stderr)
         improved = ll - hist[-2]
         if ll > best[0]:
-            best = (ll, res.values, new)
+            best = (ll, res.values, new, res.converged)
         cur, values = new, res.values
         if improved < tol * n:
             converged = True
             break
+    if not best[3]:   # the best round's x-step was cut at x_iterations: solve it to convergence
+        g, groups_ = build(best[2])
+        aux = aux_of(g, groups_)
+        # the same stopping rule as the rounds: less than tol per mixture factor gained
+        polish = {**optimize_kwargs, "abs_tol": max(float(optimize_kwargs.get("abs_tol", 1e-5)), tol * n)}
+        res = optimize(g, best[1], method, **polish)
+        ll = _loglik(aux[1], res.values, best[2], measure(g, groups_, aux, res.values)[0])
+        hist.append(ll)
+        noise_hist.append(best[2] if multi else best[2][0])
+        results.append(res)
+        if ll >= best[0]:
+            best = (ll, res.values, best[2], res.converged)
     if bar is not None:
         bar.close()
     return SelfTuneResult(best[1], best[2] if multi else best[2][0], rounds, hist, noise_hist,
