@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -45,7 +46,8 @@ import gtsam
 import numpy as np
 
 from factors.noise import SigmaPrior
-from slam.optimize import OptimizeResult, has_custom_factors, optimize
+from slam.optimize import LAMBDA_INITIAL, LAMBDA_MAX, OptimizeResult, optimize
+
 
 
 @dataclass
@@ -96,20 +98,32 @@ def residuals(graph: gtsam.NonlinearFactorGraph, indices: list[int], values: gts
     return np.array([np.atleast_1d(graph.at(i).unwhitenedError(values)) for i in indices])
 
 
-def _sparse(lin: gtsam.GaussianFactorGraph, values: gtsam.Values, rows: int | None = None):
-    """gtsam's sparse Jacobian of ``lin``: (A as scipy CSC with columns in sorted-key order, b,
-    sorted keys, their dimensions); ``rows`` when known (trailing zero rows are not listed)."""
+def _sparse(lin: gtsam.GaussianFactorGraph, values: gtsam.Values, rows: int | None = None,
+            dims_cache: dict | None = None):
+    """gtsam's sparse Jacobian of ``lin``: (A as scipy CSR with columns in sorted-key order, b,
+    sorted keys, their dimensions); ``rows`` when known (trailing zero rows are not listed);
+    ``dims_cache``: a dict keeping the key dimensions between calls on one graph."""
     from scipy import sparse
 
     ij = lin.sparseJacobian_()
     keys = sorted(lin.keys())                       # sparseJacobian_'s column order: sorted keys
-    zero = values.zeroVectors()
-    dims = [int(zero.at(k).size) for k in keys]
+    sig = (len(keys), keys[0] if keys else None, keys[-1] if keys else None)
+    dims = dims_cache.get(sig) if dims_cache is not None else None
+    if dims is None:
+        zero = values.zeroVectors()
+        dims = [int(zero.at(k).size) for k in keys]
+        if dims_cache is not None:
+            dims_cache[sig] = dims
     col = int(sum(dims))
+    i = ij[0].astype(np.int64) - 1
+    j = ij[1].astype(np.int64) - 1
     if rows is None:
-        rows = int(ij[0].max()) if ij.shape[1] else 0
-    Ab = sparse.csc_matrix((ij[2], (ij[0].astype(int) - 1, ij[1].astype(int) - 1)), shape=(rows, col + 1))
-    return Ab[:, :col], np.asarray(Ab[:, col].todense()).ravel(), keys, dims
+        rows = int(i.max()) + 1 if i.size else 0
+    on_b = j == col
+    b = np.zeros(rows)
+    b[i[on_b]] = ij[2][on_b]
+    A = sparse.csr_matrix((ij[2][~on_b], (i[~on_b], j[~on_b])), shape=(rows, col))
+    return A, b, keys, dims
 
 
 class _Probe:
@@ -132,6 +146,7 @@ class _Probe:
                 self.graph.add(f.cloneWithNewNoiseModel(units.setdefault(d, gtsam.noiseModel.Unit.Create(d))))
                 row += d
         self.rows = row
+        self._dims: dict = {}
 
     @classmethod
     def of(cls, graph: gtsam.NonlinearFactorGraph, groups: list[list[int]]) -> "_Probe | None":
@@ -144,9 +159,9 @@ class _Probe:
     def linearize(self, values: gtsam.Values):
         """(residuals (n, dim) per group, (unwhitened Jacobian J as CSR, sorted keys of its
         columns, their dimensions)) at ``values``."""
-        A, b, keys, dims = _sparse(self.graph.linearize(values), values, self.rows)
+        A, b, keys, dims = _sparse(self.graph.linearize(values), values, self.rows, self._dims)
         rs = [-b[r0:r0 + n * d].reshape(n, d) for r0, n, d in self.blocks]
-        return rs, (A.tocsr(), keys, dims)
+        return rs, (A, keys, dims)
 
 
 def _loglik(other: gtsam.NonlinearFactorGraph, values, noises, rs) -> float:
@@ -172,16 +187,18 @@ def _whitened_jacobian(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values):
     """gtsam's whitened sparse Jacobian A of ``graph`` at ``values`` (scipy CSC), with each key's
     column offset and dimension."""
     A, _, keys, d = _sparse(graph.linearize(values), values)
+    A = A.tocsc()
     dims = dict(zip(keys, d))
     offset = dict(zip(keys, np.concatenate([[0], np.cumsum(d)[:-1]]).astype(int).tolist()))
     return A, offset, dims
 
 
 def _factorize(H):
-    """Sparse LU of the symmetric information H; the minimum-degree ordering on H's own pattern
-    (MMD_AT_PLUS_A) keeps the fill of a pose chain seeing a few landmarks ~4x below COLAMD's."""
+    """Sparse LU of the symmetric positive definite information H: the minimum-degree ordering
+    on H's own pattern (MMD_AT_PLUS_A: ~4x less fill than COLAMD for a pose chain seeing a few
+    landmarks), diagonal pivots (symmetric mode; H needs no pivoting)."""
     from scipy.sparse.linalg import splu
-    return splu(H, permc_spec="MMD_AT_PLUS_A")
+    return splu(H, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
 
 
 def log_det_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> float | None:
@@ -229,6 +246,153 @@ def residual_variances(graph: gtsam.NonlinearFactorGraph, groups: list[list[int]
         out.append(v[r0:r0 + len(idx) * d].reshape(len(idx), d))
         r0 += len(idx) * d
     return out
+
+
+@dataclass
+class _Point:
+    """The linearised graph at one estimate: mixture residuals per group and their unwhitened
+    Jacobian J, the other factors' whitened Jacobian A_o, right-hand side b_o and error."""
+    values: gtsam.Values
+    rs: list[np.ndarray]
+    J: object
+    A_o: object
+    b_o: np.ndarray
+    other_error: float
+
+
+class _System:
+    """The graph as one sparse least-squares system, assembled from two C++ linearisations (the
+    Unit-noise ``_Probe`` of the mixture factors and the other factors with their own noise).
+    With the mixtures' IRLS weights W (responsibilities / sigma^2, factors.mixture.log_mixture)
+    H = A_o^T A_o + J^T W J is both the Gauss-Newton matrix of an IRLS x-step (what one LM
+    iteration of gtsam on the mixture factors solves) and the information whose inverse gives
+    the posterior samples of ``variances``: one sparse factorisation, no Python call per factor."""
+
+    def __init__(self, probe: _Probe, others: gtsam.NonlinearFactorGraph, values: gtsam.Values):
+        self.probe, self.others = probe, others
+        keys = sorted(set(probe.graph.keyVector()) | set(others.keyVector()))
+        zero = values.zeroVectors()
+        self.keys = keys
+        self.dims = [int(zero.at(k).size) for k in keys]
+        off = np.concatenate([[0], np.cumsum(self.dims)]).astype(int)
+        self.offsets = off[:-1].tolist()
+        self.offset = dict(zip(keys, self.offsets))
+        self.ncol = int(off[-1])
+        self._cols: dict = {}
+        self._dims: dict = {}
+        self.lam = LAMBDA_INITIAL
+
+    def _global(self, M, keys, dims):
+        """M (columns: its own graph's sorted keys) with the system's columns."""
+        from scipy import sparse
+        sig = tuple(keys)
+        cols = self._cols.get(sig)
+        if cols is None:
+            cols = (np.concatenate([np.arange(self.offset[k], self.offset[k] + d) for k, d in zip(keys, dims)])
+                    if keys else np.zeros(0, dtype=int))
+            self._cols[sig] = cols
+        return sparse.csr_matrix((M.data, cols[M.indices], M.indptr), shape=(M.shape[0], self.ncol))
+
+    def at(self, values: gtsam.Values) -> _Point:
+        from scipy import sparse
+        rs, (J, jk, jd) = self.probe.linearize(values)
+        if self.others.size():
+            A_o, b_o, ok, od = _sparse(self.others.linearize(values), values, None, self._dims)
+            A_o = self._global(A_o, ok, od)
+        else:
+            A_o, b_o = sparse.csr_matrix((0, self.ncol)), np.zeros(0)
+        return _Point(values, rs, self._global(J, jk, jd), A_o, b_o, float(self.others.error(values)))
+
+    @staticmethod
+    def loglik(pt: _Point, noises) -> float:
+        """The joint log-likelihood of ``_loglik`` at the point."""
+        lp = -pt.other_error
+        for nz, r in zip(noises, pt.rs):
+            lp += float(np.sum(nz.logpdf(r if nz.dim > 1 else r[:, 0])))
+        return lp
+
+    @staticmethod
+    def _weights(pt: _Point, noises) -> np.ndarray:
+        """Per-row IRLS weight of the mixture rows: gamma-weighted 1 / (c_k sigma)^2."""
+        return np.concatenate([(nz.weights_irls(r if nz.dim > 1 else r[:, 0]).reshape(-1, 1)
+                                / nz.sigma[None, :] ** 2).ravel() for nz, r in zip(noises, pt.rs)])
+
+    def _information(self, pt: _Point, w: np.ndarray):
+        from scipy import sparse
+        return (pt.A_o.T @ pt.A_o + pt.J.T @ sparse.diags(w) @ pt.J).tocsc()
+
+    def retract(self, values: gtsam.Values, dx: np.ndarray) -> gtsam.Values:
+        vv = gtsam.VectorValues()
+        for k, o, d in zip(self.keys, self.offsets, self.dims):
+            vv.insert(k, dx[o:o + d])
+        return values.retract(vv)
+
+    def x_step(self, pt: _Point, noises, min_gain: float = 0.0) -> tuple[_Point, float, bool, "_Factor"]:
+        """One Levenberg-Marquardt step of the IRLS system at fixed noise: minimise
+        sum_o |A_o dx - b_o|^2 + sum_i w_i |J_i dx + r_i|^2 + lambda |dx|^2, lambda as gtsam's LM
+        keeps it (from 1e-5, x10 on a step that lowers the joint log-likelihood, /10 on one that
+        raises it, carried from step to step). Returns (the new point or pt, its
+        log-likelihood, whether it moved, the factorisation at pt). No step when the undamped
+        quadratic model predicts a gain below ``min_gain`` (converged)."""
+        from scipy import sparse
+        w = self._weights(pt, noises)
+        b_m = -np.concatenate([r.ravel() for r in pt.rs])
+        H = self._information(pt, w)
+        g = pt.A_o.T @ pt.b_o + pt.J.T @ (w * b_m)
+        base = self.loglik(pt, noises)
+        eye = sparse.identity(self.ncol, format="csc")
+        fac = _Factor(pt, w, None, 0.0)
+        while self.lam <= LAMBDA_MAX:
+            try:
+                lu = _factorize((H + self.lam * eye).tocsc())
+            except RuntimeError:
+                self.lam *= 10.0
+                continue
+            if fac.lu is None:
+                fac = _Factor(pt, w, lu, self.lam)
+            dx = lu.solve(g)
+            pred = float(g @ dx) - 0.5 * float(dx @ (H @ dx))
+            if not np.isfinite(dx).all():
+                self.lam *= 10.0
+                continue
+            if pred <= min_gain:
+                return pt, base, False, fac
+            cand = self.at(self.retract(pt.values, dx))
+            ll = self.loglik(cand, noises)
+            if ll > base:
+                self.lam = max(self.lam / 10.0, 1e-12)
+                return cand, ll, True, fac
+            self.lam *= 10.0
+        self.lam = LAMBDA_INITIAL
+        return pt, base, False, fac
+
+    def variances(self, fac: "_Factor", samples: int, seed: int = 0) -> list[np.ndarray] | None:
+        """``residual_variances`` from the factorisation of an x-step: Var(J_i dx),
+        dx = H^-1 A^T e, e ~ N(0, I), with J, A, H of the point that step started from."""
+        pt, w = fac.point, fac.w
+        lu = fac.lu
+        if lu is None or fac.lam > 1e-4:   # the posterior needs the undamped H
+            try:
+                lu = _factorize(self._information(pt, w))
+            except RuntimeError:
+                return None
+        rng = np.random.default_rng(int(seed))
+        rhs = pt.A_o.T @ rng.standard_normal((pt.A_o.shape[0], int(samples))) + \
+            pt.J.T @ (np.sqrt(w)[:, None] * rng.standard_normal((pt.J.shape[0], int(samples))))
+        dx = lu.solve(np.asarray(rhs))
+        if not np.isfinite(dx).all():
+            return None
+        v = np.mean(np.asarray(pt.J @ dx) ** 2, axis=1)
+        return [v[r0:r0 + n * d].reshape(n, d) for r0, n, d in self.probe.blocks]
+
+
+@dataclass
+class _Factor:
+    """The sparse LU of H at a point with the IRLS weights it was formed with (None: singular)."""
+    point: _Point
+    w: np.ndarray
+    lu: object
+    lam: float
 
 
 def spread(r: np.ndarray) -> np.ndarray:
@@ -329,11 +493,6 @@ def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
                 return base_graph, groups
             return _renoise(base_graph, groups, nzs), groups
 
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=int(max_rounds), desc="selftune", file=sys.stderr, leave=False)
-
     fixed_aux = None
     if not (callable(graph) and not isinstance(graph, gtsam.NonlinearFactorGraph)):
         fixed_aux = (_Probe.of(graph, groups), _others(graph, groups))   # re-noising keeps both
@@ -342,82 +501,153 @@ def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
         """(probe of the mixture factors or None, graph of the other factors)."""
         return fixed_aux if fixed_aux is not None else (_Probe.of(g, groups_), _others(g, groups_))
 
-
-    def measure(g, groups_, aux, values):
-        """Residuals per group at ``values`` and the probe's Jacobian (None without a probe)."""
-        if aux[0] is None:
-            return [residuals(g, idx, values) for idx in groups_], None
-        return aux[0].linearize(values)
-
-    cur = noises0
     # the prior sits at the sigmas of the models given (the user's nominal noise), not at the
     # graduated start's width: nu pseudo-residuals of the wide spread would hold sigma up
     # (sigma^2 >= nu s_wide^2 / n, e.g. 0.06 rad instead of 0.02 on MR.CLAM's bearings)
-    priors = [SigmaPrior(nz.sigma, prior_nu) if prior_nu > 0 else None for nz in cur]
-    g, groups_ = build(cur)
+    priors = [SigmaPrior(nz.sigma, prior_nu) if prior_nu > 0 else None for nz in noises0]
+    g, groups_ = build(noises0)
     aux = aux_of(g, groups_)
-    if "python_loop" not in optimize_kwargs:   # the factor types stay: look once, not per solve
-        optimize_kwargs["python_loop"] = has_custom_factors(g)
-    round_kwargs = dict(optimize_kwargs)
-    if x_iterations is not None:
-        round_kwargs["max_iterations"] = min(int(x_iterations), int(optimize_kwargs.get("max_iterations", 100)))
-    if graduated:
-        rs0, _ = measure(g, groups_, aux, initial)
-        cur = [wide_start(nz, r) for nz, r in zip(cur, rs0)]
-        g, groups_ = build(cur)
-        aux = aux_of(g, groups_)
-    res = optimize(g, initial, method, **round_kwargs)
-    values = res.values
-    rs, jac = measure(g, groups_, aux, values)
     n = max(sum(len(idx) for idx in groups_), 1)
-    hist = [_loglik(aux[1], values, cur, rs)]
-    noise_hist = [cur if multi else cur[0]]
-    results = [res]
-    best = (hist[0], values, cur, res.converged)
-    converged = False
-    rounds = 0
-    for _ in range(int(max_rounds)):
-        rounds += 1
-        var = (residual_variances(g, groups_, values, samples=variance_samples, probe=jac)
-               if posterior_variance and jac is not None else None)
-        new = [refit(nz, r, pr, em_max_iter, None if var is None else v, two_starts=graduated)
-               for nz, r, pr, v in zip(cur, rs, priors, var or [None] * len(cur))]
-        g, groups_ = build(new)
-        aux = aux_of(g, groups_)
-        res = optimize(g, values, method, **round_kwargs)
-        rs, jac = measure(g, groups_, aux, res.values)
-        ll = _loglik(aux[1], res.values, new, rs)
-        hist.append(ll)
-        noise_hist.append(new if multi else new[0])
-        results.append(res)
+    em = _EM(priors, em_max_iter, graduated, posterior_variance, int(variance_samples), tol * n,
+             int(max_rounds), progress, verbose)
+    if aux[0] is not None:
+        system = _System(aux[0], aux[1], initial)
+        out = em.run_irls(system, initial, noises0, x_iterations,
+                          int(optimize_kwargs.get("max_iterations", 100)))
+    else:
+        out = em.run_solves(build, aux_of, g, groups_, aux, initial, noises0, method, optimize_kwargs)
+    rounds, hist, noise_hist, results, values, best_noise, converged = out
+    unwrap = (lambda x: x) if multi else (lambda x: x[0])
+    return SelfTuneResult(values, unwrap(best_noise), rounds, hist, [unwrap(x) for x in noise_hist],
+                          results, converged)
+
+
+@dataclass
+class _EM:
+    """The round loop of ``selftune``: E-step + MAP M-step (``refit``), then an x-step, until a
+    round gains less than ``gain_tol``; two x-step engines (``run_irls``, ``run_solves``)."""
+    priors: list
+    em_max_iter: int
+    graduated: bool
+    posterior_variance: bool
+    samples: int
+    gain_tol: float
+    max_rounds: int
+    progress: bool
+    verbose: bool
+
+    def refit(self, noises, rs, var):
+        return [refit(nz, r, pr, self.em_max_iter, None if var is None else v, two_starts=self.graduated)
+                for nz, r, pr, v in zip(noises, rs, self.priors, var or [None] * len(noises))]
+
+    def _bar(self):
+        if not self.progress:
+            return None
+        from tqdm import tqdm
+        return tqdm(total=self.max_rounds, desc="selftune", file=sys.stderr, leave=False)
+
+    def _report(self, bar, rounds, ll, new):
         if bar is not None:
             bar.update(1)
             bar.set_postfix_str(f"loglik={ll:.6g}")
-        if verbose:
+        if self.verbose:
             print(f"  selftune round {rounds}: loglik {ll:.9g} noise {new!r}", file=sys.stderr)
-        improved = ll - hist[-2]
-        if ll > best[0]:
-            best = (ll, res.values, new, res.converged)
-        cur, values = new, res.values
-        if improved < tol * n:
-            converged = True
-            break
-    if not best[3]:   # the best round's x-step was cut at x_iterations: solve it to convergence
-        g, groups_ = build(best[2])
-        aux = aux_of(g, groups_)
-        # the same stopping rule as the rounds: less than tol per mixture factor gained
-        polish = {**optimize_kwargs, "abs_tol": max(float(optimize_kwargs.get("abs_tol", 1e-5)), tol * n)}
-        res = optimize(g, best[1], method, **polish)
-        ll = _loglik(aux[1], res.values, best[2], measure(g, groups_, aux, res.values)[0])
+
+    def run_irls(self, system: "_System", initial, noises, x_iterations, polish_steps):
+        """Graphs of gtsam's own factors: each x-step is ``x_iterations`` vectorised IRLS steps
+        (``_System.x_step``: the weights from the refitted mixtures, one sparse solve each; a
+        generalised EM, the step need only raise the likelihood); the best round's estimate is
+        then iterated to convergence at its noise (last entry of the histories)."""
+        k_round = polish_steps if x_iterations is None else int(x_iterations)
+
+        def advance(pt, nzs, steps):
+            """``steps`` x-steps at noise nzs (fewer once one gains < gain_tol): (point,
+            log-likelihood, OptimizeResult with error = -log-likelihood, last factorisation)."""
+            t0 = time.perf_counter()
+            ll0 = ll = system.loglik(pt, nzs)
+            it, done, fac = 0, False, None
+            for _ in range(int(steps)):
+                pt, new, ok, fac = system.x_step(pt, nzs, self.gain_tol)
+                it += 1
+                done = (not ok) or new - ll < self.gain_tol
+                ll = new
+                if done:
+                    break
+            return pt, ll, OptimizeResult(pt.values, it, -ll0, -ll, time.perf_counter() - t0, done,
+                                          "irls", "scipy"), fac
+
+        pt = system.at(initial)
+        cur = [wide_start(nz, r) for nz, r in zip(noises, pt.rs)] if self.graduated else list(noises)
+        pt, ll, res, fac = advance(pt, cur, k_round)
+        hist, noise_hist, results = [ll], [cur], [res]
+        best = (ll, pt, cur)
+        bar, rounds, converged = self._bar(), 0, False
+        for _ in range(self.max_rounds):
+            rounds += 1
+            # H of the last x-step (the same noise, one step behind in x: the same fixed point)
+            var = system.variances(fac, self.samples) if self.posterior_variance else None
+            new = self.refit(cur, pt.rs, var)
+            pt, ll, res, fac = advance(pt, new, k_round)
+            hist.append(ll)
+            noise_hist.append(new)
+            results.append(res)
+            self._report(bar, rounds, ll, new)
+            if ll > best[0]:
+                best = (ll, pt, new)
+            improved, cur = ll - hist[-2], new
+            if improved < self.gain_tol:
+                converged = True
+                break
+        if bar is not None:
+            bar.close()
+        pt, ll, res, _ = advance(best[1], best[2], polish_steps)
         hist.append(ll)
-        noise_hist.append(best[2] if multi else best[2][0])
+        noise_hist.append(best[2])
         results.append(res)
         if ll >= best[0]:
-            best = (ll, res.values, best[2], res.converged)
-    if bar is not None:
-        bar.close()
-    return SelfTuneResult(best[1], best[2] if multi else best[2][0], rounds, hist, noise_hist,
-                          results, converged)
+            best = (ll, pt, best[2])
+        return rounds, hist, noise_hist, results, best[1].values, best[2], converged
+
+    def run_solves(self, build, aux_of, g, groups_, aux, initial, noises, method, optimize_kwargs):
+        """Graphs gtsam cannot re-noise (CustomFactors, through ``build``): each x-step is a
+        full slam.optimize solve of the rebuilt graph from the current estimate."""
+
+        def measure(g, groups_, values):
+            return [residuals(g, idx, values) for idx in groups_]
+
+        cur = list(noises)
+        if self.graduated:
+            cur = [wide_start(nz, r) for nz, r in zip(cur, measure(g, groups_, initial))]
+            g, groups_ = build(cur)
+            aux = aux_of(g, groups_)
+        res = optimize(g, initial, method, **optimize_kwargs)
+        values = res.values
+        rs = measure(g, groups_, values)
+        hist, noise_hist, results = [_loglik(aux[1], values, cur, rs)], [cur], [res]
+        best = (hist[0], values, cur)
+        bar, rounds, converged = self._bar(), 0, False
+        for _ in range(self.max_rounds):
+            rounds += 1
+            var = residual_variances(g, groups_, values, samples=self.samples) if self.posterior_variance else None
+            new = self.refit(cur, rs, var)
+            g, groups_ = build(new)
+            aux = aux_of(g, groups_)
+            res = optimize(g, values, method, **optimize_kwargs)
+            rs = measure(g, groups_, res.values)
+            ll = _loglik(aux[1], res.values, new, rs)
+            hist.append(ll)
+            noise_hist.append(new)
+            results.append(res)
+            self._report(bar, rounds, ll, new)
+            if ll > best[0]:
+                best = (ll, res.values, new)
+            improved, cur, values = ll - hist[-2], new, res.values
+            if improved < self.gain_tol:
+                converged = True
+                break
+        if bar is not None:
+            bar.close()
+        return rounds, hist, noise_hist, results, best[1], best[2], converged
 
 
 # ------------------------------------------------------------------------------------------
