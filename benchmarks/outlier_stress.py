@@ -23,7 +23,10 @@ clean readings at the Vicon ground truth, computed here), an advantage ours does
 odometry noise is the one of the landmark pipeline (slam.landmarks) for every method.
 Reports SE(2)-aligned ATE, landmark RMSE (same alignment), time; ratios to gtsam Cauchy.
 
-    python benchmarks/outlier_stress.py [--seeds 3] [--rates 0,0.1,0.3,0.5] [--json]
+    python benchmarks/outlier_stress.py [--seeds 3] [--rates 0,0.1,0.3,0.5] [--json] [--plot PNG]
+
+``--plot``: ATE against the outlier rate per method and the mean time per method (PNG, e.g.
+benchmarks/figures/outlier_stress.png).
 """
 from __future__ import annotations
 
@@ -188,15 +191,47 @@ def run_method(pb: Problem, name: str, z: np.ndarray, init: gtsam.Values) -> tup
     return values, info
 
 
+def plot(res: dict, rates: list[float], path: str, load: float) -> None:
+    """ATE (mean over seeds, log scale) against the outlier rate, and mean time per method."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [3, 2]})
+    for m, d in res.items():
+        ates = [np.mean([x["ate"] for x in d[r]]) for r in rates]
+        a.plot([100 * r for r in rates], ates, "o-", lw=2.5 if m == "ours" else 1.2, label=m)
+    a.set_yscale("log")
+    a.set_xlabel("range outliers [%]")
+    a.set_ylabel("SE(2)-aligned ATE [m]")
+    a.set_title("MR.CLAM 7 robot 1, dead-reckoning start")
+    a.grid(True, which="both", alpha=0.3)
+    a.legend(fontsize=8)
+    names = list(res)
+    tt = [np.mean([x["seconds"] for r in rates for x in res[m][r]]) for m in names]
+    b.barh(names, tt, color=["C3" if m == "ours" else "C0" for m in names])
+    b.set_xscale("log")
+    b.set_xlabel(f"time per solve [s] (mean; load {load:.1f})")
+    b.invert_yaxis()
+    b.grid(True, axis="x", which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--rates", default="0,0.1,0.3,0.5")
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--plot", metavar="PNG", help="write ATE vs outlier rate and times to this PNG")
     a = ap.parse_args(argv)
+    if a.plot and not Path(a.plot).resolve().parent.is_dir():
+        print(f"error: --plot: directory of {a.plot} does not exist", file=sys.stderr)
+        return 2
     rates = [float(r) for r in a.rates.split(",")]
     methods = a.methods.split(",")
+    load0 = os.getloadavg()[0]
     pb = Problem()
     dr_ate, dr_le = pb.errors(pb.initial(pb.z))
     print(f"MR.CLAM 7 robot 1: {len(pb.dr)} keyframes, {pb.z.size} range-bearing readings, "
@@ -212,10 +247,13 @@ def main(argv=None) -> int:
             _, info = run_method(pb, m, z, init)
             res[m][r].append(info)
     load = os.getloadavg()[0]
+    if a.plot:
+        plot(res, rates, a.plot, load)
     if a.json:
         print(json.dumps({m: {f"{r:g}": v for r, v in d.items()} for m, d in res.items()}, default=float))
         return 0
-    print(f"seeds 0..{a.seeds - 1}, mean over seeds; ratio = ours or loss / gtsam cauchy; load {load:.1f}")
+    print(f"seeds 0..{a.seeds - 1}, mean over seeds; ratio = ours or loss / gtsam cauchy; "
+          f"1-min load average {load0:.1f} at the start, {load:.1f} at the end")
     head = "| method | " + " | ".join(f"ATE {r:.0%}" for r in rates) + " | " + \
         " | ".join(f"landmarks {r:.0%}" for r in rates) + " | time s (mean) |"
     print(head)

@@ -4,7 +4,8 @@ API
 ---
 ``selftune(graph, initial, noise, factor_indices=None, *, method="lm", max_rounds=10,
            tol=1e-3, em_max_iter=100, graduated=True, prior_nu=2.0, posterior_variance=True,
-           x_iterations=2, variance_samples=8, progress=False, **optimize_kwargs) -> SelfTuneResult``
+           x_steps="irls", x_iterations=2, variance_samples=8, progress=False,
+           **optimize_kwargs) -> SelfTuneResult``
     ``noise`` may also be a list of models (e.g. one for bearing factors, one for range factors),
     ``factor_indices`` then a list of index lists; each group is refitted on its own residuals
     and ``SelfTuneResult.noise`` is the list of refitted models.
@@ -24,13 +25,22 @@ The loop (the libRSF idea of Pfeifer et al. 2021 for GTSAM), from the start a GT
        (``wide_start``: 1.4826 x their median absolute value, half inliers), so dead reckoning
        lies inside the inlier basin; EM narrows it as the estimate improves (GNC's continuation,
        Yang et al. 2020, with the schedule given by the data instead of a fixed factor);
-    1. solve the graph with the current mixture (slam.optimize);
+    1. an x-step with the current mixture: ``x_steps="irls"`` (default) takes ``x_iterations``
+       Levenberg-Marquardt steps of the IRLS system, i.e. what gtsam's LM does on the mixture
+       factors, vectorised: one C++ linearisation of the mixture factors cloned with Unit noise
+       (every residual and Jacobian, ``_Probe``) and one of the others, the IRLS weights from
+       the mixtures, one sparse LU per step (``_System``) and no Python call per factor;
+       a generalised EM (an x-step need only raise the likelihood), whose best round is iterated
+       to convergence at the end. ``"solve"`` (and graphs gtsam cannot re-noise: CustomFactors)
+       solves the rebuilt graph with slam.optimize(``method``) each round;
     2. E-step + M-step on the measurement residuals r_i = h_i(x) - z_i: ``noise.fit`` runs EM
        whose responsibilities come from factors.mixture.log_mixture — the same numbers the
        factors use as IRLS weights; MAP-EM guards against variance collapse: E[r_i^2] =
        r_i^2 + J_i Sigma J_i^T (``residual_variances``, the estimate's own uncertainty) and a
-       weak conjugate prior on each sigma (factors.noise.SigmaPrior);
-    3. re-solve with the refitted mixture from the current estimate;
+       weak conjugate prior on each sigma (factors.noise.SigmaPrior); with IRLS x-steps Sigma is
+       the inverse of the last x-step's H (the same noise, one step behind in x, so the same
+       fixed point; 8 samples: the M-step only sums them);
+    3. the next x-step with the refitted mixture from the current estimate;
     stop when the joint log-likelihood  sum_i log p(r_i) - (other factors' error)  improves by
     less than ``tol`` per measurement, or after ``max_rounds``; the best round is returned.
 """
@@ -431,7 +441,7 @@ def refit(noise, r: np.ndarray, prior=None, max_iter: int = 100, variance=None, 
 def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
              method: str = "lm", max_rounds: int = 10, tol: float = 1e-3, em_max_iter: int = 100,
              graduated: bool = True, prior_nu: float = 2.0, posterior_variance: bool = True,
-             x_iterations: int | None = 2, variance_samples: int = 8,
+             x_steps: str = "irls", x_iterations: int | None = 2, variance_samples: int = 8,
              progress: bool = False, verbose: bool = False, **optimize_kwargs) -> SelfTuneResult:
     """Alternate optimisation and EM refits of ``noise`` (see module docstring).
 
@@ -443,16 +453,23 @@ def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
     (default): the M-step takes E[r^2] = r^2 + J Sigma J^T (``residual_variances``), EM with
     the estimate as a latent variable (Laplace); without it an estimate that bends to fit the
     readings (one bearing per pose, a free heading) drives sigma to 0; ``variance_samples``
-    draws estimate it. ``x_iterations``: optimiser iterations per round (generalised EM: a
+    draws estimate it. ``x_steps``: "irls" (vectorised LM steps of the IRLS system, module
+    docstring; ``method`` and the optimiser arguments other than ``max_iterations`` are then
+    unused) or "solve" (slam.optimize(method, **optimize_kwargs) per round; also taken when a
+    mixture factor cannot be cloned). ``x_iterations``: IRLS steps per round (generalised EM: a
     round's x-step need only raise the likelihood, not reach its optimum, so EM refits the noise
-    while the estimate moves instead of after each full solve); the best round is then solved to
-    convergence at its noise (the last entry of ``results`` / ``loglik_history``); None: every
-    round to convergence. ``tol``: stop when a round raises the joint log-likelihood by less
-    than ``tol`` per mixture factor."""
+    while the estimate moves instead of after each full solve); the best round is then iterated
+    to convergence at its noise (at most ``max_iterations`` steps; the last entry of
+    ``results`` / ``loglik_history`` / ``noise_history``); None: every round to convergence.
+    ``tol``: stop when a round raises the joint log-likelihood by less than ``tol`` per mixture
+    factor. A ``build`` callable is called once on the IRLS path: its factors' measurement
+    functions must not depend on the noise."""
     if int(max_rounds) < 1:
         raise ValueError(f"max_rounds: must be >= 1, got {max_rounds}")
     if not math.isfinite(tol) or tol < 0:
         raise ValueError(f"tol: must be a finite number >= 0, got {tol}")
+    if x_steps not in ("irls", "solve"):
+        raise ValueError(f"x_steps: expected 'irls' or 'solve', got {x_steps!r}")
     if x_iterations is not None and int(x_iterations) < 1:
         raise ValueError(f"x_iterations: must be >= 1 or None, got {x_iterations}")
     if int(variance_samples) < 1:
@@ -510,7 +527,7 @@ def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
     n = max(sum(len(idx) for idx in groups_), 1)
     em = _EM(priors, em_max_iter, graduated, posterior_variance, int(variance_samples), tol * n,
              int(max_rounds), progress, verbose)
-    if aux[0] is not None:
+    if x_steps == "irls" and aux[0] is not None:
         system = _System(aux[0], aux[1], initial)
         out = em.run_irls(system, initial, noises0, x_iterations,
                           int(optimize_kwargs.get("max_iterations", 100)))

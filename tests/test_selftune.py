@@ -211,3 +211,82 @@ def test_log_det_information_matches_dense_gauss_newton_hessian():
     A, _ = g.linearize(v).jacobian()
     sign, ref = np.linalg.slogdet(A.T @ A)
     assert sign > 0 and abs(log_det_information(g, v) - ref) < 1e-8 * max(1.0, abs(ref))
+
+
+# ------------------------------------------------------------------------------ IRLS x-steps
+def _split(seed=6):
+    """_drifting with one GaussianUniform per reading component, each started 3x wide."""
+    g0, v, reads, poses, (sb, sr) = _drifting(seed=seed)
+    nb = noise.GaussianUniform(3 * sb, 0.7, 1 / (2 * math.pi))
+    nr = noise.GaussianUniform(3 * sr, 0.7, 1 / 12.0)
+    g = gtsam.NonlinearFactorGraph(g0)
+    ib, ir = [], []
+    for i, j, z in reads:
+        ib.append(g.size())
+        g.add(lm.bearing_factor_2d(X(i), L(j), z[1], nb))
+        ir.append(g.size())
+        g.add(lm.range_factor_2d(X(i), L(j), z[0], nr))
+    return g, v, [nb, nr], [ib, ir], poses
+
+
+def test_irls_system_is_gtsams_linearisation_of_the_mixture_graph():
+    """_System's H and undamped step equal gtsam's own linearisation of the mixture factors
+    (Robust(Custom) noise: sqrt(weight) whitening) at a point away from the optimum."""
+    from slam.selftune import _others, _Probe, _System, _whitened_jacobian
+    g, v, noises, groups, _ = _split()
+    system = _System(_Probe(g, groups), _others(g, groups), v)
+    pt = system.at(v)
+    w = system._weights(pt, noises)
+    H = system._information(pt, w)
+    A, _, _ = _whitened_jacobian(g, v)
+    np.testing.assert_allclose(H.toarray(), (A.T @ A).toarray(), rtol=1e-9, atol=1e-9 * abs(H).max())
+    b_m = -np.concatenate([r.ravel() for r in pt.rs])
+    dx = np.linalg.solve(H.toarray(), pt.A_o.T @ pt.b_o + pt.J.T @ (w * b_m))
+    delta = g.linearize(v).optimize()
+    ref = np.concatenate([delta.at(k) for k in system.keys])
+    np.testing.assert_allclose(dx, ref, atol=1e-8 * np.abs(ref).max())
+    # the joint log-likelihood is the graph's -error up to a constant (the mixtures' log p(0))
+    n0 = sum(len(idx) * nz._lp0 for nz, idx in zip(noises, groups))
+    assert system.loglik(pt, noises) == pytest.approx(n0 - g.error(v), rel=1e-9)
+
+
+def test_irls_x_steps_reach_the_estimate_of_full_lm_solves():
+    """The vectorised IRLS rounds and x_steps="solve" (a full slam.optimize LM solve per round,
+    what graphs of CustomFactors take) find the same noise and estimate from the same start."""
+    import slam.selftune as st_mod
+    g, v, noises, groups, poses = _split()
+    fast = selftune(g, v, noises, groups)
+    assert fast.results[-1].backend == "scipy"
+    slow = selftune(g, v, noises, groups, x_steps="solve")
+    assert slow.results[-1].backend == "gtsam"
+    for a, b in zip(fast.noise, slow.noise):
+        assert a.sigma[0] == pytest.approx(b.sigma[0], rel=0.05)
+        assert a.w_inlier == pytest.approx(b.w_inlier, abs=0.02)
+    a_fast, a_slow = _ate(fast.values, poses), _ate(slow.values, poses)
+    assert a_fast < 0.15 and abs(a_fast - a_slow) < 0.01, (a_fast, a_slow)
+    # the returned estimate is a minimum of the user's graph at the returned noise: LM from it
+    # (gtsam's own, on the mixture factors' true -log p) finds nothing to gain
+    final = st_mod._renoise(g, groups, list(fast.noise))
+    polished = optimize(final, fast.values, "lm")
+    assert polished.initial_error - polished.final_error < 1e-3 * len(groups[0] + groups[1])
+
+
+def test_irls_variances_match_joint_marginals():
+    """_System.variances (from an x-step's factorisation) = J_i Sigma J_i^T of gtsam's Marginals."""
+    from slam.selftune import _others, _Probe, _System
+    g, v, readings, (sb, sr, so) = _chain()
+    nz = noise.GaussianUniform([sb, sr], 1.0, 0.0)
+    idx = []
+    for i, j, z in readings:
+        idx.append(g.size())
+        g.add(lm.bearing_range_factor_2d(X(i), L(j), z[1], z[0], nz.model()))
+    est = optimize(g, v, "lm").values
+    system = _System(_Probe(g, [idx]), _others(g, [idx]), est)
+    _, _, _, fac = system.x_step(system.at(est), [nz])
+    var = system.variances(fac, samples=4000, seed=3)[0]
+    marg = gtsam.Marginals(g, est)
+    for k in (0, 7, 19, 29):
+        f = g.at(idx[k]).cloneWithNewNoiseModel(gtsam.noiseModel.Unit.Create(2)).linearize(est)
+        A, _ = f.jacobian()
+        S = marg.jointMarginalCovariance(gtsam.KeyVector(list(f.keys()))).fullMatrix()
+        np.testing.assert_allclose(var[k], np.diag(A @ S @ A.T), rtol=0.12)
