@@ -153,7 +153,9 @@ class _Probe:
                 f = graph.at(i)
                 if int(f.dim()) != d:
                     raise ValueError(f"factor_indices: factor {i} has dimension {f.dim()}, its group {d}")
-                self.graph.add(f.cloneWithNewNoiseModel(units.setdefault(d, gtsam.noiseModel.Unit.Create(d))))
+                if d not in units:
+                    units[d] = gtsam.noiseModel.Unit.Create(d)
+                self.graph.add(f.cloneWithNewNoiseModel(units[d]))
                 row += d
         self.rows = row
         self._dims: dict = {}
