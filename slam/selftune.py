@@ -4,7 +4,7 @@ API
 ---
 ``selftune(graph, initial, noise, factor_indices=None, *, method="lm", max_rounds=10,
            tol=1e-3, em_max_iter=100, graduated=True, prior_nu=2.0, posterior_variance=True,
-           x_steps="irls", x_iterations=2, variance_samples=8, progress=False,
+           x_steps="irls", x_iterations=1, variance_samples=8, progress=False,
            **optimize_kwargs) -> SelfTuneResult``
     ``noise`` may also be a list of models (e.g. one for bearing factors, one for range factors),
     ``factor_indices`` then a list of index lists; each group is refitted on its own residuals
@@ -30,8 +30,10 @@ The loop (the libRSF idea of Pfeifer et al. 2021 for GTSAM), from the start a GT
        factors, vectorised: one C++ linearisation of the mixture factors cloned with Unit noise
        (every residual and Jacobian, ``_Probe``) and one of the others, the IRLS weights from
        the mixtures, one sparse LU per step (``_System``) and no Python call per factor;
-       a generalised EM (an x-step need only raise the likelihood), whose best round is iterated
-       to convergence at the end. ``"solve"`` (and graphs gtsam cannot re-noise: CustomFactors)
+       a generalised EM (an x-step need only raise the likelihood): the start's x-step runs to
+       convergence (gtsam's relative tolerance), so EM narrows the mixtures from the optimum of
+       the wide problem; each later round takes ``x_iterations`` steps, and the best round is
+       iterated to convergence at the end. ``"solve"`` (and graphs gtsam cannot re-noise: CustomFactors)
        solves the rebuilt graph with slam.optimize(``method``) each round;
     2. E-step + M-step on the measurement residuals r_i = h_i(x) - z_i: ``noise.fit`` runs EM
        whose responsibilities come from factors.mixture.log_mixture — the same numbers the
@@ -136,6 +138,16 @@ def _sparse(lin: gtsam.GaussianFactorGraph, values: gtsam.Values, rows: int | No
     return A, b, keys, dims
 
 
+def _rhs(lin: gtsam.GaussianFactorGraph, rows: int, cols: int) -> np.ndarray:
+    """b of a linearised graph of ``cols`` variable columns (the column after them in gtsam's
+    sparse Jacobian)."""
+    ij = lin.sparseJacobian_()
+    last = ij[1].astype(np.int64) == cols + 1
+    b = np.zeros(rows)
+    b[ij[0][last].astype(np.int64) - 1] = ij[2][last]
+    return b
+
+
 class _Probe:
     """The mixture factors of a graph cloned with Unit noise: one C++ linearisation at x gives
     every residual r_i = h_i(x) - z_i (= -b of the Unit JacobianFactor) and every unwhitened
@@ -172,8 +184,10 @@ class _Probe:
         """(residuals (n, dim) per group, (unwhitened Jacobian J as CSR, sorted keys of its
         columns, their dimensions)) at ``values``."""
         A, b, keys, dims = _sparse(self.graph.linearize(values), values, self.rows, self._dims)
-        rs = [-b[r0:r0 + n * d].reshape(n, d) for r0, n, d in self.blocks]
-        return rs, (A, keys, dims)
+        return self._split(b), (A, keys, dims)
+
+    def _split(self, b: np.ndarray) -> list[np.ndarray]:
+        return [-b[r0:r0 + n * d].reshape(n, d) for r0, n, d in self.blocks]
 
 
 def _loglik(other: gtsam.NonlinearFactorGraph, values, noises, rs) -> float:
@@ -272,6 +286,11 @@ class _Point:
     other_error: float
 
 
+HALVINGS = (1.0, 0.5)
+LAMBDA_TRIALS = 5      # damping increases per x-step before it counts as converged
+LAMBDA_FLOOR = 1e-9
+
+
 class _System:
     """The graph as one sparse least-squares system, assembled from two C++ linearisations (the
     Unit-noise ``_Probe`` of the mixture factors and the other factors with their own noise).
@@ -293,6 +312,8 @@ class _System:
         self._cols: dict = {}
         self._dims: dict = {}
         self.lam = LAMBDA_INITIAL
+        pkeys = set(probe.graph.keyVector())
+        self.probe_cols = int(sum(d for k, d in zip(keys, self.dims) if k in pkeys))
 
     def _global(self, M, keys, dims):
         """M (columns: its own graph's sorted keys) with the system's columns."""
@@ -305,15 +326,30 @@ class _System:
             self._cols[sig] = cols
         return sparse.csr_matrix((M.data, cols[M.indices], M.indptr), shape=(M.shape[0], self.ncol))
 
-    def at(self, values: gtsam.Values) -> _Point:
+    def residuals_at(self, values: gtsam.Values) -> tuple[list[np.ndarray], float, gtsam.GaussianFactorGraph]:
+        """What a trial step needs: the mixture residuals and the other factors' error (and the
+        probe's linearisation, kept for ``at``)."""
+        lin = self.probe.graph.linearize(values)
+        return (self.probe._split(_rhs(lin, self.probe.rows, self.probe_cols)), float(self.others.error(values)),
+                lin)
+
+    def at(self, values: gtsam.Values, lin: gtsam.GaussianFactorGraph | None = None) -> _Point:
         from scipy import sparse
-        rs, (J, jk, jd) = self.probe.linearize(values)
+        if lin is None:
+            rs, (J, jk, jd) = self.probe.linearize(values)
+        else:
+            J, b, jk, jd = _sparse(lin, values, self.probe.rows, self.probe._dims)
+            rs = self.probe._split(b)
         if self.others.size():
             A_o, b_o, ok, od = _sparse(self.others.linearize(values), values, None, self._dims)
             A_o = self._global(A_o, ok, od)
         else:
             A_o, b_o = sparse.csr_matrix((0, self.ncol)), np.zeros(0)
         return _Point(values, rs, self._global(J, jk, jd), A_o, b_o, float(self.others.error(values)))
+
+    def probe_blocks_rs(self, noises) -> list[range]:
+        """One placeholder per mixture factor of each group (their counts)."""
+        return [range(n) for _, n, _ in self.probe.blocks]
 
     @staticmethod
     def loglik(pt: _Point, noises) -> float:
@@ -352,16 +388,17 @@ class _System:
         H = self._information(pt, w)
         g = pt.A_o.T @ pt.b_o + pt.J.T @ (w * b_m)
         base = self.loglik(pt, noises)
+        q_base = -0.5 * float(w @ b_m ** 2) - pt.other_error   # the E-step's Q at pt
         eye = sparse.identity(self.ncol, format="csc")
         fac = _Factor(pt, w, None, 0.0)
-        while self.lam <= LAMBDA_MAX:
+        for _ in range(LAMBDA_TRIALS):
             try:
                 lu = _factorize((H + self.lam * eye).tocsc())
             except RuntimeError:
                 self.lam *= 10.0
                 continue
             if fac.lu is None:
-                fac = _Factor(pt, w, lu, self.lam)
+                fac = _Factor(pt, w, lu, self.lam, float(H.diagonal().min()))
             dx = lu.solve(g)
             pred = float(g @ dx) - 0.5 * float(dx @ (H @ dx))
             if not np.isfinite(dx).all():
@@ -369,13 +406,16 @@ class _System:
                 continue
             if pred <= min_gain:
                 return pt, base, False, fac
-            cand = self.at(self.retract(pt.values, dx))
-            ll = self.loglik(cand, noises)
-            if ll > base:
-                self.lam = max(self.lam / 10.0, 1e-12)
-                return cand, ll, True, fac
-            self.lam *= 10.0
-        self.lam = LAMBDA_INITIAL
+            for scale in HALVINGS:   # the step, then half of it: a second trial without a new LU
+                x_new = self.retract(pt.values, scale * dx)
+                rs, other, lin = self.residuals_at(x_new)
+                q = -0.5 * float(w @ np.concatenate([r.ravel() for r in rs]) ** 2) - other
+                if q > q_base:       # EM: Q rises => the log-likelihood rises (Jensen)
+                    ll = self.loglik(_Point(x_new, rs, None, None, None, other), noises)
+                    if scale == 1.0 and q - q_base > 0.5 * pred:   # the model held: trust it more
+                        self.lam = max(self.lam / 10.0, LAMBDA_FLOOR)
+                    return self.at(x_new, lin), ll, True, fac
+            self.lam = min(self.lam * 10.0, LAMBDA_MAX)
         return pt, base, False, fac
 
     def variances(self, fac: "_Factor", samples: int, seed: int = 0) -> list[np.ndarray] | None:
@@ -383,7 +423,9 @@ class _System:
         dx = H^-1 A^T e, e ~ N(0, I), with J, A, H of the point that step started from."""
         pt, w = fac.point, fac.w
         lu = fac.lu
-        if lu is None or fac.lam > 1e-4:   # the posterior needs the undamped H
+        # the posterior needs the undamped H; a damping below 1e-5 of every diagonal entry of
+        # H moves the summed variances by < 0.1 % (MR.CLAM stress: lambda 1e-2 on diag >= 4450)
+        if lu is None or fac.lam > 1e-5 * fac.min_diag:
             try:
                 lu = _factorize(self._information(pt, w))
             except RuntimeError:
@@ -405,6 +447,7 @@ class _Factor:
     w: np.ndarray
     lu: object
     lam: float
+    min_diag: float = 0.0
 
 
 def spread(r: np.ndarray) -> np.ndarray:
@@ -443,7 +486,7 @@ def refit(noise, r: np.ndarray, prior=None, max_iter: int = 100, variance=None, 
 def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
              method: str = "lm", max_rounds: int = 10, tol: float = 1e-3, em_max_iter: int = 100,
              graduated: bool = True, prior_nu: float = 2.0, posterior_variance: bool = True,
-             x_steps: str = "irls", x_iterations: int | None = 2, variance_samples: int = 8,
+             x_steps: str = "irls", x_iterations: int | None = 1, variance_samples: int = 8,
              progress: bool = False, verbose: bool = False, **optimize_kwargs) -> SelfTuneResult:
     """Alternate optimisation and EM refits of ``noise`` (see module docstring).
 
@@ -458,7 +501,8 @@ def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
     draws estimate it. ``x_steps``: "irls" (vectorised LM steps of the IRLS system, module
     docstring; ``method`` and the optimiser arguments other than ``max_iterations`` are then
     unused) or "solve" (slam.optimize(method, **optimize_kwargs) per round; also taken when a
-    mixture factor cannot be cloned). ``x_iterations``: IRLS steps per round (generalised EM: a
+    mixture factor cannot be cloned). ``x_iterations``: IRLS steps per round after the first,
+    which runs to convergence (generalised EM: a
     round's x-step need only raise the likelihood, not reach its optimum, so EM refits the noise
     while the estimate moves instead of after each full solve); the best round is then iterated
     to convergence at its noise (at most ``max_iterations`` steps; the last entry of
@@ -528,7 +572,8 @@ def selftune(graph, initial: gtsam.Values, noise, factor_indices=None, *,
     aux = aux_of(g, groups_)
     n = max(sum(len(idx) for idx in groups_), 1)
     em = _EM(priors, em_max_iter, graduated, posterior_variance, int(variance_samples), tol * n,
-             int(max_rounds), progress, verbose)
+             int(max_rounds), progress, verbose, float(optimize_kwargs.get("rel_tol", 1e-5)),
+             float(optimize_kwargs.get("abs_tol", 1e-5)))
     if x_steps == "irls" and aux[0] is not None:
         system = _System(aux[0], aux[1], initial)
         out = em.run_irls(system, initial, noises0, x_iterations,
@@ -554,6 +599,8 @@ class _EM:
     max_rounds: int
     progress: bool
     verbose: bool
+    rel_tol: float = 1e-5
+    abs_tol: float = 1e-5
 
     def refit(self, noises, rs, var):
         return [refit(nz, r, pr, self.em_max_iter, None if var is None else v, two_starts=self.graduated)
@@ -579,16 +626,25 @@ class _EM:
         then iterated to convergence at its noise (last entry of the histories)."""
         k_round = polish_steps if x_iterations is None else int(x_iterations)
 
-        def advance(pt, nzs, steps):
-            """``steps`` x-steps at noise nzs (fewer once one gains < gain_tol): (point,
-            log-likelihood, OptimizeResult with error = -log-likelihood, last factorisation)."""
+        def gtsam_rule(nzs):
+            """gtsam's LM convergence: a step gains less than rel_tol x the graph's error
+            (error = sum of n log p(0) over the mixtures - log-likelihood; scale-free, so it
+            also holds for the flat likelihood of a wide start)."""
+            lp0 = sum(len(r) * nz._lp0 for nz, r in zip(nzs, system.probe_blocks_rs(nzs)))
+            return lambda ll: max(self.rel_tol * max(lp0 - ll, 0.0), self.abs_tol)
+
+        def advance(pt, nzs, steps, threshold):
+            """Up to ``steps`` x-steps at noise nzs, fewer once a step gains less than
+            threshold(log-likelihood) or none raises it: (point, log-likelihood, OptimizeResult
+            with error = -log-likelihood, last factorisation)."""
             t0 = time.perf_counter()
             ll0 = ll = system.loglik(pt, nzs)
             it, done, fac = 0, False, None
             for _ in range(int(steps)):
-                pt, new, ok, fac = system.x_step(pt, nzs, self.gain_tol)
+                thr = threshold(ll)
+                pt, new, ok, fac = system.x_step(pt, nzs, thr)
                 it += 1
-                done = (not ok) or new - ll < self.gain_tol
+                done = (not ok) or new - ll < thr
                 ll = new
                 if done:
                     break
@@ -597,7 +653,9 @@ class _EM:
 
         pt = system.at(initial)
         cur = [wide_start(nz, r) for nz, r in zip(noises, pt.rs)] if self.graduated else list(noises)
-        pt, ll, res, fac = advance(pt, cur, k_round)
+        # the start's x-step runs to convergence: EM narrows the mixtures only from the optimum
+        # of the wide problem (else a landmark still far off is called an outlier and stays)
+        pt, ll, res, fac = advance(pt, cur, polish_steps, gtsam_rule(cur))
         hist, noise_hist, results = [ll], [cur], [res]
         best = (ll, pt, cur)
         bar, rounds, converged = self._bar(), 0, False
@@ -606,7 +664,7 @@ class _EM:
             # H of the last x-step (the same noise, one step behind in x: the same fixed point)
             var = system.variances(fac, self.samples) if self.posterior_variance else None
             new = self.refit(cur, pt.rs, var)
-            pt, ll, res, fac = advance(pt, new, k_round)
+            pt, ll, res, fac = advance(pt, new, k_round, gtsam_rule(new))
             hist.append(ll)
             noise_hist.append(new)
             results.append(res)
@@ -614,12 +672,12 @@ class _EM:
             if ll > best[0]:
                 best = (ll, pt, new)
             improved, cur = ll - hist[-2], new
-            if improved < self.gain_tol:
+            if abs(improved) < self.gain_tol:   # a round that lost is no convergence: go on
                 converged = True
                 break
         if bar is not None:
             bar.close()
-        pt, ll, res, _ = advance(best[1], best[2], polish_steps)
+        pt, ll, res, _ = advance(best[1], best[2], polish_steps, lambda ll: self.gain_tol)
         hist.append(ll)
         noise_hist.append(best[2])
         results.append(res)
@@ -661,7 +719,7 @@ class _EM:
             if ll > best[0]:
                 best = (ll, res.values, new)
             improved, cur, values = ll - hist[-2], new, res.values
-            if improved < self.gain_tol:
+            if abs(improved) < self.gain_tol:   # a round that lost is no convergence: go on
                 converged = True
                 break
         if bar is not None:
