@@ -194,12 +194,14 @@ def run_method(pb: Problem, name: str, z: np.ndarray, init: gtsam.Values) -> tup
 def plot(res: dict, rates: list[float], path: str, load: float) -> None:
     """ATE (mean over seeds, log scale) against the outlier rate, and mean time per method."""
     import matplotlib
+    import matplotlib.ticker
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [3, 2]})
     for m, d in res.items():
         ates = [np.mean([x["ate"] for x in d[r]]) for r in rates]
-        a.plot([100 * r for r in rates], ates, "o-", lw=2.5 if m == "ours" else 1.2, label=m)
+        a.plot([100 * r for r in rates], ates, "o-", lw=2.5 if m == "ours" else 1.2, label=m,
+               **({"color": "k", "zorder": 5} if m == "ours" else {}))
     a.set_yscale("log")
     a.set_xlabel("range outliers [%]")
     a.set_ylabel("SE(2)-aligned ATE [m]")
@@ -208,8 +210,10 @@ def plot(res: dict, rates: list[float], path: str, load: float) -> None:
     a.legend(fontsize=8)
     names = list(res)
     tt = [np.mean([x["seconds"] for r in rates for x in res[m][r]]) for m in names]
-    b.barh(names, tt, color=["C3" if m == "ours" else "C0" for m in names])
+    b.barh(names, tt, color=["k" if m == "ours" else "C0" for m in names])
     b.set_xscale("log")
+    b.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    b.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
     b.set_xlabel(f"time per solve [s] (mean; load {load:.1f})")
     b.invert_yaxis()
     b.grid(True, axis="x", which="both", alpha=0.3)
