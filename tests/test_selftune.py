@@ -290,3 +290,60 @@ def test_irls_variances_match_joint_marginals():
         A, _ = f.jacobian()
         S = marg.jointMarginalCovariance(gtsam.KeyVector(list(f.keys()))).fullMatrix()
         np.testing.assert_allclose(var[k], np.diag(A @ S @ A.T), rtol=0.12)
+
+# ------------------------------------------ posterior variance, one reading per pose (MR.CLAM)
+def _one_reading_per_pose(n=150, seed=11):
+    """A loop, 5 landmarks, ONE bearing and ONE range reading per pose (MR.CLAM's regime: each
+    pose's heading can absorb its bearing), loose odometry heading at its true sigma.
+    Returns (build, start values, poses, true sigmas)."""
+    rng = np.random.default_rng(seed)
+    poses = [gtsam.Pose2(6 * math.cos(a), 6 * math.sin(a), a + math.pi / 2)
+             for a in np.linspace(0, 2 * math.pi, n, endpoint=False)]
+    lms = np.array([[0.0, 0.0], [9.0, 2.0], [-8.0, 3.0], [1.0, -9.0], [2.0, 8.5]])
+    sb, sr, so = 0.02, 0.05, np.array([0.03, 0.03, 0.05])
+    det = Detection2D(sr, sb)
+    odo, cur, v = [], poses[0], gtsam.Values()
+    v.insert(X(0), cur)
+    for i in range(1, n):
+        d = poses[i - 1].between(poses[i]).compose(gtsam.Pose2(*rng.normal(0, so)))
+        odo.append(d)
+        cur = cur.compose(d)
+        v.insert(X(i), cur)
+    reads = []
+    for i, p in enumerate(poses):
+        j = i % len(lms)
+        reads.append((i, j, det.rvs(det.expected(p, lms[j]), random_state=rng)))
+    for j, m in enumerate(lms):
+        v.insert(L(j), gtsam.Point2(*(m + rng.normal(0, 0.2, 2))))
+
+    def build(nzs):
+        nb, nr = nzs
+        g = gtsam.NonlinearFactorGraph()
+        g.add(gtsam.PriorFactorPose2(X(0), poses[0], gtsam.noiseModel.Isotropic.Sigma(3, 1e-3)))
+        for i, d in enumerate(odo):
+            g.add(gtsam.BetweenFactorPose2(X(i), X(i + 1), d, gtsam.noiseModel.Diagonal.Sigmas(so)))
+        ib, ir = [], []
+        for i, j, z in reads:
+            ib.append(g.size())
+            g.add(gtsam.BearingFactor2D(X(i), L(j), gtsam.Rot2(float(z[1])), nb.model()))
+            ir.append(g.size())
+            g.add(gtsam.RangeFactor2D(X(i), L(j), float(z[0]), nr.model()))
+        return g, [ib, ir]
+
+    return build, v, poses, (sb, sr)
+
+
+def test_posterior_variance_recovers_sigmas_with_one_reading_per_pose():
+    """With the odometry noise at its true value, EM with E[r^2] = r^2 + J Sigma J^T recovers the
+    bearing and range sigmas within 30 % (measured: 0.0200 / 0.0538 for 0.02 / 0.05; after 10
+    rounds from 3x wide it is still at 0.027: EM is slow where the heading absorbs the bearing)
+    when each pose sees one reading; plain ML EM lets the headings absorb the bearings (-> 1e-8)."""
+    build, v, poses, (sb, sr) = _one_reading_per_pose()
+    nzs = [noise.GaussianUniform(3 * sb, 0.9, 1 / (2 * math.pi)), noise.GaussianUniform(3 * sr, 0.9, 1 / 12.0)]
+    kw = dict(max_rounds=40, tol=1e-6, prior_nu=0.0)
+    pv = selftune(build, v, nzs, **kw)
+    ml = selftune(build, v, nzs, posterior_variance=False, **kw)
+    fb, fr = (float(nz.sigma[0]) for nz in pv.noise)
+    assert 0.7 * sb < fb < 1.3 * sb, (fb, sb)
+    assert 0.7 * sr < fr < 1.3 * sr, (fr, sr)
+    assert float(ml.noise[0].sigma[0]) < 0.8 * fb, (ml.noise[0].sigma, fb)   # the collapse without
