@@ -335,9 +335,11 @@ def _one_reading_per_pose(n=150, seed=11):
 
 def test_posterior_variance_recovers_sigmas_with_one_reading_per_pose():
     """With the odometry noise at its true value, EM with E[r^2] = r^2 + J Sigma J^T recovers the
-    bearing and range sigmas within 30 % (measured: 0.0200 / 0.0538 for 0.02 / 0.05; after 10
-    rounds from 3x wide it is still at 0.027: EM is slow where the heading absorbs the bearing)
-    when each pose sees one reading; plain ML EM lets the headings absorb the bearings (-> 1e-8)."""
+    bearing and range sigmas within 30 % when each pose sees one reading (measured at fb182d7:
+    0.0165 / 0.0543 for 0.02 / 0.05, the 40 rounds used up: EM is slow where the heading absorbs
+    the bearing); plain ML EM lets the headings absorb the bearings (-> 1e-8). With the odometry
+    heading sigma assumed 0.5x / 1.5x / 2x its truth the same EM ends at 0.038 / 0.010 / 0.011:
+    the bearing sigma is only as right as the odometry heading model (BENCHMARKS.md, MR.CLAM)."""
     build, v, poses, (sb, sr) = _one_reading_per_pose()
     nzs = [noise.GaussianUniform(3 * sb, 0.9, 1 / (2 * math.pi)), noise.GaussianUniform(3 * sr, 0.9, 1 / 12.0)]
     kw = dict(max_rounds=40, tol=1e-6, prior_nu=0.0)
