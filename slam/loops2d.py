@@ -73,6 +73,9 @@ class LoopConfig:
     max_sigma: float = 0.08           # reject a match whose lattice posterior std (m) exceeds this
     cov_window_xy: float = 0.4        # lattice around the match for that test (m, rad)
     cov_window_th: float = 0.1
+    lattice_cov: bool = True          # closure covariance = inverse GN Hessian + that lattice
+                                      # posterior covariance (Olson 2009; the Hessian alone is
+                                      # overconfident along a corridor revisited the other way)
     w_inlier: float = 0.8             # prior probability of a verified closure (mixture weight)
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # closure sigma floor (m, m, rad)
     confirm_within: int = 60          # a pending closure waits this many keyframes for a partner
@@ -300,7 +303,7 @@ class LoopSearch:
             if math.sqrt(float(np.linalg.eigvalsh(lat[:2, :2]).max())) > c.max_sigma:
                 self.stats["loop_ambiguous"] += 1
                 continue
-            cov = best.covariance * info_scale
+            cov = best.covariance * info_scale + (0.5 * (lat + lat.T) if c.lattice_cov else 0.0)
             # a false match lands anywhere in the window: uniform density there, in whitened units
             volume = (2 * cand.window_xy) ** 2 * 2 * cand.window_th
             whitened = math.sqrt(max(np.linalg.det(_with_floor(cov, c.floor)), 1e-300)) / volume

@@ -386,3 +386,31 @@ def test_loop_match_quality_counts_only_beams_the_submap_could_see():
     assert abs(core.inlier_fraction(np.zeros(3)) - 0.5) < 0.05
     q_off, _ = overlap_quality(core, view, np.array([0.0, 0.0, 0.3]), fe.max_dist)   # wrong pose
     assert q_off < 0.5
+
+
+def test_loop_closure_covariance_adds_the_lattice_posterior():
+    """A loop match in a long room (8 x 2 m): the closure covariance is the inverse GN Hessian
+    plus the correlative lattice's posterior covariance (Olson 2009), so it is symmetric PSD, at
+    least the Hessian's, and longest along the room; with ``lattice_cov=False`` the Hessian's."""
+    from slam.frontend2d import FrontEndConfig
+    from slam.loops2d import Candidate, LoopConfig, LoopSearch
+    s = np.linspace(0.0, 1.0, 400)
+    room = np.r_[np.c_[-4 + 8 * s, np.full_like(s, 1.0)], np.c_[-4 + 8 * s, np.full_like(s, -1.0)],
+                 np.c_[np.full_like(s[:100], -4.0), -1 + 2 * s[:100]], np.c_[np.full_like(s[:100], 4.0), -1 + 2 * s[:100]]]
+    n = 40
+    kf_pose = [np.zeros(3)] * n
+    truth = np.array([0.3, 0.1, 0.05])
+    scan = relative_pose(np.broadcast_to(truth, (room.shape[0], 3)), np.c_[room, np.zeros(len(room))])[:, :2]
+    kf_points = [room] * (n - 1) + [scan]
+    kf_pose = kf_pose[:-1] + [np.array([0.2, 0.05, 0.0])]         # the estimate, off by 0.1 m
+    out = {}
+    for flag in (True, False):
+        search = LoopSearch(LoopConfig(lattice_cov=flag, max_sigma=1.0), FrontEndConfig())
+        (lc,) = search.search(n - 1, scan, [Candidate(0, 1.2, 0.35)], kf_pose, kf_points, info_scale=1.0)
+        assert np.allclose(lc.relative, truth, atol=0.03)
+        out[flag] = lc.covariance
+    with_lat, hess = out[True], out[False]
+    assert np.allclose(with_lat, with_lat.T)
+    assert np.linalg.eigvalsh(with_lat).min() > 0
+    assert np.linalg.eigvalsh(with_lat - hess).min() > -1e-12       # adds a PSD term
+    assert with_lat[0, 0] > with_lat[1, 1] and with_lat[0, 0] > 1.5 * hess[0, 0]
