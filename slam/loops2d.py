@@ -73,9 +73,9 @@ class LoopConfig:
     max_sigma: float = 0.08           # reject a match whose lattice posterior std (m) exceeds this
     cov_window_xy: float = 0.4        # lattice around the match for that test (m, rad)
     cov_window_th: float = 0.1
-    lattice_cov: bool = True          # closure covariance = inverse GN Hessian + that lattice
-                                      # posterior covariance (Olson 2009; the Hessian alone is
-                                      # overconfident along a corridor revisited the other way)
+    lattice_cov: bool = False         # True: closure covariance = inverse GN Hessian + that lattice
+                                      # posterior covariance (Olson 2009); off: FR079 0.0466 m, above
+                                      # its 0.045 target (BENCHMARKS.md, Laser SLAM 2D)
     w_inlier: float = 0.8             # prior probability of a verified closure (mixture weight)
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # closure sigma floor (m, m, rad)
     confirm_within: int = 60          # a pending closure waits this many keyframes for a partner
