@@ -169,6 +169,19 @@ def _drifting(seed=6, n=80):
     return g, v, reads, poses, (sb, sr)
 
 
+def _with_split_readings(g0, reads, nb, nr):
+    """g0 + each reading as gtsam's BearingFactor2D and RangeFactor2D, each with its own mixture;
+    returns (graph, bearing factor indices, range factor indices)."""
+    g = gtsam.NonlinearFactorGraph(g0)
+    ib, ir = [], []
+    for i, j, z in reads:
+        ib.append(g.size())
+        g.add(lm.bearing_factor_2d(X(i), L(j), z[1], nb))
+        ir.append(g.size())
+        g.add(lm.range_factor_2d(X(i), L(j), z[0], nr))
+    return g, ib, ir
+
+
 def _ate(values, poses):
     return math.sqrt(np.mean([np.sum((values.atPose2(X(i)).translation() - p.translation()) ** 2)
                               for i, p in enumerate(poses)]))
@@ -178,13 +191,7 @@ def test_graduated_selftune_converges_from_dead_reckoning():
     g0, v, reads, poses, (sb, sr) = _drifting()
     nb = noise.GaussianUniform(sb, 0.9, 1 / (2 * math.pi))     # the sensor's nominal sigmas
     nr = noise.GaussianUniform(sr, 0.9, 1 / 12.0)
-    g = gtsam.NonlinearFactorGraph(g0)
-    ib, ir = [], []
-    for i, j, z in reads:
-        ib.append(g.size())
-        g.add(lm.bearing_factor_2d(X(i), L(j), z[1], nb))
-        ir.append(g.size())
-        g.add(lm.range_factor_2d(X(i), L(j), z[0], nr))
+    g, ib, ir = _with_split_readings(g0, reads, nb, nr)
     dr = _ate(v, poses)
     plain = selftune(g, v, [nb, nr], [ib, ir], graduated=False, max_rounds=10)
     grad = selftune(g, v, [nb, nr], [ib, ir], max_rounds=10)
@@ -219,13 +226,7 @@ def _split(seed=6):
     g0, v, reads, poses, (sb, sr) = _drifting(seed=seed)
     nb = noise.GaussianUniform(3 * sb, 0.7, 1 / (2 * math.pi))
     nr = noise.GaussianUniform(3 * sr, 0.7, 1 / 12.0)
-    g = gtsam.NonlinearFactorGraph(g0)
-    ib, ir = [], []
-    for i, j, z in reads:
-        ib.append(g.size())
-        g.add(lm.bearing_factor_2d(X(i), L(j), z[1], nb))
-        ir.append(g.size())
-        g.add(lm.range_factor_2d(X(i), L(j), z[0], nr))
+    g, ib, ir = _with_split_readings(g0, reads, nb, nr)
     return g, v, [nb, nr], [ib, ir], poses
 
 
