@@ -94,12 +94,7 @@ def test_residual_variances_match_joint_marginals():
         g.add(lm.bearing_range_factor_2d(X(i), L(j), z[1], z[0], nm))
     est = optimize(g, v, "lm").values
     var = residual_variances(g, [idx], est, samples=4000, seed=3)[0]
-    marg = gtsam.Marginals(g, est)
-    for k in (0, 7, 19, 29):
-        f = g.at(idx[k]).cloneWithNewNoiseModel(gtsam.noiseModel.Unit.Create(2)).linearize(est)
-        A, _ = f.jacobian()
-        S = marg.jointMarginalCovariance(gtsam.KeyVector(list(f.keys()))).fullMatrix()
-        np.testing.assert_allclose(var[k], np.diag(A @ S @ A.T), rtol=0.12)
+    _assert_variances_are_marginals(g, idx, est, var)
 
 
 def test_posterior_variance_prevents_odometry_sigma_collapse():
@@ -180,6 +175,16 @@ def _with_split_readings(g0, reads, nb, nr):
         ir.append(g.size())
         g.add(lm.range_factor_2d(X(i), L(j), z[0], nr))
     return g, ib, ir
+
+
+def _assert_variances_are_marginals(g, idx, est, var):
+    """Residual variances diag(J Sigma J^T) against gtsam.Marginals' joint covariances."""
+    marg = gtsam.Marginals(g, est)
+    for k in (0, 7, 19, 29):
+        f = g.at(idx[k]).cloneWithNewNoiseModel(gtsam.noiseModel.Unit.Create(2)).linearize(est)
+        A, _ = f.jacobian()
+        S = marg.jointMarginalCovariance(gtsam.KeyVector(list(f.keys()))).fullMatrix()
+        np.testing.assert_allclose(var[k], np.diag(A @ S @ A.T), rtol=0.12)
 
 
 def _ate(values, poses):
@@ -285,12 +290,7 @@ def test_irls_variances_match_joint_marginals():
     system = _System(_Probe(g, [idx]), _others(g, [idx]), est)
     _, _, _, fac = system.x_step(system.at(est), [nz])
     var = system.variances(fac, samples=4000, seed=3)[0]
-    marg = gtsam.Marginals(g, est)
-    for k in (0, 7, 19, 29):
-        f = g.at(idx[k]).cloneWithNewNoiseModel(gtsam.noiseModel.Unit.Create(2)).linearize(est)
-        A, _ = f.jacobian()
-        S = marg.jointMarginalCovariance(gtsam.KeyVector(list(f.keys()))).fullMatrix()
-        np.testing.assert_allclose(var[k], np.diag(A @ S @ A.T), rtol=0.12)
+    _assert_variances_are_marginals(g, idx, est, var)
 
 # ------------------------------------------ posterior variance, one reading per pose (MR.CLAM)
 def _one_reading_per_pose(n=150, seed=11):
