@@ -45,7 +45,7 @@ from factors.fields import DistanceField
 from factors.scan import EndPointResidual, ScanToMap, ScoreGrid, correlative_search, lattice_covariance, refine
 from slam.posegraph import LoopClosure
 from slam.se2 import compose, logmap, relative_pose
-from slam.frontend2d import FrontEndConfig, transform
+from slam.frontend2d import FrontEndConfig, sandwich_covariance, surface_runs, transform
 
 _J = np.array([[0.0, -1.0], [1.0, 0.0]])
 
@@ -76,6 +76,8 @@ class LoopConfig:
     lattice_cov: bool = False         # True: closure covariance = inverse GN Hessian + that lattice
                                       # posterior covariance (Olson 2009); off: FR079 0.0466 m, above
                                       # its 0.045 target (BENCHMARKS.md, Laser SLAM 2D)
+    sandwich_cov: bool = True         # True: closure covariance = the match's cluster-robust sandwich
+                                      # (slam.frontend2d.sandwich_covariance, beams grouped by surface)
     w_inlier: float = 0.8             # prior probability of a verified closure (mixture weight)
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # closure sigma floor (m, m, rad)
     confirm_within: int = 60          # a pending closure waits this many keyframes for a partner
@@ -278,6 +280,15 @@ class LoopSearch:
         pose, _ = branch_and_bound_search(mr, pts, guess, window_xy=cand.window_xy, window_th=cand.window_th, step_th=c.step_th)
         return pose[None]
 
+    def closure_covariance(self, core: ScanToMap, best, info_scale: float, lat: np.ndarray) -> np.ndarray:
+        """(3, 3) body-frame covariance of a loop match (floors are added where it is used):
+        ``sandwich_cov``: the cluster-robust sandwich over the matched beams grouped by surface
+        (``sandwich_covariance``); else the tempered inverse GN Hessian (+ the lattice posterior
+        with ``lattice_cov``)."""
+        if self.cfg.sandwich_cov:
+            return sandwich_covariance(core, best.pose, surface_runs(core.points, self.fe))
+        return best.covariance * info_scale + (0.5 * (lat + lat.T) if self.cfg.lattice_cov else 0.0)
+
     def search(self, k: int, pts: np.ndarray, cands: list[Candidate], kf_pose: list[np.ndarray],
                kf_points: list[np.ndarray], info_scale: float) -> list[LoopClosure]:
         c = self.cfg
@@ -303,7 +314,7 @@ class LoopSearch:
             if math.sqrt(float(np.linalg.eigvalsh(lat[:2, :2]).max())) > c.max_sigma:
                 self.stats["loop_ambiguous"] += 1
                 continue
-            cov = best.covariance * info_scale + (0.5 * (lat + lat.T) if c.lattice_cov else 0.0)
+            cov = self.closure_covariance(core, best, info_scale, lat)
             # a false match lands anywhere in the window: uniform density there, in whitened units
             volume = (2 * cand.window_xy) ** 2 * 2 * cand.window_th
             whitened = math.sqrt(max(np.linalg.det(_with_floor(cov, c.floor)), 1e-300)) / volume
