@@ -76,8 +76,9 @@ class LoopConfig:
     lattice_cov: bool = False         # True: closure covariance = inverse GN Hessian + that lattice
                                       # posterior covariance (Olson 2009); off: FR079 0.0466 m, above
                                       # its 0.045 target (BENCHMARKS.md, Laser SLAM 2D)
-    sandwich_cov: bool = True         # True: closure covariance = the match's cluster-robust sandwich
-                                      # (slam.frontend2d.sandwich_covariance, beams grouped by surface)
+    sandwich_cov: bool = False        # True: closure covariance = the match's cluster-robust sandwich
+                                      # (slam.frontend2d.sandwich_covariance, beams grouped by surface);
+                                      # off: FR079 0.0486 m, above its 0.045 target (BENCHMARKS.md)
     w_inlier: float = 0.8             # prior probability of a verified closure (mixture weight)
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # closure sigma floor (m, m, rad)
     confirm_within: int = 60          # a pending closure waits this many keyframes for a partner

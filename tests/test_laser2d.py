@@ -405,7 +405,7 @@ def test_loop_closure_covariance_adds_the_lattice_posterior():
     kf_pose = kf_pose[:-1] + [np.array([0.2, 0.05, 0.0])]         # the estimate, off by 0.1 m
     out = {}
     for flag in (True, False):
-        search = LoopSearch(LoopConfig(lattice_cov=flag, max_sigma=1.0), FrontEndConfig())
+        search = LoopSearch(LoopConfig(lattice_cov=flag, sandwich_cov=False, max_sigma=1.0), FrontEndConfig())
         (lc,) = search.search(n - 1, scan, [Candidate(0, 1.2, 0.35)], kf_pose, kf_points, info_scale=1.0)
         assert np.allclose(lc.relative, truth, atol=0.03)
         out[flag] = lc.covariance
@@ -414,3 +414,36 @@ def test_loop_closure_covariance_adds_the_lattice_posterior():
     assert np.linalg.eigvalsh(with_lat).min() > 0
     assert np.linalg.eigvalsh(with_lat - hess).min() > -1e-12       # adds a PSD term
     assert with_lat[0, 0] > with_lat[1, 1] and with_lat[0, 0] > 1.5 * hess[0, 0]
+
+
+def test_loop_closure_sandwich_covariance():
+    """``sandwich_cov=True``: the closure covariance is the match's cluster-robust sandwich over
+    the matched beams grouped by surface (``sandwich_covariance``): symmetric PD, at least the
+    model's own covariance alpha (J^T J)^-1 in the Loewner order, and longest along the room."""
+    from slam.frontend2d import FrontEndConfig, sandwich_covariance, surface_runs
+    from slam.loops2d import Candidate, LoopConfig, LoopSearch
+    from factors.scan import ScanToMap
+    s = np.linspace(0.0, 1.0, 400)
+    room = np.r_[np.c_[-4 + 8 * s, np.full_like(s, 1.0)], np.c_[-4 + 8 * s, np.full_like(s, -1.0)],
+                 np.c_[np.full_like(s[:100], -4.0), -1 + 2 * s[:100]], np.c_[np.full_like(s[:100], 4.0), -1 + 2 * s[:100]]]
+    n = 40
+    truth = np.array([0.3, 0.1, 0.05])
+    scan = relative_pose(np.broadcast_to(truth, (room.shape[0], 3)), np.c_[room, np.zeros(len(room))])[:, :2]
+    kf_points = [room] * (n - 1) + [scan]
+    kf_pose = [np.zeros(3)] * (n - 1) + [np.array([0.2, 0.05, 0.0])]
+    fe = FrontEndConfig()
+    out = {}
+    for flag in (True, False):
+        search = LoopSearch(LoopConfig(sandwich_cov=flag, lattice_cov=False, max_sigma=1.0), fe)
+        (lc,) = search.search(n - 1, scan, [Candidate(0, 1.2, 0.35)], kf_pose, kf_points, info_scale=1.0)
+        assert np.allclose(lc.relative, truth, atol=0.03)
+        out[flag] = (lc, search)
+    (lc, search), hess = out[True], out[False][0].covariance
+    S = lc.covariance
+    fine = search.submap(0, kf_pose, kf_points, n - 1)[0]
+    direct = sandwich_covariance(ScanToMap(fine, scan, search.fine), lc.relative, surface_runs(scan, fe))
+    assert np.allclose(S, direct)
+    assert np.allclose(S, S.T) and np.linalg.eigvalsh(S).min() > 0
+    Li = np.linalg.inv(np.linalg.cholesky(fe.alpha * hess))
+    assert np.linalg.eigvalsh(Li @ S @ Li.T).min() > 1.0 - 1e-3   # >= the model's covariance
+    assert S[0, 0] > S[1, 1]
