@@ -120,8 +120,9 @@ def test_sandwich_covariance_is_long_along_a_corridor():
     a = np.deg2rad(np.arange(-90.0, 90.5, 1.0))
     with np.errstate(divide="ignore"):
         r = np.abs(1.0125 / np.sin(a))
-    r = r[r < 20] + rng.normal(0, 0.01, int((r < 20).sum()))
-    a = a[np.abs(1.0125 / np.sin(a)) < 20]
+    near = r < 20
+    r = r[near] + rng.normal(0, 0.01, int(near.sum()))
+    a = a[near]
     pts = np.c_[r * np.cos(a), r * np.sin(a)]
     pose, _ = lm.match(pts, np.array([0.1, 0.02, 0.01]))
     sd = np.sqrt(np.diag(lm.honest_covariance(pts, pose)))
