@@ -46,7 +46,7 @@ def main() -> None:
         log = read_carmen(dataset_path(folder, log_file), max_scans=args.max_scans)
         rel = read_relations(dataset_path(folder, rel_file)).within(log.stamps())
         t0 = time.perf_counter()
-        res = run_laser_slam(log.scans, LaserConfig(progress=False, loop_closing=False))
+        res = run_laser_slam(log.scans, LaserConfig(progress=False, loop_closing=False, honest_covariances=True))
         secs = time.perf_counter() - t0
         load = os.getloadavg()[0]
         for honest in (True, False):

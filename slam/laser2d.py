@@ -61,6 +61,8 @@ class LaserConfig:
     map: MapConfig = field(default_factory=MapConfig)
     loop_closing: bool = True
     odometry: str = "flaser"          # "flaser": pose fields of the laser lines; "odom": ODOM lines
+    honest_covariances: bool = False  # also record every match's sandwich covariance (LaserResult.chain,
+                                      # for slam.relations_nees; ~0.3 ms a scan, the pipeline does not use it)
     progress: bool = True
 
 
@@ -178,7 +180,7 @@ class LaserSLAM:
             pose, cov, honest = guess, None, None
         else:
             pose, cov = self.local_map.match(pts, guess, self.odometry_noise.model)
-            honest = self.local_map.honest_covariance(pts, pose)
+            honest = self.local_map.honest_covariance(pts, pose) if self.cfg.honest_covariances else None
         self.scan_cov.append(cov)
         self.scan_honest.append(honest)
         return pose, cov
@@ -379,9 +381,12 @@ class LaserSLAM:
         steps = len(self.chain_cov)
         odo = np.zeros(steps, bool)
         odo[:len(self.odo_info)] = [bool(np.any(i)) for i in self.odo_info]
+        step_honest = self.chain_covariances(honest=True)
+        if not self.cfg.honest_covariances:
+            step_honest = np.full_like(step_honest, np.nan)
         return FrontEndChain(np.asarray(self.scan_kf), np.asarray(self.scan_rel).reshape(-1, 3),
                              stack(self.scan_cov), stack(self.scan_honest),
-                             self.chain_covariances(honest=False), self.chain_covariances(honest=True), odo,
+                             self.chain_covariances(honest=False), step_honest, odo,
                              np.asarray(self.cfg.front_end.floor, dtype=float))
 
 

@@ -62,6 +62,8 @@ def relations_nees(stamps, poses: np.ndarray, keyframe_poses: np.ndarray, keyfra
     idx = {_stamp_key(s): i for i, s in enumerate(stamps)}
     kf_scan = np.asarray(keyframes)
     steps_cov = chain.step_honest if honest else chain.step_cov
+    if honest and steps_cov.size and not np.isfinite(steps_cov).any():
+        raise ValueError("chain: no sandwich covariances recorded (run with LaserConfig(honest_covariances=True))")
     scan_cov = chain.scan_honest if honest else chain.scan_cov
     floor = np.diag(chain.floor ** 2)
     rel_steps = relative_pose(keyframe_poses[:-1], keyframe_poses[1:])

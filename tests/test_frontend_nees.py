@@ -184,7 +184,7 @@ def test_front_end_covariances_on_fr079_relations(shared_data):
     from slam.laser2d import LaserConfig, run_laser_slam
     log = read_carmen(shared_data("fr079", "fr079.clf.bz2"), max_scans=600)
     rel = read_relations(shared_data("fr079", "fr079.relations")).within(log.stamps())
-    res = run_laser_slam(log.scans, LaserConfig(progress=False, loop_closing=False))
+    res = run_laser_slam(log.scans, LaserConfig(progress=False, loop_closing=False, honest_covariances=True))
     honest = summary(relations_nees(res.stamps, res.poses, res.keyframe_poses, res.keyframes, res.chain, rel))
     graph = summary(relations_nees(res.stamps, res.poses, res.keyframe_poses, res.keyframes, res.chain, rel,
                                    honest=False))
