@@ -217,7 +217,8 @@ class NearestPlaneField:
             nn = np.linalg.norm(normals, axis=1, keepdims=True)
             if (nn < 1e-12).any():
                 raise ValueError(f"normals: zero-length normal at row {int(np.flatnonzero(nn < 1e-12)[0])}")
-            normals = normals / nn
+            # rows already of unit length are kept bit for bit (a saved field reloads exactly)
+            normals = np.where(np.abs(nn - 1.0) > 1e-15, normals / nn, normals)
         self.points, self.normals = points, normals
         self.tree = cKDTree(points)
 
