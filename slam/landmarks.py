@@ -25,7 +25,10 @@ The pipeline (``LandmarkSLAM.run``), one line per step:
        ``relocate_passes`` times): landmarks the walk left uninitialised are triangulated again,
        and every landmark is triangulated afresh from all its readings and moved when that
        raises its readings' likelihood (e.g. range-only's mirror images, which LM cannot leave);
-       if any was added or moved, selftune again. The odometry scales (``calibrate``) are held
+       if any was added or moved, selftune again; likewise a stretch whose bearings are all
+       outliers because the estimate winds its heading an extra turn there (a heading slip) is
+       re-integrated from the odometry and kept when that raises the likelihood
+       (``_unwind_headings``). The odometry scales (``calibrate``) are held
        at 1 until then and released for a last selftune (a graduated schedule: free scales
        open wrong basins from a drifted start). Then, with the tuned noise, the odometry
        heading rate by marginal likelihood over a grid (``heading_rates``) and the command-delay
@@ -745,7 +748,8 @@ class LandmarkSLAM:
         """mixture-adaptive's solve, a graduated schedule: selftune with the odometry scales held
         at 1 (nuisance variables that open wrong basins from a drifted start: robot 4 range-only
         ends at k_t = 1.2 with them free); up to ``relocate_passes`` rounds of re-triangulation
-        (``_retriangulate``, ``_relocate_landmarks``) each followed by selftune when it changed the map;
+        (``_retriangulate``, ``_relocate_landmarks``, ``_unwind_headings``) each followed by selftune
+        when it changed the map or the path;
         then, with ``cal``, the scales released and selftune once more from there."""
         c = self.cfg
         values, error = self._selftune(walk, values, active, scaled, False)
@@ -754,7 +758,8 @@ class LandmarkSLAM:
             if c.init.retriangulate and walk.queues:
                 values, active, added = self._retriangulate(walk, values, active)
             values, moved = self._relocate_landmarks(walk, values, active)
-            if not (added or moved):
+            values, unwound = self._unwind_headings(walk, values, active, scaled)
+            if not (added or moved or unwound):
                 break
             values, error = self._selftune(walk, values, active, scaled, False)
         if cal:
@@ -838,11 +843,50 @@ class LandmarkSLAM:
         walk.history.append({"relocated": moved})
         return values, moved
 
+    def _unwind_headings(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray, scaled: bool
+                         ) -> tuple[gtsam.Values, list[tuple[int, int]]]:
+        """A heading slip: through a stretch the estimate winds its heading 2 pi k away from the
+        odometry's turning (both the odometry's and the bearings' errors are wrapped angles, so LM
+        from dead reckoning's heading error near pi can leave either way; MR.CLAM 7 robot 4: one
+        extra turn over 688-759 s) and every bearing of the stretch is an outlier: a basin no
+        local step leaves. Each run of >= ``min_obs`` consecutive bearing outliers (tuned
+        responsibility > 1/2) is a candidate: its poses, between the inlier readings around it,
+        re-integrated from the odometry with the minimal-winding end mismatch (heading and
+        position) spread linearly along it; kept when LM at the tuned noise from there lowers the
+        graph error (a higher likelihood at the same noise). Returns the values and the pose
+        windows kept."""
+        if "bearing" not in self.components():
+            return values, []
+        act = np.asarray(active, int)
+        poses = _poses_of(values, len(self.log.times))
+        pts = np.array([np.asarray(values.atPoint2(L(int(j)))) for j in self.m_lm[act]]).reshape(-1, 2)
+        rb = self._component_residuals(act, poses, pts)[0]
+        out = self.tuned[0].responsibilities(rb)[-1] > 0.5
+        graph = self.build_graph(len(self.log.times), act, scaled)
+        error = float(graph.error(values))
+        kept = []
+        for a, b in _runs(out, self.cfg.init.min_obs):
+            pa, pb = int(self.m_pose[act[max(a - 1, 0)]]), int(self.m_pose[act[min(b + 1, len(act) - 1)]])
+            if pb - pa < 2:
+                continue
+            cand = gtsam.Values(values)
+            for i, p_ in zip(range(pa, pb + 1), _reintegrate(poses[pa], poses[pb], self.odometry()[pa:pb])):
+                cand.update(X(i), gtsam.Pose2(*p_))
+            r = optimize(graph, cand, "lm", max_iterations=self.cfg.smoothing.final_iterations)
+            walk.iterations += r.iterations
+            if r.final_error < error:
+                values, error = r.values, r.final_error
+                poses = _poses_of(values, len(self.log.times))
+                kept.append((pa, pb))
+        walk.history.append({"unwound": kept})
+        return values, kept
+
     def _component_residuals(self, q: np.ndarray, poses: np.ndarray, pt: np.ndarray) -> list[np.ndarray]:
-        """Residuals of readings q for a landmark at pt, one array per component (as the
-        factors of ``component_graph``: wrapped bearing, range a + b d - z in raw units)."""
+        """Residuals of readings q for a landmark at pt (or one landmark per reading, (n, 2)),
+        one array per component (as the factors of ``component_graph``: wrapped bearing,
+        range a + b d - z in raw units)."""
         P = poses[self.m_pose[q]]
-        g = pt[None] - P[:, :2]
+        g = np.asarray(pt) - P[:, :2]
         out = []
         for comp in self.components():
             if comp == "bearing":
@@ -970,6 +1014,28 @@ class LandmarkSLAM:
         return {"range_sigma": p.range_sigma, "bearing_sigma": p.bearing_sigma, "w": p.inlier_weight,
                 "a": p.range_offset, "b": p.range_scale, "odometry_rate": p.odometry_rate.tolist(),
                 "odometry_scale": list(p.odometry_scale), "command_delay": p.command_delay}
+
+
+def _runs(flags: np.ndarray, min_len: int) -> list[tuple[int, int]]:
+    """(first, last) index of each run of >= min_len consecutive True flags."""
+    f = np.concatenate([[False], np.asarray(flags, bool), [False]])
+    edges = np.flatnonzero(np.diff(f.astype(int)))
+    return [(int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2]) if b - a >= min_len]
+
+
+def _reintegrate(start: np.ndarray, end: np.ndarray, odometry: np.ndarray) -> np.ndarray:
+    """Poses (n+1, 3) from ``start`` to ``end`` along n odometry steps: the headings turn as the
+    odometry, the positions move as it does along them, and the mismatch at ``end`` (heading
+    wrapped to the minimal winding, position) is spread linearly over the steps."""
+    n = len(odometry)
+    frac = np.arange(n + 1) / max(n, 1)
+    turn = np.concatenate([[0.0], np.cumsum(odometry[:, 2])])
+    th = start[2] + turn + frac * wrap_angle(end[2] - start[2] - turn[-1])
+    c, s = np.cos(th[:-1]), np.sin(th[:-1])
+    step = np.column_stack([c * odometry[:, 0] - s * odometry[:, 1], s * odometry[:, 0] + c * odometry[:, 1]])
+    xy = start[:2] + np.concatenate([[np.zeros(2)], np.cumsum(step, axis=0)])
+    xy += frac[:, None] * (end[:2] - xy[-1])[None]
+    return np.column_stack([xy, wrap_angle(th)])
 
 
 def _poses_of(values: gtsam.Values, n: int) -> np.ndarray:

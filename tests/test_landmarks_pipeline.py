@@ -336,6 +336,54 @@ def test_relocate_moves_a_range_only_landmark_out_of_its_wrong_minimum():
     assert np.allclose(np.asarray(out.atPoint2(L(1))), log.gt_landmarks[1])
 
 
+def test_unwind_headings_removes_an_extra_turn_of_the_path():
+    """A heading slip: over a stretch the estimate winds its heading one extra turn (2 pi) away
+    from the odometry, every bearing there an outlier (MR.CLAM 7 robot 4). The poses between the
+    inliers around that run are re-integrated from the odometry and kept, because LM from there
+    lowers the graph error; on the true path nothing is moved."""
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+    from factors.noise import GaussianUniform
+    from slam.landmarks import LandmarkSLAM, _Walk, _poses_of
+    log = _world_log(10, sigma_r=0.05, sigma_b=0.01, odo_sigma=(0.01, 0.005, 0.002), laps=1.0)
+    slam = LandmarkSLAM(log, LandmarkConfig.of(sensor="range-bearing", noise="mixture-adaptive", range_sigma=0.05,
+                                               bearing_sigma=0.01, odometry_rate=(0.01, 0.005, 0.002),
+                                               marginals=False))
+    slam.tuned = [GaussianUniform([0.01], 0.95, 1 / (2 * np.pi)), GaussianUniform([0.05], 0.95, 1 / slam.range_span)]
+    active = np.arange(len(slam.m_pose))
+    N = len(log.gt_poses)
+    a, b = N // 3, N // 3 + 30
+    for slip in (True, False):
+        values = gtsam.Values()
+        for i, p in enumerate(log.gt_poses):
+            extra = 2 * np.pi * np.clip((i - a) / (b - a), 0, 1) if slip else 0.0
+            values.insert(X(i), gtsam.Pose2(p[0], p[1], p[2] + extra))
+        for j, p in log.gt_landmarks.items():
+            values.insert(L(j), gtsam.Point2(*p))
+        walk = _Walk(poses=log.gt_poses.copy(), values=values, landmarks=dict(log.gt_landmarks))
+        out, kept = slam._unwind_headings(walk, values, active, False)
+        if not slip:
+            assert kept == [] and out is values
+            continue
+        assert len(kept) == 1 and kept[0][0] <= a + 2 and kept[0][1] >= b - 2
+        err = wrap_angle(_poses_of(out, N)[:, 2] - log.gt_poses[:, 2])
+        assert np.max(np.abs(err)) < 0.05
+
+
+def test_reintegrate_follows_the_odometry_between_two_poses():
+    """``_reintegrate``: exact composition when the end agrees with the odometry; otherwise both
+    ends kept, the end's heading mismatch taken at its minimal winding."""
+    from slam.landmarks import _reintegrate
+    poses = loop_trajectory(np.array([[0.0, 0.0], [6.0, 0.0], [6.0, 6.0]]), step=0.5, laps=0.5, corner_radius=1.0)[:20]
+    odo = relative_pose(poses[:-1], poses[1:])
+    assert np.allclose(_reintegrate(poses[0], poses[-1], odo), poses, atol=1e-9)
+    end = poses[-1] + np.array([0.3, -0.2, 2 * np.pi + 0.1])
+    out = _reintegrate(poses[0], end, odo)
+    assert np.allclose(out[0], poses[0]) and np.allclose(out[-1, :2], end[:2])
+    assert abs(wrap_angle(out[-1, 2] - end[2])) < 1e-9
+    assert np.max(np.abs(wrap_angle(out[:, 2] - poses[:, 2]))) <= 0.1 + 1e-9
+
+
 def test_mixture_adaptive_releases_the_odometry_scales_last():
     """The graduated schedule of mixture-adaptive: selftune with the odometry scales held at 1,
     then released for a last selftune, which recovers a 5 % translation / 3 % rotation scale."""
