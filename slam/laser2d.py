@@ -306,14 +306,14 @@ class LaserSLAM:
         key = (id(lc), scale)
         if key not in self._noise_cache:
             c = self.cfg.loops
-            base = edge_noise(scale ** 2 * lc.covariance, scale * np.asarray(c.floor))
-            self._noise_cache[key] = GaussianUniform(1.0, c.w_inlier, lc.outlier_density * scale ** 3, dim=3).model(base)
+            base = edge_noise(scale ** 2 * lc.noise_covariance, scale * np.asarray(c.floor))
+            self._noise_cache[key] = GaussianUniform(1.0, c.w_inlier, lc.noise_outlier_density * scale ** 3, dim=3).model(base)
         return self._noise_cache[key]
 
     def _mixture(self, lc: LoopClosure) -> GaussianUniform:
         key = (id(lc), "mixture")
         if key not in self._noise_cache:
-            self._noise_cache[key] = GaussianUniform(1.0, self.cfg.loops.w_inlier, lc.outlier_density, dim=3)
+            self._noise_cache[key] = GaussianUniform(1.0, self.cfg.loops.w_inlier, lc.noise_outlier_density, dim=3)
         return self._noise_cache[key]
 
     def _graph_with_closures(self, scale: float) -> gtsam.NonlinearFactorGraph:
@@ -324,7 +324,7 @@ class LaserSLAM:
 
     def _whitened(self, lc: LoopClosure, values: gtsam.Values) -> float:
         f = gtsam.BetweenFactorPose2(X(lc.i), X(lc.j), _pose2(lc.relative),
-                                     edge_noise(lc.covariance, self.cfg.loops.floor))
+                                     edge_noise(lc.noise_covariance, self.cfg.loops.floor))
         return float(np.sqrt(2.0 * f.error(values)))
 
     def smooth(self, final: bool = False) -> None:

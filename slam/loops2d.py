@@ -27,7 +27,9 @@
    closure confirms them: pairwise cycle consistency
    (z_a^-1 (+) T_ia^-1 T_ib (+) z_b against T_ka^-1 T_kb). One closure alone, e.g. in a
    symmetric corridor, never bends the map.
-In the smoother every closure carries the Gaussian-uniform mixture of ``factors.noise``.
+In the smoother every closure carries the Gaussian-uniform mixture of ``factors.noise``, on its
+``LoopClosure.noise_covariance`` (the verification's, unless ``smoother_lattice_cov`` gives the
+smoother its own).
 """
 from __future__ import annotations
 
@@ -76,12 +78,19 @@ class LoopConfig:
     lattice_cov: bool = False         # True: closure covariance = inverse GN Hessian + that lattice
                                       # posterior covariance (Olson 2009); off: FR079 0.0466 m, above
                                       # its 0.045 target (BENCHMARKS.md, Laser SLAM 2D)
+    smoother_lattice_cov: str = "off"  # "all" / "opposite" (revisits, |heading| > 90 deg): that sum only in
+                                      # the smoother's closure factor, gate / pairwise test / bound keep the
+                                      # Hessian's; off: FR079 0.0464 / 0.0468 m, MIT CSAIL 0.342 (BENCHMARKS.md)
     sandwich_cov: bool = False        # True: closure covariance = the match's cluster-robust sandwich
                                       # (slam.frontend2d.sandwich_covariance, beams grouped by surface);
                                       # off: FR079 0.0486 m, above its 0.045 target (BENCHMARKS.md)
     w_inlier: float = 0.8             # prior probability of a verified closure (mixture weight)
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # closure sigma floor (m, m, rad)
     confirm_within: int = 60          # a pending closure waits this many keyframes for a partner
+
+    def __post_init__(self) -> None:
+        if self.smoother_lattice_cov not in ("off", "all", "opposite"):
+            raise ValueError(f"smoother_lattice_cov: must be 'off', 'all' or 'opposite', got {self.smoother_lattice_cov!r}")
 
 
 # ---------------------------------------------------------------------- 1. uncertainty bound
@@ -318,9 +327,12 @@ class LoopSearch:
             cov = self.closure_covariance(core, best, info_scale, lat)
             # a false match lands anywhere in the window: uniform density there, in whitened units
             volume = (2 * cand.window_xy) ** 2 * 2 * cand.window_th
-            whitened = math.sqrt(max(np.linalg.det(_with_floor(cov, c.floor)), 1e-300)) / volume
-            found.append(LoopClosure(cand.j, k, best.pose, cov, quality=quality,
-                                     outlier_density=whitened))
+            lc = LoopClosure(cand.j, k, best.pose, cov, quality=quality,
+                             outlier_density=_whitened_density(cov, c.floor, volume))
+            if c.smoother_lattice_cov == "all" or (c.smoother_lattice_cov == "opposite" and abs(best.pose[2]) > math.pi / 2):
+                lc.smoother_covariance = cov + 0.5 * (lat + lat.T)     # what the smoother believes
+                lc.smoother_outlier_density = _whitened_density(lc.smoother_covariance, c.floor, volume)
+            found.append(lc)
         self.stats["loop_s"] += time.perf_counter() - t0
         return found
 
@@ -337,6 +349,12 @@ def overlap_quality(core: ScanToMap, view: SubmapView, pose: np.ndarray, margin:
     d, _ = core.field.interpolate(w, check=False)
     gamma = core.residual.model.logpdf_and_grad(d)[2]
     return float(gamma[seen].mean()), float(seen.mean())
+
+
+def _whitened_density(cov: np.ndarray, floor, volume: float) -> float:
+    """Density of a false match (uniform over the search window's ``volume``) in the whitened units
+    of the closure noise (``cov`` + floor)."""
+    return math.sqrt(max(np.linalg.det(_with_floor(cov, floor)), 1e-300)) / volume
 
 
 def _with_floor(cov: np.ndarray, floor) -> np.ndarray:

@@ -21,6 +21,19 @@ class LoopClosure:
     mahalanobis: float = math.nan    # innovation distance against the estimate it was tested on
     quality: float = math.nan        # match quality (mean inlier responsibility of the beams/points)
     outlier_density: float = math.nan  # density of a false match's residual (whitened units)
+    smoother_covariance: np.ndarray | None = None   # the smoother's, if not ``covariance`` (which
+                                                    # the verification uses)
+    smoother_outlier_density: float = math.nan      # ... and its outlier density
+
+    @property
+    def noise_covariance(self) -> np.ndarray:
+        """Covariance of the closure's factor in the smoother."""
+        return self.covariance if self.smoother_covariance is None else self.smoother_covariance
+
+    @property
+    def noise_outlier_density(self) -> float:
+        """Outlier density of the closure's factor in the smoother (its whitened units)."""
+        return self.outlier_density if self.smoother_covariance is None else self.smoother_outlier_density
 
     @property
     def accepted(self) -> bool:

@@ -391,7 +391,8 @@ def test_loop_match_quality_counts_only_beams_the_submap_could_see():
 def test_loop_closure_covariance_adds_the_lattice_posterior():
     """A loop match in a long room (8 x 2 m): the closure covariance is the inverse GN Hessian
     plus the correlative lattice's posterior covariance (Olson 2009), so it is symmetric PSD, at
-    least the Hessian's, and longest along the room; with ``lattice_cov=False`` the Hessian's."""
+    least the Hessian's, and longest along the room; with ``lattice_cov=False`` the Hessian's;
+    with ``smoother_lattice_cov`` the sum only in the smoother's factor (noise_covariance)."""
     from slam.frontend2d import FrontEndConfig
     from slam.loops2d import Candidate, LoopConfig, LoopSearch
     s = np.linspace(0.0, 1.0, 400)
@@ -414,6 +415,20 @@ def test_loop_closure_covariance_adds_the_lattice_posterior():
     assert np.linalg.eigvalsh(with_lat).min() > 0
     assert np.linalg.eigvalsh(with_lat - hess).min() > -1e-12       # adds a PSD term
     assert with_lat[0, 0] > with_lat[1, 1] and with_lat[0, 0] > 1.5 * hess[0, 0]
+    # smoother_lattice_cov: the same sum only in the smoother's factor, verification keeps the Hessian
+    search = LoopSearch(LoopConfig(smoother_lattice_cov="all", max_sigma=1.0), FrontEndConfig())
+    (lc,) = search.search(n - 1, scan, [Candidate(0, 1.2, 0.35)], kf_pose, kf_points, info_scale=1.0)
+    assert np.allclose(lc.covariance, hess) and np.allclose(lc.noise_covariance, with_lat)
+    fl = np.diag(np.asarray(LoopConfig().floor) ** 2)
+    ratio = np.sqrt(np.linalg.det(with_lat + fl) / np.linalg.det(hess + fl))
+    assert np.isclose(lc.noise_outlier_density, lc.outlier_density * ratio)   # same window, its whitened units
+    slam = LaserSLAM(LaserConfig(progress=False))
+    assert np.allclose(slam._closure_noise(lc, 1.0).noise().covariance(), with_lat + fl)
+    search = LoopSearch(LoopConfig(smoother_lattice_cov="opposite", max_sigma=1.0), FrontEndConfig())
+    (lc,) = search.search(n - 1, scan, [Candidate(0, 1.2, 0.35)], kf_pose, kf_points, info_scale=1.0)
+    assert lc.smoother_covariance is None and np.allclose(lc.noise_covariance, hess)  # same-direction match
+    with pytest.raises(ValueError, match="smoother_lattice_cov"):
+        LoopConfig(smoother_lattice_cov="yes")
 
 
 def test_loop_closure_sandwich_covariance():
