@@ -54,6 +54,8 @@ class FrontEndConfig:
                                       # 10 deg, Borges & Aldon 2004): the sandwich's beam clusters
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # edge sigma floor (m, m, rad)
     odometry_factors: bool = True     # odometry increments in the graph, noise learned by EM
+    static_map: bool = True           # local map of the end points the other keyframes confirm and
+                                      # do not see through (``static_points``: moving objects out)
 
     @property
     def local_radius(self) -> float:
@@ -135,10 +137,17 @@ class LocalMap:
         return self.field is not None
 
     def rebuild(self, kf_poses: list[np.ndarray], kf_points: list[np.ndarray], around: np.ndarray) -> None:
+        """Likelihood field of the last ``local_keyframes`` keyframes' static end points
+        (``static_points``), cropped to ``local_radius`` around ``around``."""
         t0 = time.perf_counter()
         c = self.cfg
         k0 = max(0, len(kf_poses) - c.local_keyframes)
-        pts = np.concatenate([transform(kf_poses[k], kf_points[k]) for k in range(k0, len(kf_poses))])
+        world = [transform(kf_poses[k], kf_points[k]) for k in range(k0, len(kf_poses))]
+        if c.static_map:
+            keep = static_points(kf_poses[k0:], kf_points[k0:], 3.0 * c.sigma)
+            if sum(int(m.sum()) for m in keep) >= 10:
+                world = [w[m] for w, m in zip(world, keep)]
+        pts = np.concatenate(world)
         near = np.hypot(pts[:, 0] - around[0], pts[:, 1] - around[1]) < c.local_radius
         if near.sum() >= 10:
             pts = pts[near]
@@ -197,6 +206,42 @@ class LocalMap:
             if c2 < best:
                 m, best = m2, c2
         return m
+
+
+def static_points(poses: list[np.ndarray], points: list[np.ndarray], margin: float) -> list[np.ndarray]:
+    """Per keyframe, (n_k,) bool: which of its end points are static, by the votes of the other
+    keyframes (a polar z-buffer per keyframe j, its end points sorted by bearing). A point p seen
+    from j between two neighbouring beams of j (bearings within 2 beam spacings) with end-point
+    ranges r1, r2:
+        j *sees through* p   if |p|_j < min(r1, r2) - margin   (j's rays passed where p is: free)
+        j *confirms* p       if min(r1, r2) - margin <= |p|_j <= max(r1, r2) + margin
+        otherwise (behind j's surfaces, outside its field of view): no vote.
+    Static: more confirmations than see-throughs (the majority rule of ``slam.consistency``).
+    A moving object fails it twice: its older copies are seen through by the later keyframes,
+    its newest copy is confirmed by none (the older keyframes saw the object elsewhere). With
+    one keyframe only there is no vote: every point is kept."""
+    if len(points) < 2:
+        return [np.ones(p.shape[0], bool) for p in points]
+    world = np.concatenate([transform(pose, p) for pose, p in zip(poses, points)])
+    owner = np.repeat(np.arange(len(points)), [p.shape[0] for p in points])
+    confirm = np.zeros(world.shape[0], int)
+    through = np.zeros(world.shape[0], int)
+    for j, (pose, p) in enumerate(zip(poses, points)):
+        if p.shape[0] < 2:
+            continue
+        b = np.arctan2(p[:, 1], p[:, 0])
+        o = np.argsort(b)
+        b, r = b[o], np.hypot(p[o, 0], p[o, 1])
+        q = relative_pose(np.broadcast_to(pose, (world.shape[0], 3)), np.c_[world, np.zeros(world.shape[0])])
+        qb, qr = np.arctan2(q[:, 1], q[:, 0]), np.hypot(q[:, 0], q[:, 1])
+        i = np.clip(np.searchsorted(b, qb), 1, b.size - 1)
+        tol = 2.0 * float(np.median(np.diff(b)))
+        lo, hi = np.minimum(r[i - 1], r[i]), np.maximum(r[i - 1], r[i])
+        voted = (owner != j) & (b[i - 1] - tol <= qb) & (qb <= b[i] + tol) & (b[i] - b[i - 1] <= tol)
+        through += voted & (qr < lo - margin)
+        confirm += voted & (qr >= lo - margin) & (qr <= hi + margin)
+    static = confirm > through
+    return np.split(static, np.cumsum([p.shape[0] for p in points])[:-1])
 
 
 def sandwich_covariance(core: ScanToMap, pose: np.ndarray, clusters: np.ndarray) -> np.ndarray:
