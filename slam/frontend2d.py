@@ -21,10 +21,12 @@ stacks scans into one array.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.stats import chi2
 
 from factors.detection import wrap_angle
 from factors.fields import DistanceField
@@ -32,6 +34,8 @@ from factors.noise import GaussianUniform
 from factors.scan import EndPointResidual, ScanToMap, ScoreGrid, correlative_search, refine, scan_points
 from slam.datasets.carmen import LaserScan
 from slam.se2 import compose, logmap, relative_pose
+
+_GATE_3SIGMA = float(chi2.ppf(math.erf(3.0 / math.sqrt(2.0)), 3))   # chi-square(3) at the 3-sigma probability
 
 
 @dataclass
@@ -54,6 +58,8 @@ class FrontEndConfig:
                                       # 10 deg, Borges & Aldon 2004): the sandwich's beam clusters
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # edge sigma floor (m, m, rad)
     odometry_factors: bool = True     # odometry increments in the graph, noise learned by EM
+    odometry_gate: bool = False       # widen a match's covariance where it fails the chi-square test
+                                      # against the odometry (``OdometryNoise.gate``)
     static_map: bool = True           # local map of the end points the other keyframes confirm and
                                       # do not see through (``static_points``: moving objects out)
 
@@ -302,12 +308,30 @@ class OdometryNoise:
         self.model: GaussianUniform | None = None     # the factor's noise (tempered)
         self.fitted: GaussianUniform | None = None    # the EM fit itself
         self._fitted_at = 0
+        self.suspect = 0                              # keyframe steps that failed ``gate``
 
     def add(self, odo_rel: np.ndarray, match_rel: np.ndarray, match_cov: np.ndarray | None) -> None:
         if match_cov is None:
             return
         self.residuals.append(logmap(relative_pose(odo_rel, match_rel))[0])
         self.spread.append(float(np.sqrt(np.linalg.eigvalsh(0.5 * (match_cov + match_cov.T))[-1])))
+
+    def gate(self, odo_rel: np.ndarray, match_rel: np.ndarray, match_cov: np.ndarray) -> np.ndarray:
+        """Match covariance of a keyframe step, widened where match and odometry disagree beyond
+        their joint covariance: with d = Logmap(odo^-1 (+) match) and S = Sigma_match +
+        Sigma_odo (the factor's noise), d^T S^-1 d above the chi-square(3) quantile of the 3-sigma
+        probability makes the match suspect (a moving object, a wrong optimum) and its covariance
+        becomes Sigma_match + d d^T: along d the step is then as uncertain as the disagreement
+        (d^T (S + d d^T)^-1 d < 1), the odometry factor carries it (``add_odometry_factors``) and
+        the propagated bound of the loop search sees the doubt. Unchanged before the first fit."""
+        if self.model is None:
+            return match_cov
+        d = logmap(relative_pose(odo_rel, match_rel))[0]
+        S = 0.5 * (match_cov + match_cov.T) + np.diag(self.model.sigma ** 2)
+        if float(d @ np.linalg.solve(S, d)) <= _GATE_3SIGMA:
+            return match_cov
+        self.suspect += 1
+        return match_cov + np.outer(d, d)
 
     def fit_if_due(self) -> bool:
         """(Re)fit when the number of residuals doubled since the last fit; True if refitted."""

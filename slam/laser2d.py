@@ -201,16 +201,20 @@ class LaserSLAM:
         if k == 0:
             self.graph.add(gtsam.PriorFactorPose2(X(0), _pose2(pose), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)))
             return k
+        rel = relative_pose(self.kf_pose[k - 1], pose)[0]
+        use_odometry = fe.odometry_factors and self._odo is not None
+        if use_odometry:
+            self.odo_rel.append(relative_pose(self._odo[self.kf_scan[k - 1]], self._odo[scan_index])[0])
+            self.odometry_noise.add(self.odo_rel[-1], rel, cov)
+            self.odometry_noise.fit_if_due()
+            if fe.odometry_gate and cov is not None:
+                cov = self.odometry_noise.gate(self.odo_rel[-1], rel, cov)
         noise = edge_noise(np.eye(3) * 1e-2 if cov is None else cov, fe.floor)
         self.chain_cov.append(noise.covariance())
         honest = self.scan_honest[scan_index] if scan_index < len(self.scan_honest) else None
         self.chain_honest.append(edge_noise(self.chain_cov[-1] if honest is None else honest, fe.floor).covariance())
-        rel = relative_pose(self.kf_pose[k - 1], pose)[0]
         self.graph.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), _pose2(rel), noise))
-        if fe.odometry_factors and self._odo is not None:
-            self.odo_rel.append(relative_pose(self._odo[self.kf_scan[k - 1]], self._odo[scan_index])[0])
-            self.odometry_noise.add(self.odo_rel[-1], rel, cov)
-            self.odometry_noise.fit_if_due()
+        if use_odometry:
             self.add_odometry_factors()
         return k
 
@@ -368,7 +372,8 @@ class LaserSLAM:
     def result(self, scans: list[LaserScan], odo: np.ndarray, t_start: float) -> LaserResult:
         kp = np.array(self.kf_pose)
         poses = compose(kp[np.asarray(self.scan_kf)], np.asarray(self.scan_rel))
-        stats = {**self.stats, **self.local_map.stats, **self.loop_search.stats, **self.verifier.stats}
+        stats = {**self.stats, **self.local_map.stats, **self.loop_search.stats, **self.verifier.stats,
+                 "suspect_steps": self.odometry_noise.suspect}
         return LaserResult(stamps=[s.stamp for s in scans], poses=poses, odometry=odo, keyframes=list(self.kf_scan),
                            keyframe_poses=kp, loop_closures=self.closures, seconds=time.perf_counter() - t_start,
                            optimize_iterations=self.opt_iterations, graph=self._graph_with_closures(1.0),

@@ -1,0 +1,62 @@
+"""Moving objects out of the front end's local map (slam.frontend2d.static_points)."""
+from __future__ import annotations
+
+import numpy as np
+
+from slam.frontend2d import FrontEndConfig, LocalMap, scan_end_points, static_points, transform
+from slam.datasets.carmen import LaserScan
+
+
+def _scan(x: float, obstacles: list[float]) -> LaserScan:
+    """Scan of a robot at (x, 0, 0) in a 7 m wide corridor (walls y = +-3.5), with walls across it
+    (x = each of ``obstacles``, |y| < 3): 181 beams, 1 degree apart, as the clinic's laser."""
+    a = np.deg2rad(np.arange(-90.0, 90.5, 1.0))
+    c, s = np.cos(a), np.sin(a)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where(s != 0, 3.5 / np.abs(s), np.inf)
+        for xo in obstacles:
+            t = (xo - x) / c
+            hit = (c > 1e-9) & (t > 0) & (np.abs(t * s) < 3.0)
+            r = np.where(hit & (t < r), t, r)
+    r = np.minimum(r, 81.91)
+    return LaserScan(stamp="0", time=0.0, ranges=r, angles=a, max_range=81.9, pose=np.array([x, 0, 0.0]),
+                     odom=np.array([x, 0, 0.0]))
+
+
+def test_a_surface_moving_with_the_robot_leaves_the_local_map():
+    """Twelve keyframes 0.25 m apart along a corridor; a wall across it 10 m ahead moves with the
+    robot (a trolley, a group of people), another one at x = 15 m stands still. The moving copies
+    are seen through by the later keyframes (older ones) or confirmed by none (the newest one):
+    none is static; the side walls and the standing wall are."""
+    fe = FrontEndConfig()
+    xs = 0.25 * np.arange(12)
+    poses = [np.array([x, 0.0, 0.0]) for x in xs]
+    points = [scan_end_points(_scan(x, [x + 10.0, 15.0]), fe, dense=True) for x in xs]
+    keep = static_points(poses, points, 3.0 * fe.sigma)
+    world = [transform(p, q) for p, q in zip(poses, points)]
+    for x, w, k in zip(xs, world, keep):
+        moving = np.isclose(w[:, 0], x + 10.0, atol=1e-6) & (np.abs(w[:, 1]) < 3.0)
+        standing = np.isclose(w[:, 0], 15.0, atol=1e-6) & (np.abs(w[:, 1]) < 3.0)
+        side = np.isclose(np.abs(w[:, 1]), 3.5, atol=1e-6) & (w[:, 0] < 14.0)
+        assert moving.sum() > 20 and not k[moving].any()
+        if standing.any():
+            assert k[standing].mean() > 0.9
+        assert k[side].mean() > 0.9
+
+
+def test_the_match_follows_the_walls_not_the_moving_surface():
+    """Along a corridor the only surface across it moves with the robot: against a local map that
+    keeps it, the match is pulled back onto the surface's older copies; with the static map the
+    match keeps the odometry's guess (5 cm short of the truth) along the corridor."""
+    xs = 0.25 * np.arange(12)
+    truth = np.array([3.0, 0.0, 0.0])
+    out = {}
+    for static in (False, True):
+        fe = FrontEndConfig(static_map=static)
+        lm = LocalMap(fe)
+        lm.rebuild([np.array([x, 0.0, 0.0]) for x in xs],
+                   [scan_end_points(_scan(x, [x + 10.0]), fe, dense=True) for x in xs], truth)
+        out[static], _ = lm.match(scan_end_points(_scan(3.0, [13.0]), fe), truth + np.array([-0.05, 0.01, 0.0]))
+    assert out[False][0] - truth[0] < -0.2                         # dragged onto the newest copy
+    assert abs(out[True][0] - (truth[0] - 0.05)) < 0.01            # the guess along the corridor
+    assert abs(out[True][1]) < 0.02 and abs(out[True][2]) < 0.002
