@@ -60,8 +60,8 @@ class FrontEndConfig:
     odometry_factors: bool = True     # odometry increments in the graph, noise learned by EM
     odometry_gate: bool = False       # widen a match's covariance where it fails the chi-square test
                                       # against the odometry (``OdometryNoise.gate``)
-    static_map: bool = True           # local map of the end points the other keyframes confirm and
-                                      # do not see through (``static_points``: moving objects out)
+    static_map: str = "off"           # local map of the static end points only (``static_points``:
+                                      # "majority" or "confirmed"; "off": every end point)
 
     @property
     def local_radius(self) -> float:
@@ -149,8 +149,8 @@ class LocalMap:
         c = self.cfg
         k0 = max(0, len(kf_poses) - c.local_keyframes)
         world = [transform(kf_poses[k], kf_points[k]) for k in range(k0, len(kf_poses))]
-        if c.static_map:
-            keep = static_points(kf_poses[k0:], kf_points[k0:], 3.0 * c.sigma)
+        if c.static_map != "off":
+            keep = static_points(kf_poses[k0:], kf_points[k0:], 3.0 * c.sigma, c.static_map)
             if sum(int(m.sum()) for m in keep) >= 10:
                 world = [w[m] for w, m in zip(world, keep)]
         pts = np.concatenate(world)
@@ -214,7 +214,8 @@ class LocalMap:
         return m
 
 
-def static_points(poses: list[np.ndarray], points: list[np.ndarray], margin: float) -> list[np.ndarray]:
+def static_points(poses: list[np.ndarray], points: list[np.ndarray], margin: float,
+                  rule: str = "majority") -> list[np.ndarray]:
     """Per keyframe, (n_k,) bool: which of its end points are static, by the votes of the other
     keyframes (a polar z-buffer per keyframe j, its end points sorted by bearing). A point p seen
     from j between two neighbouring beams of j (bearings within 2 beam spacings) with end-point
@@ -222,10 +223,14 @@ def static_points(poses: list[np.ndarray], points: list[np.ndarray], margin: flo
         j *sees through* p   if |p|_j < min(r1, r2) - margin   (j's rays passed where p is: free)
         j *confirms* p       if min(r1, r2) - margin <= |p|_j <= max(r1, r2) + margin
         otherwise (behind j's surfaces, outside its field of view): no vote.
-    Static: more confirmations than see-throughs (the majority rule of ``slam.consistency``).
+    Static (``rule``): "majority": more confirmations than see-throughs (the rule of
+    ``slam.consistency``); "confirmed": at least one confirmation, see-throughs ignored (a thin
+    post that some keyframes' beams miss stays).
     A moving object fails it twice: its older copies are seen through by the later keyframes,
     its newest copy is confirmed by none (the older keyframes saw the object elsewhere). With
     one keyframe only there is no vote: every point is kept."""
+    if rule not in ("majority", "confirmed"):
+        raise ValueError(f"rule: must be 'majority' or 'confirmed', got {rule!r}")
     if len(points) < 2:
         return [np.ones(p.shape[0], bool) for p in points]
     world = np.concatenate([transform(pose, p) for pose, p in zip(poses, points)])
@@ -238,15 +243,17 @@ def static_points(poses: list[np.ndarray], points: list[np.ndarray], margin: flo
         b = np.arctan2(p[:, 1], p[:, 0])
         o = np.argsort(b)
         b, r = b[o], np.hypot(p[o, 0], p[o, 1])
-        q = relative_pose(np.broadcast_to(pose, (world.shape[0], 3)), np.c_[world, np.zeros(world.shape[0])])
-        qb, qr = np.arctan2(q[:, 1], q[:, 0]), np.hypot(q[:, 0], q[:, 1])
+        dx, dy = world[:, 0] - pose[0], world[:, 1] - pose[1]    # j's frame: R_j^T (p - t_j)
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        qx, qy = c * dx + s * dy, c * dy - s * dx
+        qb, qr = np.arctan2(qy, qx), np.hypot(qx, qy)
         i = np.clip(np.searchsorted(b, qb), 1, b.size - 1)
         tol = 2.0 * float(np.median(np.diff(b)))
         lo, hi = np.minimum(r[i - 1], r[i]), np.maximum(r[i - 1], r[i])
         voted = (owner != j) & (b[i - 1] - tol <= qb) & (qb <= b[i] + tol) & (b[i] - b[i - 1] <= tol)
         through += voted & (qr < lo - margin)
         confirm += voted & (qr >= lo - margin) & (qr <= hi + margin)
-    static = confirm > through
+    static = confirm > through if rule == "majority" else confirm >= 1
     return np.split(static, np.cumsum([p.shape[0] for p in points])[:-1])
 
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from slam.frontend2d import FrontEndConfig, LocalMap, scan_end_points, static_points, transform
 from slam.datasets.carmen import LaserScan
@@ -23,7 +24,8 @@ def _scan(x: float, obstacles: list[float]) -> LaserScan:
                      odom=np.array([x, 0, 0.0]))
 
 
-def test_a_surface_moving_with_the_robot_leaves_the_local_map():
+@pytest.mark.parametrize("rule", ["majority", "confirmed"])
+def test_a_surface_moving_with_the_robot_leaves_the_local_map(rule):
     """Twelve keyframes 0.25 m apart along a corridor; a wall across it 10 m ahead moves with the
     robot (a trolley, a group of people), another one at x = 15 m stands still. The moving copies
     are seen through by the later keyframes (older ones) or confirmed by none (the newest one):
@@ -32,7 +34,7 @@ def test_a_surface_moving_with_the_robot_leaves_the_local_map():
     xs = 0.25 * np.arange(12)
     poses = [np.array([x, 0.0, 0.0]) for x in xs]
     points = [scan_end_points(_scan(x, [x + 10.0, 15.0]), fe, dense=True) for x in xs]
-    keep = static_points(poses, points, 3.0 * fe.sigma)
+    keep = static_points(poses, points, 3.0 * fe.sigma, rule)
     world = [transform(p, q) for p, q in zip(poses, points)]
     for x, w, k in zip(xs, world, keep):
         moving = np.isclose(w[:, 0], x + 10.0, atol=1e-6) & (np.abs(w[:, 1]) < 3.0)
@@ -52,7 +54,7 @@ def test_the_match_follows_the_walls_not_the_moving_surface():
     truth = np.array([3.0, 0.0, 0.0])
     out = {}
     for static in (False, True):
-        fe = FrontEndConfig(static_map=static)
+        fe = FrontEndConfig(static_map="majority" if static else "off")
         lm = LocalMap(fe)
         lm.rebuild([np.array([x, 0.0, 0.0]) for x in xs],
                    [scan_end_points(_scan(x, [x + 10.0]), fe, dense=True) for x in xs], truth)
@@ -60,3 +62,32 @@ def test_the_match_follows_the_walls_not_the_moving_surface():
     assert out[False][0] - truth[0] < -0.2                         # dragged onto the newest copy
     assert abs(out[True][0] - (truth[0] - 0.05)) < 0.01            # the guess along the corridor
     assert abs(out[True][1]) < 0.02 and abs(out[True][2]) < 0.002
+
+
+def test_a_match_that_disagrees_with_the_odometry_gets_its_doubt_as_covariance():
+    """OdometryNoise.gate: a corridor match 0.3 m short of the odometry (a moving surface
+    dragged it) fails the chi-square test against Sigma_match + Sigma_odo; its covariance becomes
+    Sigma_match + d d^T, so that the disagreement is within one sigma; agreeing matches keep theirs."""
+    from factors.noise import GaussianUniform
+    from slam.frontend2d import OdometryNoise, _GATE_3SIGMA
+    from slam.se2 import compose, logmap, relative_pose
+    on = OdometryNoise(FrontEndConfig())
+    odo = np.array([0.4, 0.0, 0.0])
+    cov = np.diag([0.02, 0.001, 0.001]) ** 2
+    assert on.gate(odo, odo, cov) is cov                          # no fit yet: unchanged
+    on.model = GaussianUniform(np.array([0.05, 0.03, 0.02]), 0.9, 1.0, dim=3)
+    near = compose(odo, np.array([0.03, 0.002, 0.001]))[0]
+    np.testing.assert_array_equal(on.gate(odo, near, cov), cov)
+    far = compose(odo, np.array([-0.3, 0.0, 0.0]))[0]
+    d = logmap(relative_pose(odo, far))[0]
+    S = cov + np.diag(on.model.sigma ** 2)
+    assert d @ np.linalg.solve(S, d) > _GATE_3SIGMA
+    wide = on.gate(odo, far, cov)
+    np.testing.assert_allclose(wide, cov + np.outer(d, d))
+    assert d @ np.linalg.solve(wide + np.diag(on.model.sigma ** 2), d) < 1.0
+    assert on.suspect == 1
+
+
+def test_static_points_rejects_an_unknown_rule():
+    with pytest.raises(ValueError, match="rule"):
+        static_points([np.zeros(3)], [np.zeros((3, 2))], 0.15, "median")
