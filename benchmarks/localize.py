@@ -133,6 +133,8 @@ def main() -> int:
     ap.add_argument("--max-scans", type=int, default=None)
     ap.add_argument("--global-seeds", type=int, default=0, help="global localization on Intel, this many seeds")
     ap.add_argument("--global-particles", type=int, default=50000)
+    ap.add_argument("--global-method", choices=("mcl", "graph"), default="graph",
+                    help="the estimate measured for global localization (the CLI's --global default: graph)")
     ap.add_argument("--kidnap-seeds", type=int, default=0, help="kidnapped robot on Intel, this many seeds")
     ap.add_argument("--kidnap", default="1000,5000,2000", help="AT,TO,AFTER scans of the kidnapping")
     ap.add_argument("--no-amcl-global", action="store_true")
@@ -187,7 +189,8 @@ def run_global(args) -> dict:
     log, rel, stamps, times, odo, grid, ref = load_run(name, args)
     res = {"ours": [], "amcl": None}
     for seed in range(args.global_seeds):
-        run = run_ours(grid, log.scans, odo, args.min_particles, args.global_particles, None, "mcl", True, seed)
+        run = run_ours(grid, log.scans, odo, args.min_particles, args.global_particles, None,
+                       args.global_method, True, seed)
         m = metrics(run, stamps, times, rel, ref)
         res["ours"].append(m)
         print(f"global seed {seed}: converged after {m['converged_after']} scans, lost {m['lost']}, "
@@ -197,13 +200,13 @@ def run_global(args) -> dict:
         res["amcl"] = metrics(run, stamps, times, rel, ref)
     ok = [m["converged_after"] <= 300 for m in res["ours"]]
     print(f"\n### Global localization, Intel ({args.global_particles} particles max, uniform start)\n")
-    print("| run | converged after (scans) | lost after convergence | relations error (m) | ms/scan |")
+    print("| run | converged after (scans) | scans > 0.5 m off (whole log) | relations error (m) | ms/scan |")
     print("|---|---|---|---|---|")
     for s, m in enumerate(res["ours"]):
-        print(f"| ours MCL seed {s} | {m['converged_after']} | 0 by definition | {m['trans_mean_m']:.4f} | {m['ms_per_scan']:.2f} |")
+        print(f"| ours {args.global_method} seed {s} | {m['converged_after']} | {m['lost']} | {m['trans_mean_m']:.4f} | {m['ms_per_scan']:.2f} |")
     if res["amcl"] is not None:
         m = res["amcl"]
-        print(f"| AMCL | {m['converged_after']} | 0 by definition | {m['trans_mean_m']:.4f} | {m['ms_per_scan']:.2f} |")
+        print(f"| AMCL | {m['converged_after']} | {m['lost']} | {m['trans_mean_m']:.4f} | {m['ms_per_scan']:.2f} |")
     print(f"\nours converged within 300 scans (and never more than {LOST_M} m off afterwards) in "
           f"{sum(ok)} of {len(ok)} seeds")
     return res

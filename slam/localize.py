@@ -673,22 +673,44 @@ class _Grid:
         return self.g.occupied
 
 
+def first_convergence(mcl: MCL, scans: list, odometry: np.ndarray) -> tuple | None:
+    """Global localization until the filter first calls itself converged (its covariance test,
+    after at least one correction): (scan index, estimate, covariance), or None."""
+    mcl.start_uniform()
+    for i, s in enumerate(scans):
+        est, cov = mcl.step(odometry[i - 1] if i else None, odometry[i], s.ranges, s.angles)
+        if mcl.updates > 0 and mcl.converged(cov):
+            return i, est, cov
+    return None
+
+
 def calibrate(model, free: FreeSpace, scans: list, odometry: np.ndarray, cfg: LocalizeConfig,
               start) -> dict:
     """EM of the likelihood field's end-point model (EndPointModel.fit) at the poses of an MCL
     pass over the first ``calibration_scans`` scans (only those where that filter had converged):
-    the scan-to-map factors of the graph method use it. Returns {"scans", "params" or None}."""
+    the scan-to-map factors of the graph method use it. Global localization (``start`` None):
+    the same tracking pass, from the scan where global MCL first converged, at its estimate and
+    covariance (the poses of a cloud still spread over the map would widen the fit).
+    Returns {"scans", "params" or None, "from_scan"}."""
     from factors.fields import DistanceField, EndPointModel
     from factors.particles import LikelihoodFieldBatch
     n = min(int(cfg.sensor.calibration_scans), len(scans))
     if n == 0:
         return {"scans": 0, "params": None}
+    first, start_cov = 0, np.diag(np.square(cfg.start_sigma))
+    if start is None:
+        found = first_convergence(MCL(model, free, cfg.mcl), scans, odometry)
+        if found is None:
+            return {"scans": 0, "params": None}
+        first, start, start_cov = found
+        n = min(n, len(scans) - first)
     mcl = MCL(model, free, cfg.mcl)
-    res = run_mcl(mcl, scans[:n], odometry[:n], start=start,
-                  start_cov=np.diag(np.square(cfg.start_sigma)), progress=False)
+    res = run_mcl(mcl, scans[first:first + n], odometry[first:first + n], start=start,
+                  start_cov=start_cov, progress=False)
     ok = np.flatnonzero(res.converged)
     if ok.size < 10:
-        return {"scans": int(ok.size), "params": None}
+        return {"scans": int(ok.size), "params": None, "from_scan": first}
+    ok_scans = [scans[first + i] for i in ok]
     lf = model
     if not isinstance(model, LikelihoodFieldBatch):
         f = map_distance_field(_Grid(model.grid), cfg.sensor.max_dist)
@@ -696,11 +718,12 @@ def calibrate(model, free: FreeSpace, scans: list, odometry: np.ndarray, cfg: Lo
                                                    max_dist=cfg.sensor.max_dist,
                                                    range_max=model.model.range_max),
                                   subsample=model.subsample, min_range=cfg.sensor.min_range)
-    params = fit_model(lf, [scans[i] for i in ok], res.poses[ok])
-    return {"scans": int(ok.size), "seconds": res.seconds, "params": params}
+    params = fit_model(lf, ok_scans, res.poses[ok])
+    return {"scans": int(ok.size), "seconds": res.seconds, "params": params, "from_scan": first}
 
 
 __all__ = ["MotionNoise", "ParticleCount", "Recovery", "MCLConfig", "MCL", "FreeSpace",
            "sample_motion_model_odometry", "low_variance_resample", "kld_bound", "kld_sample",
            "weighted_estimate", "cluster_estimate", "run_mcl", "LocalizationResult", "Scan",
-           "kidnapped", "SensorConfig", "map_distance_field", "make_model", "fit_model", "LocalizeConfig", "Localization", "localize", "calibrate"]
+           "kidnapped", "SensorConfig", "map_distance_field", "make_model", "fit_model", "LocalizeConfig", "Localization", "localize", "calibrate",
+           "first_convergence"]

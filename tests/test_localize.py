@@ -141,3 +141,22 @@ def test_bad_config_is_named():
         MCLConfig(recovery=Recovery(enabled=True, alpha_slow=0.5, alpha_fast=0.1)).check()
     with pytest.raises(ValueError, match="free"):
         FreeSpace(np.zeros((3, 3), bool), 0.1, (0, 0))
+
+
+def test_global_calibration_starts_where_global_mcl_converged(sim_world):
+    """The graph method's EM calibration under global localization: global MCL runs until its
+    own convergence test holds (first_convergence), then the tracking pass of calibrate starts
+    there, at MCL's estimate; the fitted end-point model is the one of the known-start pass
+    (the poses of a cloud still spread over the map would widen it)."""
+    from slam.localize import LocalizeConfig, SensorConfig, calibrate, first_convergence
+    sim, odo, scans, model, free = sim_world
+    mcl = MCLConfig(seed=1, progress=False, count=ParticleCount(min_particles=500, max_particles=100_000),
+                    motion=MotionNoise(0.1, 0.1, 0.1, 0.1), recovery=Recovery(enabled=True))
+    cfg = LocalizeConfig(sensor=SensorConfig(calibration_scans=100), mcl=mcl)
+    i, est, cov = first_convergence(MCL(model, free, mcl), scans, odo)
+    assert 0 < i < 60 and np.hypot(*(est[:2] - sim.poses[i, :2])) < 0.3
+    known = calibrate(model, free, scans, odo, cfg, sim.poses[0])
+    found = calibrate(model, free, scans, odo, cfg, None)
+    assert known["from_scan"] == 0 and found["from_scan"] == i and found["scans"] > 50
+    for k in ("sigma_hit", "z_hit"):
+        assert found["params"][k] == pytest.approx(known["params"][k], rel=0.1)

@@ -18,11 +18,13 @@ def register(sub) -> None:
     p.add_argument("--log", type=Path, required=True, help="CARMEN log (.clf/.log, optionally .bz2/.gz)")
     p.add_argument("--model", choices=("field", "beam"), default="field",
                    help="measurement model: likelihood field (default) or beam model (ray cast)")
-    p.add_argument("--method", choices=("mcl", "graph"), default="mcl",
+    p.add_argument("--method", choices=("mcl", "graph"), default=None,
                    help="mcl: Monte Carlo localization; graph: fixed-lag smoother over odometry and "
-                        "scan-to-map factors, started from MCL once it has converged")
+                        "scan-to-map factors, started from MCL once it has converged (default: mcl, "
+                        "graph with --global)")
     p.add_argument("--global", dest="global_start", action="store_true",
-                   help="global localization: particles uniform over free space (augmented MCL)")
+                   help="global localization: particles uniform over free space (augmented MCL), the "
+                        "smoother beside it reports the pose once MCL has converged (--method graph)")
     p.add_argument("--start", type=float, nargs=3, default=None, metavar=("X", "Y", "THETA"),
                    help="known start pose in the map (default: the log's first odometry pose)")
     p.add_argument("--particles", type=int, default=None,
@@ -86,6 +88,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--particles / --min-particles: need 1 <= {args.min_particles} <= {n_max}")
     if args.global_start and args.start is not None:
         raise ValueError("--global and --start: give one of them")
+    if args.method is None:
+        args.method = "graph" if args.global_start else "mcl"
     check_outputs(args, plot="--plot")
     for path, flag in ((args.relations, "--relations"), (args.reference, "--reference"), (args.map_yaml, "--map")):
         check_input_file(path, flag)
