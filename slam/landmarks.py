@@ -73,6 +73,7 @@ from factors.triangulate import (DegenerateGeometryError, intersect_rays, invert
                                  trilaterate, wrap_angle)
 from slam.datasets.landmark_log import LandmarkLog
 from slam.optimize import Incremental, optimize
+from slam.se2 import compose_chain
 
 SENSORS = ("range", "bearing", "range-bearing")
 NOISES = ("gaussian", "huber", "cauchy", "mixture", "mixture-adaptive")
@@ -1027,15 +1028,12 @@ def _reintegrate(start: np.ndarray, end: np.ndarray, odometry: np.ndarray) -> np
     """Poses (n+1, 3) from ``start`` to ``end`` along n odometry steps: the headings turn as the
     odometry, the positions move as it does along them, and the mismatch at ``end`` (heading
     wrapped to the minimal winding, position) is spread linearly over the steps."""
-    n = len(odometry)
-    frac = np.arange(n + 1) / max(n, 1)
-    turn = np.concatenate([[0.0], np.cumsum(odometry[:, 2])])
-    th = start[2] + turn + frac * wrap_angle(end[2] - start[2] - turn[-1])
-    c, s = np.cos(th[:-1]), np.sin(th[:-1])
-    step = np.column_stack([c * odometry[:, 0] - s * odometry[:, 1], s * odometry[:, 0] + c * odometry[:, 1]])
-    xy = start[:2] + np.concatenate([[np.zeros(2)], np.cumsum(step, axis=0)])
-    xy += frac[:, None] * (end[:2] - xy[-1])[None]
-    return np.column_stack([xy, wrap_angle(th)])
+    d = np.array(odometry, dtype=float).reshape(-1, 3)
+    if len(d):
+        d[:, 2] += wrap_angle(end[2] - start[2] - d[:, 2].sum()) / len(d)
+    p = compose_chain(start, d)
+    p[:, :2] += (np.arange(len(p)) / max(len(d), 1))[:, None] * (end[:2] - p[-1, :2])
+    return p
 
 
 def _poses_of(values: gtsam.Values, n: int) -> np.ndarray:

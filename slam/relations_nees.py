@@ -13,7 +13,7 @@ import numpy as np
 
 from slam.datasets.carmen import _stamp_key
 from slam.frontend2d import FrontEndChain
-from slam.se2 import compose, logmap, relative_pose
+from slam.se2 import compose, compose_chain, logmap, relative_pose
 
 CHI2_3_MEAN, CHI2_3_MEDIAN, CHI2_3_95 = 3.0, 2.366, 7.815
 
@@ -40,11 +40,7 @@ def compound(steps: np.ndarray, covs: np.ndarray) -> tuple[np.ndarray, np.ndarra
         raise ValueError(f"steps, covs: lengths differ ({steps.shape[0]} and {covs.shape[0]})")
     if steps.shape[0] == 0:
         return np.zeros(3), np.zeros((3, 3))
-    th = np.cumsum(steps[:, 2])
-    before = np.r_[0.0, th[:-1]]
-    c, s = np.cos(before), np.sin(before)
-    t = np.cumsum(np.c_[c * steps[:, 0] - s * steps[:, 1], s * steps[:, 0] + c * steps[:, 1]], axis=0)
-    C = np.c_[t, th]
+    C = compose_chain(np.zeros(3), steps, wrap=False)[1:]
     A = adjoint(relative_pose(np.broadcast_to(C[-1], C.shape), C))     # Ad(P_i^-1) = Ad(C_n^-1 C_i)
     S = np.einsum("nij,njk,nlk->il", A, covs, A)
     T = C[-1].copy()

@@ -24,6 +24,18 @@ def compose(a: np.ndarray, d: np.ndarray) -> np.ndarray:
                      wrap_angle(a[:, 2] + d[:, 2])], axis=1)
 
 
+def compose_chain(start: np.ndarray, deltas: np.ndarray, wrap: bool = True) -> np.ndarray:
+    """Poses (N+1, 3) x_0 = start, x_{i+1} = x_i (+) delta_i (Pose2 compose), vectorised through the
+    cumulative heading; ``wrap=False`` leaves the headings unwrapped (start + the summed turns)."""
+    start = np.asarray(start, dtype=float).reshape(3)
+    d = np.asarray(deltas, dtype=float).reshape(-1, 3)
+    th = start[2] + np.concatenate([[0.0], np.cumsum(d[:, 2])])
+    c, s = np.cos(th[:-1]), np.sin(th[:-1])
+    x = start[0] + np.concatenate([[0.0], np.cumsum(c * d[:, 0] - s * d[:, 1])])
+    y = start[1] + np.concatenate([[0.0], np.cumsum(s * d[:, 0] + c * d[:, 1])])
+    return np.column_stack([x, y, wrap_angle(th) if wrap else th])
+
+
 def logmap(d: np.ndarray) -> np.ndarray:
     """Tangent (v_x, v_y, omega) of (N, 3) relative poses: gtsam's Pose2.Logmap, vectorised."""
     d = np.atleast_2d(d)

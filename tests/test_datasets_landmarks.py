@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 import scipy.io
 
-from slam.datasets.landmark_log import ParseError, compose_chain
+from slam.datasets.landmark_log import ParseError
 from slam.datasets.mrclam import integrate_unicycle, load_mrclam
 from slam.datasets.plaza import load_plaza
 from slam.datasets.victoria import gtsam_graph_error, load_victoria
 from slam.evaluate import interpolate_poses
+from slam.se2 import compose_chain
 
 
 # ----------------------------------------------------------------------------- Plaza (gtsam wheel)

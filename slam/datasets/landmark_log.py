@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from slam.se2 import compose_chain
+
 __all__ = ["LandmarkLog", "read_numeric_table", "ParseError"]
 
 
@@ -133,14 +135,3 @@ class LandmarkLog:
         return compose_chain(self.start, self.odometry)
 
 
-def compose_chain(start, deltas) -> np.ndarray:
-    """Poses x_{i+1} = x_i (+) delta_i (Pose2 composition), vectorised via cumulative heading."""
-    start = np.asarray(start, dtype=float)
-    d = np.asarray(deltas, dtype=float).reshape(-1, 3)
-    th = start[2] + np.concatenate([[0.0], np.cumsum(d[:, 2])])
-    c, s = np.cos(th[:-1]), np.sin(th[:-1])
-    dx = c * d[:, 0] - s * d[:, 1]
-    dy = s * d[:, 0] + c * d[:, 1]
-    x = start[0] + np.concatenate([[0.0], np.cumsum(dx)])
-    y = start[1] + np.concatenate([[0.0], np.cumsum(dy)])
-    return np.column_stack([x, y, (th + np.pi) % (2 * np.pi) - np.pi])

@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from slam.datasets import data_root
-from slam.datasets.landmark_log import LandmarkLog, ParseError, compose_chain, read_numeric_table
-from slam.se2 import relative_pose
+from slam.datasets.landmark_log import LandmarkLog, ParseError, read_numeric_table
+from slam.se2 import compose_chain, relative_pose
 
 __all__ = ["load_mrclam", "integrate_unicycle", "default_folder"]
 

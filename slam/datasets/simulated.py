@@ -20,7 +20,7 @@ import numpy as np
 
 from factors.detection import wrap_angle  # noqa: F401  (re-exported for tests and pipelines)
 from factors.validate import as_finite, positive_scalar
-from slam.se2 import compose, relative_pose  # noqa: F401  (re-exported)
+from slam.se2 import compose, compose_chain, relative_pose  # noqa: F401  (re-exported)
 
 
 # ====================================================================== worlds
@@ -262,10 +262,7 @@ def odometry(poses: np.ndarray, sigma=(0.02, 0.01, 0.01), seed: int = 0
 
 def dead_reckoning(start: np.ndarray, odom: np.ndarray) -> np.ndarray:
     """Chain relative motions from ``start``: (N, 3) poses."""
-    out = [np.asarray(start, dtype=float)]
-    for d in np.asarray(odom, dtype=float):
-        out.append(compose(out[-1], d)[0])
-    return np.array(out)
+    return compose_chain(start, odom)
 
 
 def to_pose2(p):
