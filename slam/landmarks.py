@@ -30,9 +30,11 @@ The pipeline (``LandmarkSLAM.run``), one line per step:
        re-integrated from the odometry and kept when that raises the likelihood
        (``_unwind_headings``). The odometry scales (``calibrate``) are held
        at 1 until then and released for a last selftune (a graduated schedule: free scales
-       open wrong basins from a drifted start). Then, with the tuned noise, the odometry
-       heading rate by marginal likelihood over a grid (``heading_rates``) and the command-delay
-       profile;
+       open wrong basins from a drifted start). Range-only (``correlated_sensors``): the tuned
+       sigma inflated by sqrt((1 + rho) / (1 - rho)) for the residuals' lag-1 autocorrelation rho
+       along each landmark's readings (AR(1) errors: fewer independent readings than readings),
+       re-solved. Then, with the tuned noise, the odometry heading rate by marginal likelihood
+       over a grid (``heading_rates``) and the command-delay profile;
     5. marginal covariances of the landmarks; a ``LandmarkResult`` with trajectory, landmarks,
        covariances, timings.
 
@@ -130,6 +132,9 @@ class SelfTuning:
     """mixture-adaptive: slam.selftune rounds."""
     rounds: int = 8
     range_scale: bool = True            # fit z = a + b d (the scale / offset as a graph variable)
+    correlated_sensors: tuple[str, ...] = ("range",)  # sensors whose tuned sigmas are inflated for the
+                                        # residuals' correlation along each landmark (``_decorrelate``)
+    correlation_passes: int = 3         # (rho at the estimate, inflate, re-solve) rounds
 
 
 # flat names (LandmarkConfig.of, suggested_config overrides) -> (group, field)
@@ -148,7 +153,8 @@ _FLAT = {"range_sigma": ("measurement", "range_sigma"), "bearing_sigma": ("measu
          "chunk": ("smoothing", "chunk"), "chunk_iterations": ("smoothing", "chunk_iterations"),
          "final_iterations": ("smoothing", "final_iterations"),
          "adaptive_walk": ("smoothing", "adaptive_walk"),
-         "em_rounds": ("em", "rounds"), "estimate_range_scale": ("em", "range_scale")}
+         "em_rounds": ("em", "rounds"), "estimate_range_scale": ("em", "range_scale"),
+         "correlated_sensors": ("em", "correlated_sensors"), "correlation_passes": ("em", "correlation_passes")}
 
 
 @dataclass
@@ -767,7 +773,38 @@ class LandmarkSLAM:
             values = gtsam.Values(values)
             values.insert(ODO_KEY, gtsam.Point2(*self.params.odometry_scale))
             values, error = self._selftune(walk, values, active, scaled, True)
+        if c.sensor in c.em.correlated_sensors:
+            values, error = self._decorrelate(walk, values, active, scaled, cal)
         return values, active, error
+
+    def _decorrelate(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray, scaled: bool,
+                     cal: bool) -> tuple[gtsam.Values, float]:
+        """EM treats the readings as independent, but their errors are correlated along each
+        landmark's readings (MR.CLAM ranges: lag-1 autocorrelation 0.45-0.8 of the residuals at
+        the self-tuned estimate), so the estimate bends to follow them. For AR(1) errors n readings
+        carry the information of n (1 - rho) / (1 + rho) independent ones (the variance of their
+        mean), so each tuned inlier sigma is inflated by sqrt((1 + rho) / (1 - rho)), rho =
+        ``lag1_autocorrelation`` of the inlier residuals (responsibility > 1/2) at the estimate,
+        and the graph is solved again; ``correlation_passes`` times, rho re-measured at each new
+        estimate (the EM sigma stays the base). The inflated mixtures stay in ``tuned``."""
+        fitted = list(self.tuned)
+        act = np.asarray(active, int)
+        error = float("nan")
+        for _ in range(self.cfg.em.correlation_passes):
+            poses = _poses_of(values, len(self.log.times))
+            points = np.array([np.asarray(values.atPoint2(L(int(j)))) for j in self.m_lm[act]]).reshape(-1, 2)
+            rhos = []
+            for nz, r in zip(fitted, self._component_residuals(act, poses, points)):
+                inlier = nz.responsibilities(r)[-1] < 0.5
+                rhos.append(lag1_autocorrelation(r[inlier], self.m_lm[act][inlier]))
+            self.tuned = [GaussianUniform(nz.sigma * np.sqrt((1 + rho) / (1 - rho)), nz.w_inlier, nz.outlier_density)
+                          for nz, rho in zip(fitted, rhos)]
+            values, error = self._batch(walk, values, active, scaled, cal)
+            walk.history.append({"residual_lag1": rhos, "em_sigma": [float(nz.sigma[0]) for nz in fitted],
+                                 "noise": [repr(nz) for nz in self.tuned]})
+        for comp, nz in zip(self.components(), self.tuned):
+            setattr(self.params, f"{comp}_sigma", float(nz.sigma[0]))
+        return values, error
 
     def _selftune(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray, scaled: bool,
                   cal: bool) -> tuple[gtsam.Values, float]:
@@ -1034,6 +1071,25 @@ def _reintegrate(start: np.ndarray, end: np.ndarray, odometry: np.ndarray) -> np
     p = compose_chain(start, d)
     p[:, :2] += (np.arange(len(p)) / max(len(d), 1))[:, None] * (end[:2] - p[-1, :2])
     return p
+
+
+def lag1_autocorrelation(r: np.ndarray, groups: np.ndarray) -> float:
+    """Pooled lag-1 autocorrelation of residuals r along each group's sequence (r in time order
+    within each group, e.g. a landmark's readings): with x = r minus its group's mean,
+    rho = sum x_k x_{k+1} / sum x_k^2 over consecutive pairs of the same group, clipped to
+    [0, 0.99] (no deflation for negative correlation); 0 when no group has two readings."""
+    r, groups = np.asarray(r, float).ravel(), np.asarray(groups).ravel()
+    if r.shape != groups.shape:
+        raise ValueError(f"r, groups: lengths differ ({r.size} vs {groups.size})")
+    order = np.argsort(groups, kind="stable")
+    r, groups = r[order], groups[order]
+    _, inv = np.unique(groups, return_inverse=True)
+    x = r - (np.bincount(inv, r) / np.bincount(inv))[inv]
+    same = groups[1:] == groups[:-1]
+    den = float(np.sum(x ** 2))
+    if not same.any() or den <= 0:
+        return 0.0
+    return float(np.clip(np.sum(x[1:][same] * x[:-1][same]) / den, 0.0, 0.99))
 
 
 def _poses_of(values: gtsam.Values, n: int) -> np.ndarray:

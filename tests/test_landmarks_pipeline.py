@@ -398,3 +398,51 @@ def test_mixture_adaptive_releases_the_odometry_scales_last():
     tuned_runs = [i for i, h in enumerate(res.history) if h.get("round") == 0]
     assert len(tuned_runs) == 2  # one selftune with the scales at 1, one with them free
     assert evaluate(log, res)["ate_rmse_aligned_m"] < 0.1
+
+
+def test_lag1_autocorrelation_of_ar1_residuals_per_landmark():
+    """Pooled lag-1 autocorrelation along each group: AR(1) sequences with rho = 0.7 and
+    different means per group give ~0.7 (the means removed), white ones ~0, anti-correlated ones
+    clip to 0; groups interleaved in time are separated; mismatched lengths raise."""
+    from slam.landmarks import lag1_autocorrelation
+    rng = np.random.default_rng(3)
+    n, rho = 4000, 0.7
+    seqs = []
+    for mean in (0.5, -0.2, 0.0):
+        x = np.empty(n)
+        x[0] = rng.standard_normal()
+        for k in range(1, n):
+            x[k] = rho * x[k - 1] + np.sqrt(1 - rho ** 2) * rng.standard_normal()
+        seqs.append(mean + 0.1 * x)
+    r = np.stack(seqs, axis=1).ravel()          # readings of the three groups interleaved in time
+    groups = np.tile([6, 7, 8], n)
+    assert abs(lag1_autocorrelation(r, groups) - rho) < 0.03
+    assert abs(lag1_autocorrelation(rng.standard_normal(3000), np.repeat([1, 2, 3], 1000))) < 0.05
+    assert lag1_autocorrelation(np.tile([1.0, -1.0], 50), np.zeros(100)) == 0.0
+    assert lag1_autocorrelation(np.ones(3), np.arange(3)) == 0.0
+    with pytest.raises(ValueError, match="lengths"):
+        lag1_autocorrelation(np.ones(3), np.zeros(2))
+
+
+def test_range_only_inflates_the_tuned_sigma_for_correlated_residuals():
+    """mixture-adaptive range-only: with readings whose errors are an AR(1) sequence along each
+    landmark (rho 0.8), the last step measures rho at the estimate and inflates the EM sigma by
+    sqrt((1 + rho) / (1 - rho)); the history records rho per pass."""
+    log = _world_log(10, sigma_r=0.0, laps=1.0)
+    rng = np.random.default_rng(10)
+    e = np.zeros(len(log.meas_range))
+    for j in np.unique(log.meas_landmark):
+        idx = np.flatnonzero(log.meas_landmark == j)
+        for a, b in zip(idx[:-1], idx[1:]):
+            e[b] = 0.8 * e[a] + np.sqrt(1 - 0.8 ** 2) * 0.05 * rng.standard_normal()
+    log.meas_range = log.meas_range + e
+    cfg = LandmarkConfig.of(sensor="range", noise="mixture-adaptive", range_sigma=0.1, init_max_std=0.5,
+                            estimate_range_scale=False, correlation_passes=2, marginals=False)
+    res = run_landmark_slam(log, cfg)
+    passes = [h for h in res.history if "residual_lag1" in h]
+    assert len(passes) == 2
+    rho = passes[-1]["residual_lag1"][0]
+    assert 0.3 < rho < 0.95
+    em_sigma = passes[-1]["em_sigma"][0]
+    assert res.noise.range_sigma == pytest.approx(em_sigma * np.sqrt((1 + rho) / (1 - rho)), rel=1e-9)
+    assert evaluate(log, res)["ate_rmse_aligned_m"] < 0.3
