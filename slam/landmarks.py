@@ -786,7 +786,8 @@ class LandmarkSLAM:
         mean), so each tuned inlier sigma is inflated by sqrt((1 + rho) / (1 - rho)), rho =
         ``lag1_autocorrelation`` of the inlier residuals (responsibility > 1/2) at the estimate,
         and the graph is solved again; ``correlation_passes`` times, rho re-measured at each new
-        estimate (the EM sigma stays the base). The inflated mixtures stay in ``tuned``."""
+        estimate (the EM sigma stays the base; no re-solve when rho is 0 at the EM estimate). The
+        inflated mixtures stay in ``tuned``."""
         fitted = list(self.tuned)
         act = np.asarray(active, int)
         error = float("nan")
@@ -797,6 +798,8 @@ class LandmarkSLAM:
             for nz, r in zip(fitted, self._component_residuals(act, poses, points)):
                 inlier = nz.responsibilities(r)[-1] < 0.5
                 rhos.append(lag1_autocorrelation(r[inlier], self.m_lm[act][inlier]))
+            if not any(rhos) and all(a is b for a, b in zip(self.tuned, fitted)):
+                break  # uncorrelated (e.g. Plaza: rho clips to 0): nothing to re-solve
             self.tuned = [GaussianUniform(nz.sigma * np.sqrt((1 + rho) / (1 - rho)), nz.w_inlier, nz.outlier_density)
                           for nz, rho in zip(fitted, rhos)]
             values, error = self._batch(walk, values, active, scaled, cal)
