@@ -17,8 +17,8 @@ beam covariance sees), so the loop search keeps the tempered one (BENCHMARKS.md)
 odometry increment with a noise learned from the log (``OdometryNoise``, EM): where the match
 is weak, the odometry carries the step. Every scan keeps its own beam angles,
 count and maximum range (ROBOTLASER1 logs change them from line to line): nothing here
-stacks scans into one array. Optionally (``FrontEndConfig.static_map``, off: it made MIT CSAIL's
-map worse, BENCHMARKS.md) the local map holds only the end points the other local keyframes confirm
+stacks scans into one array. Optionally (``FrontEndConfig.static_map``, off: MIT CSAIL's map worse,
+fr-clinic's no better, BENCHMARKS.md) the local map holds only the end points the other local keyframes confirm
 and do not see through (``static_points``: moving objects out).
 """
 from __future__ import annotations
