@@ -30,7 +30,7 @@ The pipeline (``LandmarkSLAM.run``), one line per step:
        re-integrated from the odometry and kept when that raises the likelihood
        (``_unwind_headings``). The odometry scales (``calibrate``) are held
        at 1 until then and released for a last selftune (a graduated schedule: free scales
-       open wrong basins from a drifted start). Range-only (``correlated_sensors``): the tuned
+       open wrong basins from a drifted start). Every component's tuned
        sigma inflated by sqrt((1 + rho) / (1 - rho)) for the residuals' lag-1 autocorrelation rho
        along each landmark's readings (AR(1) errors: fewer independent readings than readings),
        re-solved. Then, with the tuned noise, the odometry heading rate by marginal likelihood
@@ -132,9 +132,8 @@ class SelfTuning:
     """mixture-adaptive: slam.selftune rounds."""
     rounds: int = 8
     range_scale: bool = True            # fit z = a + b d (the scale / offset as a graph variable)
-    correlated_sensors: tuple[str, ...] = ("range",)  # sensors whose tuned sigmas are inflated for the
-                                        # residuals' correlation along each landmark (``_decorrelate``)
-    correlation_passes: int = 3         # (rho at the estimate, inflate, re-solve) rounds
+    correlation_passes: int = 3         # (rho at the estimate, inflate, re-solve) rounds of
+                                        # ``_decorrelate``, every sensor; 0: readings taken as independent
 
 
 # flat names (LandmarkConfig.of, suggested_config overrides) -> (group, field)
@@ -154,7 +153,7 @@ _FLAT = {"range_sigma": ("measurement", "range_sigma"), "bearing_sigma": ("measu
          "final_iterations": ("smoothing", "final_iterations"),
          "adaptive_walk": ("smoothing", "adaptive_walk"),
          "em_rounds": ("em", "rounds"), "estimate_range_scale": ("em", "range_scale"),
-         "correlated_sensors": ("em", "correlated_sensors"), "correlation_passes": ("em", "correlation_passes")}
+         "correlation_passes": ("em", "correlation_passes")}
 
 
 @dataclass
@@ -773,14 +772,14 @@ class LandmarkSLAM:
             values = gtsam.Values(values)
             values.insert(ODO_KEY, gtsam.Point2(*self.params.odometry_scale))
             values, error = self._selftune(walk, values, active, scaled, True)
-        if c.sensor in c.em.correlated_sensors:
+        if c.em.correlation_passes:
             values, error = self._decorrelate(walk, values, active, scaled, cal)
         return values, active, error
 
     def _decorrelate(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray, scaled: bool,
                      cal: bool) -> tuple[gtsam.Values, float]:
         """EM treats the readings as independent, but their errors are correlated along each
-        landmark's readings (MR.CLAM ranges: lag-1 autocorrelation 0.45-0.8 of the residuals at
+        landmark's readings (MR.CLAM ranges and bearings: lag-1 autocorrelation 0.45-0.8 of the residuals at
         the self-tuned estimate), so the estimate bends to follow them. For AR(1) errors n readings
         carry the information of n (1 - rho) / (1 + rho) independent ones (the variance of their
         mean), so each tuned inlier sigma is inflated by sqrt((1 + rho) / (1 - rho)), rho =

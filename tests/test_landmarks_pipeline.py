@@ -446,3 +446,26 @@ def test_range_only_inflates_the_tuned_sigma_for_correlated_residuals():
     em_sigma = passes[-1]["em_sigma"][0]
     assert res.noise.range_sigma == pytest.approx(em_sigma * np.sqrt((1 + rho) / (1 - rho)), rel=1e-9)
     assert evaluate(log, res)["ate_rmse_aligned_m"] < 0.3
+
+
+def test_range_bearing_inflates_each_component_for_its_own_correlation():
+    """The same step on range-bearing (one configuration for every sensor): one rho per component
+    (bearing, range), each tuned sigma inflated by its own; correlation_passes=0 switches it off."""
+    log = _world_log(10, sigma_r=0.0, laps=1.0)
+    rng = np.random.default_rng(11)
+    e = np.zeros(len(log.meas_range))
+    for j in np.unique(log.meas_landmark):
+        idx = np.flatnonzero(log.meas_landmark == j)
+        for a, b in zip(idx[:-1], idx[1:]):
+            e[b] = 0.8 * e[a] + np.sqrt(1 - 0.8 ** 2) * 0.05 * rng.standard_normal()
+    log.meas_range = log.meas_range + e
+    kw = dict(sensor="range-bearing", noise="mixture-adaptive", range_sigma=0.1, init_max_std=0.5,
+              estimate_range_scale=False, marginals=False)
+    res = run_landmark_slam(log, LandmarkConfig.of(correlation_passes=1, **kw))
+    (last,) = [h for h in res.history if "residual_lag1" in h]
+    rho_b, rho_r = last["residual_lag1"]
+    assert 0.3 < rho_r < 0.95 and 0.0 <= rho_b <= 0.99
+    assert res.noise.bearing_sigma == pytest.approx(last["em_sigma"][0] * np.sqrt((1 + rho_b) / (1 - rho_b)), rel=1e-9)
+    assert res.noise.range_sigma == pytest.approx(last["em_sigma"][1] * np.sqrt((1 + rho_r) / (1 - rho_r)), rel=1e-9)
+    off = run_landmark_slam(log, LandmarkConfig.of(correlation_passes=0, **kw))
+    assert not [h for h in off.history if "residual_lag1" in h]
