@@ -424,18 +424,25 @@ def test_lag1_autocorrelation_of_ar1_residuals_per_landmark():
         lag1_autocorrelation(np.ones(3), np.zeros(2))
 
 
-def test_range_only_inflates_the_tuned_sigma_for_correlated_residuals():
-    """mixture-adaptive range-only: with readings whose errors are an AR(1) sequence along each
-    landmark (rho 0.8), the last step measures rho at the estimate and inflates the EM sigma by
-    sqrt((1 + rho) / (1 - rho)); the history records rho per pass."""
+def _ar1_range_log(seed: int, rho: float = 0.8, sigma: float = 0.05):
+    """The simulated world of _world_log with range errors that are an AR(1) sequence (rho, stationary
+    sigma) along each landmark's readings."""
     log = _world_log(10, sigma_r=0.0, laps=1.0)
-    rng = np.random.default_rng(10)
+    rng = np.random.default_rng(seed)
     e = np.zeros(len(log.meas_range))
     for j in np.unique(log.meas_landmark):
         idx = np.flatnonzero(log.meas_landmark == j)
         for a, b in zip(idx[:-1], idx[1:]):
-            e[b] = 0.8 * e[a] + np.sqrt(1 - 0.8 ** 2) * 0.05 * rng.standard_normal()
+            e[b] = rho * e[a] + np.sqrt(1 - rho ** 2) * sigma * rng.standard_normal()
     log.meas_range = log.meas_range + e
+    return log
+
+
+def test_range_only_inflates_the_tuned_sigma_for_correlated_residuals():
+    """mixture-adaptive range-only: with readings whose errors are an AR(1) sequence along each
+    landmark (rho 0.8), the last step measures rho at the estimate and inflates the EM sigma by
+    sqrt((1 + rho) / (1 - rho)); the history records rho per pass."""
+    log = _ar1_range_log(seed=10)
     cfg = LandmarkConfig.of(sensor="range", noise="mixture-adaptive", range_sigma=0.1, init_max_std=0.5,
                             estimate_range_scale=False, correlation_passes=2, marginals=False)
     res = run_landmark_slam(log, cfg)
@@ -451,14 +458,7 @@ def test_range_only_inflates_the_tuned_sigma_for_correlated_residuals():
 def test_range_bearing_inflates_each_component_for_its_own_correlation():
     """The same step on range-bearing (one configuration for every sensor): one rho per component
     (bearing, range), each tuned sigma inflated by its own; correlation_passes=0 switches it off."""
-    log = _world_log(10, sigma_r=0.0, laps=1.0)
-    rng = np.random.default_rng(11)
-    e = np.zeros(len(log.meas_range))
-    for j in np.unique(log.meas_landmark):
-        idx = np.flatnonzero(log.meas_landmark == j)
-        for a, b in zip(idx[:-1], idx[1:]):
-            e[b] = 0.8 * e[a] + np.sqrt(1 - 0.8 ** 2) * 0.05 * rng.standard_normal()
-    log.meas_range = log.meas_range + e
+    log = _ar1_range_log(seed=11)
     kw = dict(sensor="range-bearing", noise="mixture-adaptive", range_sigma=0.1, init_max_std=0.5,
               estimate_range_scale=False, marginals=False)
     res = run_landmark_slam(log, LandmarkConfig.of(correlation_passes=1, **kw))
