@@ -145,8 +145,8 @@ class LocalMap:
         return self.field is not None
 
     def rebuild(self, kf_poses: list[np.ndarray], kf_points: list[np.ndarray], around: np.ndarray) -> None:
-        """Likelihood field of the last ``local_keyframes`` keyframes' static end points
-        (``static_points``), cropped to ``local_radius`` around ``around``."""
+        """Likelihood field of the last ``local_keyframes`` keyframes' end points (only the static
+        ones, ``static_points``, when ``static_map`` is on), cropped to ``local_radius`` around ``around``."""
         t0 = time.perf_counter()
         c = self.cfg
         k0 = max(0, len(kf_poses) - c.local_keyframes)
