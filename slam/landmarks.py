@@ -791,10 +791,8 @@ class LandmarkSLAM:
         act = np.asarray(active, int)
         error = float("nan")
         for _ in range(self.cfg.em.correlation_passes):
-            poses = _poses_of(values, len(self.log.times))
-            points = np.array([np.asarray(values.atPoint2(L(int(j)))) for j in self.m_lm[act]]).reshape(-1, 2)
             rhos = []
-            for nz, r in zip(fitted, self._component_residuals(act, poses, points)):
+            for nz, r in zip(fitted, self._residuals_at(values, act)[1]):
                 inlier = nz.responsibilities(r)[-1] < 0.5
                 rhos.append(lag1_autocorrelation(r[inlier], self.m_lm[act][inlier]))
             if not any(rhos) and all(a is b for a, b in zip(self.tuned, fitted)):
@@ -898,9 +896,7 @@ class LandmarkSLAM:
         if "bearing" not in self.components():
             return values, []
         act = np.asarray(active, int)
-        poses = _poses_of(values, len(self.log.times))
-        pts = np.array([np.asarray(values.atPoint2(L(int(j)))) for j in self.m_lm[act]]).reshape(-1, 2)
-        rb = self._component_residuals(act, poses, pts)[0]
+        poses, (rb, *_) = self._residuals_at(values, act)
         out = self.tuned[0].responsibilities(rb)[-1] > 0.5
         graph = self.build_graph(len(self.log.times), act, scaled)
         error = float(graph.error(values))
@@ -920,6 +916,14 @@ class LandmarkSLAM:
                 kept.append((pa, pb))
         walk.history.append({"unwound": kept})
         return values, kept
+
+    def _residuals_at(self, values: gtsam.Values, q: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+        """The poses (N, 3) of ``values`` and the residuals of readings q at them and at their
+        landmarks' estimates, one array per component (``_component_residuals``)."""
+        poses = _poses_of(values, len(self.log.times))
+        ids, inv = np.unique(self.m_lm[q], return_inverse=True)
+        points = np.array([np.asarray(values.atPoint2(L(int(j)))) for j in ids]).reshape(-1, 2)[inv]
+        return poses, self._component_residuals(q, poses, points)
 
     def _component_residuals(self, q: np.ndarray, poses: np.ndarray, pt: np.ndarray) -> list[np.ndarray]:
         """Residuals of readings q for a landmark at pt (or one landmark per reading, (n, 2)),

@@ -691,17 +691,17 @@ def calibrate(model, free: FreeSpace, scans: list, odometry: np.ndarray, cfg: Lo
     the scan-to-map factors of the graph method use it. Global localization (``start`` None):
     the same tracking pass, from the scan where global MCL first converged, at its estimate and
     covariance (the poses of a cloud still spread over the map would widen the fit).
-    Returns {"scans", "params" or None, "from_scan"}."""
+    Returns {"scans", "params" or None, "from_scan" (None: global MCL never converged)}."""
     from factors.fields import DistanceField, EndPointModel
     from factors.particles import LikelihoodFieldBatch
     n = min(int(cfg.sensor.calibration_scans), len(scans))
     if n == 0:
-        return {"scans": 0, "params": None}
+        return {"scans": 0, "params": None, "from_scan": 0}
     first, start_cov = 0, np.diag(np.square(cfg.start_sigma))
     if start is None:
         found = first_convergence(MCL(model, free, cfg.mcl), scans, odometry)
         if found is None:
-            return {"scans": 0, "params": None}
+            return {"scans": 0, "params": None, "from_scan": None}
         first, start, start_cov = found
         n = min(n, len(scans) - first)
     mcl = MCL(model, free, cfg.mcl)
