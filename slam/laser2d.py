@@ -113,10 +113,29 @@ def odometry_at_scans(scans: list[LaserScan], odom_times: np.ndarray | None = No
     if len(odom_times) < 2:
         raise ValueError("odometry='odom' needs at least two time-ordered ODOM lines in the log")
     t = np.array([s.time for s in scans])
+    _check_scan_times(t, odom_times, scans)
     th = np.unwrap(odom_poses[:, 2])
     out = np.stack([np.interp(t, odom_times, odom_poses[:, 0]), np.interp(t, odom_times, odom_poses[:, 1]),
                     wrap_angle(np.interp(t, odom_times, th))], axis=1)
     return out
+
+
+def _check_scan_times(t: np.ndarray, odom_times: np.ndarray, scans: list[LaserScan]) -> None:
+    """Interpolating the ODOM lines at the scans' times needs times that order the scans and lie
+    inside the odometry's span; a log whose stamps carry no time (e.g. all equal, or decreasing)
+    would give every scan one pose, a map that only looks like a result."""
+    back = np.flatnonzero(np.diff(t) < 0)
+    if len(back) > 0.01 * len(t):    # a stray glitch is the log's; a time base that runs back is not one
+        s = scans[back[0] + 1]
+        raise ValueError(f"odometry='odom': laser time stamps decrease {len(back)} times, first at line {s.line} "
+                         f"({s.stamp} after {scans[back[0]].stamp}); the ODOM lines cannot be interpolated at them")
+    if len(t) > 2 and len(np.unique(t)) < len(t) / 2:
+        raise ValueError(f"odometry='odom': only {len(np.unique(t))} distinct laser time stamps for {len(t)} "
+                         f"scans; the ODOM lines cannot be interpolated at them")
+    outside = (t < odom_times[0]) | (t > odom_times[-1])
+    if outside.mean() > 0.01:
+        raise ValueError(f"odometry='odom': {int(outside.sum())} of {len(t)} laser scans lie outside the ODOM "
+                         f"lines' time span [{odom_times[0]:.6f}, {odom_times[-1]:.6f}]")
 
 
 class LaserSLAM:

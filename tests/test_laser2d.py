@@ -85,6 +85,27 @@ def test_odometry_from_odom_lines_is_interpolated():
         run_laser_slam([])
 
 
+def test_odometry_from_odom_lines_refuses_stamps_that_carry_no_time():
+    """MIT Killian's corrected log stamps 1937 of 1941 scans 4.29497e+09: interpolating would give
+    every scan one pose (a star-shaped map that only looks like a result)."""
+    from slam.datasets.carmen import LaserScan
+
+    def scans_at(times):
+        return [LaserScan(stamp=repr(t), time=t, ranges=np.ones(3), angles=np.zeros(3), max_range=80.0,
+                          pose=np.zeros(3), odom=np.zeros(3), line=i + 1) for i, t in enumerate(times)]
+    ot, op = np.array([0.0, 10.0]), np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="distinct laser time stamps"):
+        odometry_at_scans(scans_at([5.0] * 10), ot, op, "odom")
+    with pytest.raises(ValueError, match="decrease 9 times, first at line 2"):
+        odometry_at_scans(scans_at(list(np.linspace(9.0, 1.0, 10))), ot, op, "odom")
+    with pytest.raises(ValueError, match="outside the ODOM lines' time span"):
+        odometry_at_scans(scans_at(list(np.linspace(5.0, 20.0, 10))), ot, op, "odom")
+    # one stray glitch in a long log (Intel's corrected log has one) is tolerated
+    t = list(np.linspace(0.0, 10.0, 200))
+    t[100], t[101] = t[101], t[100]
+    assert odometry_at_scans(scans_at(t), ot, op, "odom").shape == (200, 3)
+
+
 def test_cli_json_trajectory_and_map(shared_data, tmp_path, capsys):
     log = shared_data("intel_lab", "intel.clf.bz2")
     rel = shared_data("intel_lab", "intel.relations")
