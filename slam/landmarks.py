@@ -45,9 +45,9 @@ with a CustomFactor on (pose, landmark, s) whose prediction is a + b ||l - t||
 refitted each round) was tried first during development and converged much more slowly on Plaza 2
 (coordinate descent between the scale and a map that bends to fit), the joint solve
 gets b = 1.067 in its first round. Odometry from velocity commands (MR.CLAM) is calibrated the same
-way (``calibrated_odometry_factor``: scales k_t, k_r as a variable; bearing-only keeps k_t = 1,
-bearings carry no metric scale) and the command execution delay is chosen by the lowest graph
-error over ``command_delays``.
+way (``calibrated_odometry_factor``: scales k_t, k_r and a curvature kappa per m driven as a
+variable; bearing-only keeps k_t = 1, bearings carry no metric scale) and the command execution
+delay is chosen by the lowest graph error over ``command_delays``.
 
 Noise models (``noise``): gaussian, huber, cauchy (gtsam's, with factors.noise.robust_model's
 documented constants: Huber 1.345, Cauchy 2.3849, Zhang 1997), mixture (Gaussian + uniform
@@ -96,7 +96,7 @@ class OdometryModel:
     floor: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
     noise: str = "gaussian"             # gaussian | huber | cauchy (heavy-tailed odometry, e.g. commands)
     prior_sigmas: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)  # on the first pose
-    calibrate: bool = False             # batch: odometry scale (k_t, k_r) as a variable of the graph
+    calibrate: bool = False             # batch: odometry scales and curvature (k_t, k_r, kappa) as a variable
     command_delays: tuple[float, ...] = ()  # velocity-command logs: profile the execution delay (s)
     heading_rates: tuple[float, ...] = ()   # mixture-adaptive: heading rates (rad/sqrt(s)) profiled by
                                             # marginal likelihood after EM (``_profile_heading_rate``)
@@ -217,7 +217,7 @@ class NoiseParams:
     range_offset: float = 0.0   # a in z = a + b d
     range_scale: float = 1.0    # b
     odometry_rate: np.ndarray = field(default_factory=lambda: np.array([0.05, 0.02, 0.003]))
-    odometry_scale: tuple[float, float] = (1.0, 1.0)  # (translation, rotation) calibration
+    odometry_scale: tuple[float, float, float] = (1.0, 1.0, 0.0)  # (k_t, k_r, kappa) calibration
     command_delay: float | None = None  # profiled execution delay of velocity commands (s)
 
 
@@ -315,22 +315,26 @@ register("landmarks.scaled_range",
          lambda keys, model, z, bearing: scaled_range_factor(keys[0], keys[1], z, model, bearing, keys[2]))
 
 
-ODO_KEY = gtsam.symbol("k", 0)  # Point2 (k_t, k_r): true motion = (k_t dx, k_t dy, k_r dtheta)
+ODO_KEY = gtsam.symbol("k", 0)  # Point3 (k_t, k_r, kappa): true motion = (k_t dx, k_t dy, k_r dtheta + kappa dx)
 
 
 def calibrated_odometry_factor(key1: int, key2: int, odo, model, cal_key: int = ODO_KEY) -> SensorFactor:
-    """Odometry with unknown scales: e = (R1^T (t2 - t1) - k_t (dx, dy), wrap(th2 - th1 - k_r dth)).
+    """Odometry with the systematic errors of a differential drive (Borenstein & Feng 1996,
+    UMBmark: the mean wheel diameter scales the distance, the wheelbase the turning, unequal
+    wheel diameters curve a straight drive): K = (k_t, k_r, kappa),
+    e = (R1^T (t2 - t1) - k_t (dx, dy), wrap(th2 - th1 - k_r dth - kappa dx)), kappa in rad per m
+    driven (dx signed: reversing curves the other way).
 
     To first order this is BetweenFactorPose2's error; Jacobians in gtsam's Pose2 tangent:
     de/dX1 = [[-1, 0, q_y], [0, -1, -q_x], [0, 0, -1]], de/dX2 = [[R(th2 - th1), 0], [0, 1]],
-    de/dK = [[-dx, 0], [-dy, 0], [0, -dth]], with q = R1^T (t2 - t1)."""
+    de/dK = [[-dx, 0, 0], [-dy, 0, 0], [0, -dth, -dx]], with q = R1^T (t2 - t1)."""
     dx, dy, dth = (float(v) for v in odo)
-    HK = np.array([[-dx, 0.0], [-dy, 0.0], [0.0, -dth]])
+    HK = np.array([[-dx, 0.0, 0.0], [-dy, 0.0, 0.0], [0.0, -dth, -dx]])
 
     def err(this: gtsam.CustomFactor, v: gtsam.Values, H):
         p1 = v.atPose2(this.keys()[0])
         p2 = v.atPose2(this.keys()[1])
-        k = v.atPoint2(this.keys()[2])
+        k = v.atPoint3(this.keys()[2])
         c1, s1 = np.cos(p1.theta()), np.sin(p1.theta())
         gx, gy = p2.x() - p1.x(), p2.y() - p1.y()
         qx, qy = c1 * gx + s1 * gy, -s1 * gx + c1 * gy
@@ -340,7 +344,7 @@ def calibrated_odometry_factor(key1: int, key2: int, odo, model, cal_key: int = 
             H[0] = np.array([[-1.0, 0.0, qy], [0.0, -1.0, -qx], [0.0, 0.0, -1.0]])
             H[1] = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
             H[2] = HK
-        return np.array([qx - k[0] * dx, qy - k[0] * dy, float(wrap_angle(d - k[1] * dth))])
+        return np.array([qx - k[0] * dx, qy - k[0] * dy, float(wrap_angle(d - k[1] * dth - k[2] * dx))])
 
     return SensorFactor(model, [key1, key2, cal_key], "landmarks.calibrated_odometry",
                         {"odo": np.array([dx, dy, dth])}, err)
@@ -411,9 +415,11 @@ class LandmarkSLAM:
         return np.maximum(rate[None, :] * np.sqrt(self.dt)[:, None], np.array(self.cfg.odometry.floor))
 
     def odometry(self) -> np.ndarray:
-        """The odometry with the current calibration applied: (k_t dx, k_t dy, k_r dtheta)."""
-        k_t, k_r = self.params.odometry_scale
-        return self.raw_odometry * np.array([k_t, k_t, k_r])
+        """The odometry with the current calibration applied: (k_t dx, k_t dy, k_r dtheta + kappa dx)."""
+        k_t, k_r, kappa = self.params.odometry_scale
+        od = self.raw_odometry * np.array([k_t, k_t, k_r])
+        od[:, 2] += kappa * self.raw_odometry[:, 0]
+        return od
 
     def _odometry_factors(self, lo: int, hi: int, sig: np.ndarray, calibrated: bool = False
                           ) -> gtsam.NonlinearFactorGraph:
@@ -478,8 +484,8 @@ class LandmarkSLAM:
             # bearings carry no metric scale: there the translation scale stays at 1 (else the map
             # shrinks to a point), only the rotation scale is estimated
             s_t = 1e-6 if self.cfg.sensor == "bearing" else 0.5
-            g.add(gtsam.PriorFactorPoint2(ODO_KEY, gtsam.Point2(1.0, 1.0),
-                                          gtsam.noiseModel.Diagonal.Sigmas(np.array([s_t, 0.5]))))
+            g.add(gtsam.PriorFactorPoint3(ODO_KEY, gtsam.Point3(1.0, 1.0, 0.0),
+                                          gtsam.noiseModel.Diagonal.Sigmas(np.array([s_t, 0.5, 0.5]))))
         for j in np.unique(self.m_lm[active]) if len(active) else ():
             if int(j) in self.lm_init:
                 g.push_back(self._landmark_prior(int(j)))
@@ -741,7 +747,7 @@ class LandmarkSLAM:
                 values, error = self._batch(walk, values, active, scaled, cal)
             return self.build_graph(N, active, scaled, calibrated=cal), values, error
         if cal:
-            values.insert(ODO_KEY, gtsam.Point2(*self.params.odometry_scale))
+            values.insert(ODO_KEY, gtsam.Point3(*self.params.odometry_scale))
         if c.odometry.command_delays and "commands" in self.log.extra:
             values, its = self._profile_command_delay(values, active, N, scaled, cal)
             walk.iterations += its
@@ -770,7 +776,7 @@ class LandmarkSLAM:
             values, error = self._selftune(walk, values, active, scaled, False)
         if cal:
             values = gtsam.Values(values)
-            values.insert(ODO_KEY, gtsam.Point2(*self.params.odometry_scale))
+            values.insert(ODO_KEY, gtsam.Point3(*self.params.odometry_scale))
             values, error = self._selftune(walk, values, active, scaled, True)
         if c.em.correlation_passes:
             values, error = self._decorrelate(walk, values, active, scaled, cal)
@@ -822,7 +828,7 @@ class LandmarkSLAM:
             setattr(p, f"{comp}_sigma", float(nz.sigma[0]))
             p.inlier_weight = nz.w_inlier  # the range component's when there is one
         if cal:
-            p.odometry_scale = tuple(float(v) for v in st.values.atPoint2(ODO_KEY))
+            p.odometry_scale = tuple(float(v) for v in st.values.atPoint3(ODO_KEY))
         if scaled:
             ab = st.values.atPoint2(SCALE_KEY)
             p.range_offset, p.range_scale = float(ab[0]), float(ab[1])
@@ -1005,7 +1011,7 @@ class LandmarkSLAM:
         r = optimize(graph, values, "lm", max_iterations=self.cfg.smoothing.final_iterations)
         walk.iterations += r.iterations
         if cal:
-            self.params.odometry_scale = tuple(float(v) for v in r.values.atPoint2(ODO_KEY))
+            self.params.odometry_scale = tuple(float(v) for v in r.values.atPoint3(ODO_KEY))
         if scaled:
             ab = r.values.atPoint2(SCALE_KEY)
             self.params.range_offset, self.params.range_scale = float(ab[0]), float(ab[1])

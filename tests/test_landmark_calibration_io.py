@@ -22,7 +22,7 @@ def _graph_and_values():
     v.insert(X(1), gtsam.Pose2(1.1, 0.2, 0.12))
     v.insert(L(0), gtsam.Point2(3.0, 3.5))
     v.insert(SCALE_KEY, gtsam.Point2(0.05, 1.02))
-    v.insert(ODO_KEY, gtsam.Point2(0.98, 1.01))
+    v.insert(ODO_KEY, gtsam.Point3(0.98, 1.01, 0.02))
     return g, v
 
 

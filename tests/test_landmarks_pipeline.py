@@ -227,15 +227,15 @@ def test_calibrated_odometry_factor_jacobians(seed):
     odo = np.array([r.uniform(0, 0.5), r.uniform(-0.05, 0.05), r.uniform(-0.3, 0.3)])
     v.insert(X(0), p1)
     v.insert(X(1), p1.compose(gtsam.Pose2(*(odo + r.normal(0, 0.02, 3)))))
-    v.insert(ODO_KEY, gtsam.Point2(*r.uniform(0.8, 1.2, 2)))
+    v.insert(ODO_KEY, gtsam.Point3(*r.uniform(0.8, 1.2, 2), r.uniform(-0.1, 0.1)))
     f = calibrated_odometry_factor(X(0), X(1), odo, gtsam.noiseModel.Unit.Create(3))
     A, _ = f.linearize(v).jacobian()
-    assert np.allclose(A, _numeric_jacobian(f, v, [(X(0), 3), (X(1), 3), (ODO_KEY, 2)]), atol=1e-5)
+    assert np.allclose(A, _numeric_jacobian(f, v, [(X(0), 3), (X(1), 3), (ODO_KEY, 3)]), atol=1e-5)
     # with unit scales and an exact odometry the residual vanishes, like BetweenFactorPose2's
     w = gtsam.Values()
     w.insert(X(0), p1)
     w.insert(X(1), p1.compose(gtsam.Pose2(*odo)))
-    w.insert(ODO_KEY, gtsam.Point2(1.0, 1.0))
+    w.insert(ODO_KEY, gtsam.Point3(1.0, 1.0, 0.0))
     assert np.allclose(f.unwhitenedError(w), 0.0, atol=1e-12)
 
 
@@ -386,15 +386,17 @@ def test_reintegrate_follows_the_odometry_between_two_poses():
 
 def test_mixture_adaptive_releases_the_odometry_scales_last():
     """The graduated schedule of mixture-adaptive: selftune with the odometry scales held at 1,
-    then released for a last selftune, which recovers a 5 % translation / 3 % rotation scale."""
+    then released for a last selftune, which recovers a 5 % translation / 3 % rotation scale and
+    a curvature of 0.01 rad per m driven (unequal wheels: true dtheta = k_r dtheta + kappa dx)."""
     log = _world_log(9, sigma_r=0.05, sigma_b=0.01, odo_sigma=(0.01, 0.005, 0.002))
+    log.odometry[:, 2] -= 0.01 * log.odometry[:, 0]
     log.odometry = log.odometry * np.array([1 / 1.05, 1 / 1.05, 1 / 1.03])
     cfg = LandmarkConfig.of(sensor="range-bearing", noise="mixture-adaptive", range_sigma=0.1, bearing_sigma=0.02,
                             chunk=40, odometry_rate=(0.02, 0.01, 0.005), estimate_range_scale=False,
                             calibrate_odometry=True, marginals=False)
     res = run_landmark_slam(log, cfg)
-    k_t, k_r = res.noise.odometry_scale
-    assert abs(k_t - 1.05) < 0.01 and abs(k_r - 1.03) < 0.01
+    k_t, k_r, kappa = res.noise.odometry_scale
+    assert abs(k_t - 1.05) < 0.01 and abs(k_r - 1.03) < 0.01 and abs(kappa - 0.01 * 1.05) < 0.002
     tuned_runs = [i for i, h in enumerate(res.history) if h.get("round") == 0]
     assert len(tuned_runs) == 2  # one selftune with the scales at 1, one with them free
     assert evaluate(log, res)["ate_rmse_aligned_m"] < 0.1
