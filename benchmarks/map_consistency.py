@@ -10,10 +10,11 @@ on the real CARMEN logs, next to the relations error where the log has relations
     # 2. the table (+ PNGs of the contradicting end points)
     .venv/bin/python benchmarks/map_consistency.py --trajectories out/consistency --plots out/consistency
 
-Rows per log: the SLAM trajectory; the same with its second half turned by 5 degrees about its
-middle pose (a loop left open: doubled walls); raw odometry; the GMapping-corrected log's own
-poses where the data has one (a reference map; its own scans). The score must rank them as the
-relations do.
+Rows per log: the SLAM trajectory; the same with its second half turned by 2 and by 5 degrees
+about its middle pose (a loop left open: doubled walls); raw odometry; the GMapping-corrected
+log's own poses where the data has one (a reference map; its own scans). The score must rank
+them as the relations do. Two scores per row: the default (each end point's own beam
+uncertainty) and the former fixed 0.2 m surface margin (``ConsistencyConfig(surface_margin=0.2)``).
 """
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from slam.consistency import inconsistency_report   # noqa: E402
+from slam.consistency import ConsistencyConfig, inconsistency_report   # noqa: E402
 from slam.datasets import data_root                 # noqa: E402
 from slam.datasets.carmen import read_carmen, read_relations   # noqa: E402
 from slam.evaluate import relations_error            # noqa: E402
@@ -43,7 +44,8 @@ LOGS = {
     "clinic": ("fr_clinic/fr-clinic_robotlaser.clf.bz2", "flaser", None, None),
     "fr101": ("fr101/freiburg-101-corrected.log.gz", "odom", None, "fr101/freiburg-101-corrected.log.gz"),
 }
-TURN_DEG = 5.0
+TURNS_DEG = (2.0, 5.0)
+FORMER = ConsistencyConfig(surface_margin=0.2)   # the score before the beam uncertainty
 
 
 def turn_second_half(poses: np.ndarray, deg: float) -> np.ndarray:
@@ -89,9 +91,9 @@ def main() -> None:
                                     np.array([o.pose for o in log.odometry]).reshape(-1, 3), "odom")
         else:
             odo = np.array([s.pose for s in log.scans])
-        cases = [("SLAM", log.scans, slam, stamps), (f"SLAM, 2nd half +{TURN_DEG:g} deg", log.scans,
-                                                     turn_second_half(slam, TURN_DEG), stamps),
-                 ("raw odometry", log.scans, odo, stamps)]
+        cases = [("SLAM", log.scans, slam, stamps)]
+        cases += [(f"SLAM, 2nd half +{deg:g} deg", log.scans, turn_second_half(slam, deg), stamps) for deg in TURNS_DEG]
+        cases.append(("raw odometry", log.scans, odo, stamps))
         if corrected:
             clog = read_carmen(data_root() / corrected)
             cases.append(("GMapping log (its scans)", clog.scans, np.array([s.pose for s in clog.scans]), None))
@@ -99,24 +101,25 @@ def main() -> None:
             t0 = time.perf_counter()
             r = inconsistency_report(scans, poses)
             dt = time.perf_counter() - t0
+            former = inconsistency_report(scans, poses, FORMER).inconsistency
             err = None
             if rel is not None and st is not None:
                 e = relations_error((st, poses), rel)
                 err = (e["trans_mean_m"], e["rot_mean_deg"])
-            rows.append((name, label, r.inconsistency, r.tested, r.end_points, r.scans_used, err, dt))
-            print(f"{name} {label}: {r.inconsistency:.4f} ({dt:.1f} s)", file=sys.stderr)
+            rows.append((name, label, r.inconsistency, former, r.tested, r.end_points, r.scans_used, err, dt))
+            print(f"{name} {label}: {r.inconsistency:.4f} (former {former:.4f}; {dt:.1f} s)", file=sys.stderr)
             if args.plots is not None and label == "SLAM":
                 args.plots.mkdir(parents=True, exist_ok=True)
                 plot(r, args.plots / f"{name}_consistency.png", f"{name} (sensor-slam laser)")
-            if args.plots is not None and label.startswith("SLAM, 2nd"):
-                plot(r, args.plots / f"{name}_turned_consistency.png", f"{name}, 2nd half turned {TURN_DEG:g} deg")
+            if args.plots is not None and label == f"SLAM, 2nd half +{TURNS_DEG[-1]:g} deg":
+                plot(r, args.plots / f"{name}_turned_consistency.png", f"{name}, {label[6:]}")
     print(f"\nload average {os.getloadavg()[0]:.2f} (2 cores)")
-    print("| log | poses | map_inconsistency | tested end points | of end points | scans used | "
-          "relations error m / deg | seconds |")
-    print("|---|---|---|---|---|---|---|---|")
-    for n, label, inc, nt, ne, ns, err, dt in rows:
+    print("| log | poses | map_inconsistency | former (0.2 m margin) | tested end points | of end points | "
+          "scans used | relations error m / deg | seconds |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for n, label, inc, old, nt, ne, ns, err, dt in rows:
         e = f"{err[0]:.4f} / {err[1]:.3f}" if err else "-"
-        print(f"| {n} | {label} | {inc:.4f} | {nt} | {ne} | {ns} | {e} | {dt:.1f} |")
+        print(f"| {n} | {label} | {inc:.4f} | {old:.4f} | {nt} | {ne} | {ns} | {e} | {dt:.1f} |")
 
 
 if __name__ == "__main__":

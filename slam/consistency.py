@@ -8,20 +8,31 @@ score counts exactly that:
         F(c) = rays of scans j with |t_j - t_i| >= gap that passed through cell c (free),
         H(c) = end points of those scans in c (hits)
         e is *tested*       if F(c_e) + H(c_e) >= min_views
-        e *contradicts*     if tested and F(c_e) > H(c_e)   (the far-in-time scans saw c free)
+        e *contradicts*     if tested and F(c) > H(c) for c = c_e and the four cells of its
+                            3-sigma cross (the far-in-time scans saw all of them free)
     map_inconsistency = contradicting / tested
 
-Free space is carved only where the ray is at least ``surface_margin`` away from the surface it
-hit (the line through its end point along the scan's local surface tangent): a ray grazing a
-wall at angle a stops carving d / sin(a) before its end, so a straight wall is never carved by
-the rays that see it, and map errors below ``surface_margin`` are not counted. "Far apart in
+Each end point is only as exact as its beam (uncertainty of one return, 3 sigma as the
+convention, nothing tuned on a map): along the ray the range noise sigma_hit (the scan model's)
+and, at incidence angle a to the local surface normal, the depth spread inside the beam's
+footprint w = r * dphi (dphi: the log's own angular resolution), uniform over w tan(a); across the
+ray the footprint itself, uniform over w:
+
+    sigma_along^2  = sigma_hit^2 + (w tan a)^2 / 12,      sigma_across^2 = w^2 / 12
+
+A ray carves free space only up to 3 sigma_along before its own end point, and an end point
+contradicts only if the far scans saw its whole 3-sigma cross as free (its cell and the four
+cells 3 sigma_along / 3 sigma_across from it along and across its ray): two surfaces count as
+contradicting only when they lie further apart than both their beams can explain. On long
+beams at grazing incidence (1 deg beams are 0.26 m wide at 15 m) that tolerance grows as the
+physics says, on short beams it shrinks to 3 sigma_hit. "Far apart in
 time": scans are grouped into blocks of ``gap`` seconds; block b is compared with every block
 except b - 1, b, b + 1 (so |t_j - t_i| >= gap, and the local front end's own consistency
 does not count). Dynamic objects (people, doors) contradict in any map: the score of a
 consistent map is small but not zero; a loop left open raises it.
 
 Vectorised: per block, the samples of all rays of its scans (numpy repeat/arange), unique cells
-per scan, counts by bincount; end points tested by one gather per block.
+per scan, counts by bincount; end points tested by one gather per scan (5 cells each).
 """
 from __future__ import annotations
 
@@ -32,12 +43,17 @@ import numpy as np
 
 from factors.validate import as_finite, positive_scalar
 from slam.datasets.carmen import LaserScan
+from slam.frontend2d import FrontEndConfig
 
 
 @dataclass
 class ConsistencyConfig:
     resolution: float = 0.1         # cell (m)
-    surface_margin: float = 0.2     # no free space this close to the surface a ray hit (m)
+    sigma_hit: float = FrontEndConfig.sigma   # range noise of one return (m): the scan model's
+    k_sigma: float = 3.0            # an end point is uncertain by this many sigmas (the convention)
+    surface_margin: float | None = None   # None: the beam's uncertainty above. A number (m): the
+                                          # former fixed rule (no free space this close to the
+                                          # surface a ray hit, one cell tested per end point)
     gap: float = 30.0               # "far apart in time" (s): the block length
     usable_range: float = 20.0      # beams at or beyond min(max range, this) are ignored (m)
     min_views: int = 2              # an end point is tested if its cell was seen this often by far scans
@@ -69,9 +85,26 @@ def select_scans(poses: np.ndarray, distance: float, angle: float) -> np.ndarray
     return np.array(keep, dtype=np.intp)
 
 
+def beam_width(scan: LaserScan) -> float:
+    """Angle between neighbouring beams (rad): the log's own resolution, else the median spacing."""
+    if np.isfinite(scan.angular_resolution) and scan.angular_resolution > 0:
+        return float(scan.angular_resolution)
+    return float(np.median(np.abs(np.diff(scan.angles)))) if scan.angles.size > 1 else 0.0
+
+
+def end_point_sigmas(r: np.ndarray, cos_inc: np.ndarray, dphi: float, sigma_hit: float):
+    """Standard deviations (along the ray, across it) of end points at ranges r whose beams
+    meet the surface at incidence cos_inc = cos(a): footprint w = r dphi, depth spread w tan(a)
+    uniform, sigma_along^2 = sigma_hit^2 + (w tan a)^2 / 12, sigma_across = w / sqrt(12)."""
+    w = r * dphi
+    tan_inc = np.sqrt(np.maximum(1.0 - cos_inc ** 2, 0.0)) / np.maximum(cos_inc, 1e-9)
+    along = np.sqrt(sigma_hit ** 2 + (w * np.minimum(tan_inc, 1e9)) ** 2 / 12.0)
+    return along, w / np.sqrt(12.0)
+
+
 def _rays(scan: LaserScan, pose: np.ndarray, cfg: ConsistencyConfig):
-    """World end points (n, 2), sensor origin (2,), unit directions (n, 2) and the free length
-    (n,) of the scan's hit beams: the ray stops surface_margin / sin(incidence) before its end."""
+    """World end points (n, 2), sensor origin (2,), unit directions (n, 2), the free length (n,)
+    and the k-sigma half axes (along, across the ray; n each) of the scan's hit beams."""
     rmax = min(scan.max_range, cfg.usable_range)
     r, a = scan.ranges, scan.angles
     hit = (r < rmax) & (r > 0.05)
@@ -85,16 +118,23 @@ def _rays(scan: LaserScan, pose: np.ndarray, cfg: ConsistencyConfig):
     prv = np.where(hit[prv], prv, np.arange(r.size))
     tang = e[nxt] - e[prv]
     norm = np.hypot(tang[:, 0], tang[:, 1])
-    sin_inc = np.abs(d[:, 0] * tang[:, 1] - d[:, 1] * tang[:, 0]) / np.where(norm > 0, norm, 1.0)
-    sin_inc = np.where(norm > 0, sin_inc, 0.0)        # isolated hit: no tangent, carve nothing
-    margin = cfg.surface_margin / np.maximum(sin_inc, 1e-6)
-    free = np.maximum(r - margin, 0.0)
-    return e[hit], pose[:2], d[hit], free[hit]
+    cos_inc = np.abs(d[:, 0] * tang[:, 1] - d[:, 1] * tang[:, 0]) / np.where(norm > 0, norm, 1.0)
+    cos_inc = np.where(norm > 0, cos_inc, 0.0)        # isolated hit: no tangent, carve nothing
+    if cfg.surface_margin is not None:                # the former fixed margin along the normal
+        free = np.maximum(r - cfg.surface_margin / np.maximum(cos_inc, 1e-6), 0.0)
+        zero = np.zeros(int(hit.sum()))
+        return e[hit], pose[:2], d[hit], free[hit], zero, zero
+    along, across = end_point_sigmas(r, cos_inc, beam_width(scan), cfg.sigma_hit)
+    k_along = np.minimum(cfg.k_sigma * along, r)
+    free = r - k_along
+    return e[hit], pose[:2], d[hit], free[hit], k_along[hit], cfg.k_sigma * across[hit]
 
 
 def _cells(xy: np.ndarray, origin: np.ndarray, res: float, shape: tuple[int, int]) -> np.ndarray:
+    """Flat cell index of world points xy (rows = y); points off the grid go to its border
+    cells (never seen, so never free)."""
     ij = np.floor((xy - origin) / res).astype(np.int64)
-    return ij[:, 1] * shape[1] + ij[:, 0]
+    return np.clip(ij[:, 1], 0, shape[0] - 1) * shape[1] + np.clip(ij[:, 0], 0, shape[1] - 1)
 
 
 def _dense(sparse: dict, ncell: int) -> np.ndarray:
@@ -126,14 +166,15 @@ def inconsistency_report(scans: list[LaserScan], poses, config: ConsistencyConfi
         raise ValueError(f"mismatched lengths: scans={len(scans)}, poses={len(P)}")
     res = positive_scalar("resolution", cfg.resolution)
     positive_scalar("gap", cfg.gap)
+    positive_scalar("sigma_hit", cfg.sigma_hit)
+    positive_scalar("k_sigma", cfg.k_sigma)
     times = np.array([s.time for s in scans], dtype=float)
     if not np.isfinite(times).all():
         raise ValueError(f"scans: non-finite timestamp at index {int(np.flatnonzero(~np.isfinite(times))[0])}")
     idx = select_scans(P, cfg.kf_distance, cfg.kf_angle)
     rays = [_rays(scans[i], P[i], cfg) for i in idx]
     block = np.floor((times[idx] - times[idx].min()) / cfg.gap).astype(np.int64)
-    ends_all = [r[0] for r in rays]
-    pts = np.concatenate(ends_all) if ends_all else np.zeros((0, 2))
+    pts = np.concatenate([r[0] for r in rays])
     if pts.shape[0] == 0:
         raise ValueError("scans: no beam end point within the usable range")
     lo = np.minimum(pts.min(axis=0), P[idx, :2].min(axis=0)) - 2 * res
@@ -151,7 +192,7 @@ def inconsistency_report(scans: list[LaserScan], poses, config: ConsistencyConfi
         members = np.flatnonzero(block == b)
         f_cells, h_cells = [], []
         for m in members:   # per scan: all its rays at once (unique cells per scan)
-            e, o, d, free = rays[m]
+            e, o, d, free = rays[m][:4]
             h_cells.append(np.unique(_cells(e, lo, res, shape)))
             n = np.ceil(free / step).astype(np.int64)
             total = int(n.sum())
@@ -164,14 +205,18 @@ def inconsistency_report(scans: list[LaserScan], poses, config: ConsistencyConfi
     free_tot = _dense(free_b, ncell)
     hit_tot = _dense(hit_b, ncell)
     contradicts, tested = [], []
-    for m, e in enumerate(ends_all):
-        c = _cells(e, lo, res, shape)
+    for m, (e, _, d, _, k_along, k_across) in enumerate(rays):
+        # the end point and its 3-sigma cross: along the ray (both ways) and across it
+        across = d[:, ::-1] * np.array([-1.0, 1.0])
+        crosses = np.stack([e, e - k_along[:, None] * d, e + k_along[:, None] * d,
+                            e - k_across[:, None] * across, e + k_across[:, None] * across])
+        c = _cells(crosses.reshape(-1, 2), lo, res, shape)
         near = [k for k in (block[m] - 1, block[m], block[m] + 1) if k in free_b]
-        F = free_tot[c] - sum(_lookup(free_b[k], c) for k in near)
-        H = hit_tot[c] - sum(_lookup(hit_b[k], c) for k in near)
-        t = F + H >= cfg.min_views
+        F = (free_tot[c] - sum(_lookup(free_b[k], c) for k in near)).reshape(5, -1)
+        H = (hit_tot[c] - sum(_lookup(hit_b[k], c) for k in near)).reshape(5, -1)
+        t = F[0] + H[0] >= cfg.min_views
         tested.append(t)
-        contradicts.append(t & (F > H))
+        contradicts.append(t & (F > H).all(axis=0))
     contradicts = np.concatenate(contradicts)
     tested = np.concatenate(tested)
     nt, nc = int(tested.sum()), int(contradicts.sum())

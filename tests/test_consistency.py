@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from slam.cli import main
-from slam.consistency import ConsistencyConfig, inconsistency_report, map_inconsistency, select_scans
+from slam.consistency import (ConsistencyConfig, beam_width, end_point_sigmas, inconsistency_report, map_inconsistency,
+                              select_scans)
 from slam.datasets.carmen import read_carmen
 from slam.demos import simulated_scans
 from slam.se2 import compose, relative_pose
@@ -74,3 +75,28 @@ def test_cli_json_has_map_inconsistency(shared_data, capsys):
     out = json.loads(capsys.readouterr().out)
     v = out["map_inconsistency"]
     assert v is None or 0.0 <= v <= 1.0
+
+
+def test_end_point_sigmas_match_a_beam_footprint_on_a_tilted_wall():
+    """Monte Carlo of one beam: directions uniform over its width dphi meet a wall at range r
+    and incidence a; the returned range spreads by ~ w tan(a) (w = r dphi) along the ray and the
+    hit point by ~ w across it: end_point_sigmas gives their standard deviations."""
+    rng = np.random.default_rng(0)
+    r, dphi, sigma_hit = 15.0, np.radians(1.0), 0.05
+    for a in np.radians([0.0, 30.0, 60.0, 75.0]):
+        phi = rng.uniform(-dphi / 2, dphi / 2, 200_000)
+        rng_wall = r * np.cos(a) / np.cos(a + phi)          # wall: distance r cos(a) along its normal
+        z = rng_wall + rng.normal(0.0, sigma_hit, phi.size)
+        along, across = end_point_sigmas(np.array([r]), np.array([np.cos(a)]), dphi, sigma_hit)
+        assert along[0] == pytest.approx(np.std(z), rel=0.03)
+        assert across[0] == pytest.approx(np.std(rng_wall * np.sin(phi)), rel=0.03)
+    along, across = end_point_sigmas(np.array([2.0]), np.array([0.0]), dphi, sigma_hit)   # grazing
+    assert np.isfinite(along[0]) and along[0] > 1e3 * sigma_hit
+
+
+def test_beam_width_from_the_log_or_the_angles(shared_data):
+    clinic = read_carmen(shared_data("fr_clinic", "fr-clinic_robotlaser.clf.bz2"), max_scans=5)
+    assert beam_width(clinic.scans[0]) == pytest.approx(clinic.scans[0].angular_resolution)
+    s = clinic.scans[0]
+    s.angular_resolution = np.nan
+    assert beam_width(s) == pytest.approx(np.median(np.diff(s.angles)))
