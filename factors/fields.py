@@ -148,12 +148,21 @@ class DistanceField:
         c = p[1:, :-1]
         d = p[1:, 1:]
         # Patch over the square between centres (i0, j0)..(i0+1, j0+1) of the padded grid:
-        # f(fu, fv) = c0 + c1 fu + c2 fv + c3 fu fv,  fu, fv in [0, 1)
-        coef = np.stack([a, b - a, c - a, a - b - c + d], axis=-1).reshape(-1, 4)
+        # f(fu, fv) = c0 + c1 fu + c2 fv + c3 fu fv,  fu, fv in [0, 1); written in place (the
+        # table is 4 floats per cell: no temporary copies of it)
+        n = (h + 1) * (w + 1)
+        self._coef = np.empty((n + 1, 4))
+        table = self._coef[:n].reshape(h + 1, w + 1, 4)
+        table[..., 0] = a
+        np.subtract(b, a, out=table[..., 1])
+        np.subtract(c, a, out=table[..., 2])
+        np.subtract(a, b, out=table[..., 3])
+        table[..., 3] -= c
+        table[..., 3] += d
         # one extra row: the "outside" sentinel (max_dist, zero gradient)
-        self._coef = np.vstack([coef, [self.max_dist, 0.0, 0.0, 0.0]])
+        self._coef[n] = (self.max_dist, 0.0, 0.0, 0.0)
         self._wp = w + 1                                     # columns of the coefficient table
-        self._sentinel = coef.shape[0]
+        self._sentinel = n
         self._inv_res = 1.0 / self.resolution
 
     # ------------------------------------------------------------------ geometry
