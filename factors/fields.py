@@ -55,10 +55,40 @@ def _human_bytes(n: float) -> str:
     return f"{n:.3g} B"
 
 
+def clamped_edt(occupied: np.ndarray, resolution: float, max_dist: float, tile: int = 128) -> np.ndarray:
+    """min(EDT, max_dist) of a boolean grid, exactly ``ndimage.distance_transform_edt`` clamped.
+
+    A distance below max_dist only depends on the occupied cells within max_dist, so the EDT
+    runs per tile of ``tile`` cells with a halo of ceil(max_dist / resolution) + 1 cells, and only
+    on the tiles with an occupied cell in or next to them (the rest is max_dist): a local map of
+    walls in a 40 m box is mostly empty space."""
+    halo = int(np.ceil(max_dist / resolution)) + 1
+    H, W = occupied.shape
+    if 4 * halo > tile or H * W <= 4 * (tile + 2 * halo) ** 2:   # halos would cost more than they save
+        dist = ndimage.distance_transform_edt(~occupied, sampling=resolution)
+        return np.minimum(dist, max_dist, out=dist)
+    nbi, nbj = -(-H // tile), -(-W // tile)
+    padded = np.zeros((nbi * tile, nbj * tile), dtype=bool)
+    padded[:H, :W] = occupied
+    busy = padded.reshape(nbi, tile, nbj, tile).any(axis=(1, 3))
+    need = ndimage.binary_dilation(busy, structure=np.ones((3, 3), bool))   # halo <= tile
+    dist = np.full((H, W), float(max_dist))
+    for bi, bj in np.argwhere(need):
+        i0, j0 = bi * tile, bj * tile
+        i1, j1 = min(i0 + tile, H), min(j0 + tile, W)
+        wi0, wj0 = max(i0 - halo, 0), max(j0 - halo, 0)
+        win = occupied[wi0:min(i1 + halo, H), wj0:min(j1 + halo, W)]
+        if win.any():
+            d = ndimage.distance_transform_edt(~win, sampling=resolution)
+            np.minimum(d[i0 - wi0:i1 - wi0, j0 - wj0:j1 - wj0], max_dist, out=dist[i0:i1, j0:j1])
+    return dist
+
+
 class DistanceField:
     """Distance (metres) from each cell centre to the nearest occupied cell centre, clamped.
 
-    Built with ``scipy.ndimage.distance_transform_edt`` (exact Euclidean distance transform).
+    Built with ``clamped_edt`` (``scipy.ndimage.distance_transform_edt``, exact, on the tiles near
+    an occupied cell).
     Occupied cells have distance 0; values are clamped at ``max_dist``. If the grid has no
     occupied cell at all, every cell holds ``max_dist``.
     """
@@ -76,8 +106,7 @@ class DistanceField:
         self.origin = o
         occ = occ.astype(bool)
         if occ.any():
-            dist = ndimage.distance_transform_edt(~occ, sampling=self.resolution)
-            np.minimum(dist, self.max_dist, out=dist)
+            dist = clamped_edt(occ, self.resolution, self.max_dist)
         else:
             dist = np.full(occ.shape, self.max_dist)
         self._set_distance(dist)
@@ -148,20 +177,22 @@ class DistanceField:
         c = p[1:, :-1]
         d = p[1:, 1:]
         # Patch over the square between centres (i0, j0)..(i0+1, j0+1) of the padded grid:
-        # f(fu, fv) = c0 + c1 fu + c2 fv + c3 fu fv,  fu, fv in [0, 1); written in place (the
-        # table is 4 floats per cell: no temporary copies of it)
+        # f(fu, fv) = c0 + c1 fu + c2 fv + c3 fu fv,  fu, fv in [0, 1). Patches whose four
+        # corners are all max_dist are (max_dist, 0, 0, 0), the "outside" sentinel's: they share
+        # its row, so the table holds only the patches near a surface (``_row``: patch -> row).
         n = (h + 1) * (w + 1)
-        self._coef = np.empty((n + 1, 4))
-        table = self._coef[:n].reshape(h + 1, w + 1, 4)
-        table[..., 0] = a
-        np.subtract(b, a, out=table[..., 1])
-        np.subtract(c, a, out=table[..., 2])
-        np.subtract(a, b, out=table[..., 3])
-        table[..., 3] -= c
-        table[..., 3] += d
-        # one extra row: the "outside" sentinel (max_dist, zero gradient)
-        self._coef[n] = (self.max_dist, 0.0, 0.0, 0.0)
-        self._wp = w + 1                                     # columns of the coefficient table
+        md = self.max_dist
+        near = np.flatnonzero(~((a == md) & (b == md) & (c == md) & (d == md)).ravel())
+        self._row = np.full(n + 1, near.size, dtype=np.int32 if near.size < 2 ** 31 else np.intp)   # n: outside
+        self._row[near] = np.arange(near.size)
+        a, b, c, d = (x.ravel()[near] for x in (a, b, c, d))
+        self._coef = np.empty((near.size + 1, 4))
+        self._coef[:-1, 0] = a
+        self._coef[:-1, 1] = b - a
+        self._coef[:-1, 2] = c - a
+        self._coef[:-1, 3] = a - b - c + d
+        self._coef[-1] = (md, 0.0, 0.0, 0.0)
+        self._wp = w + 1                                     # patch columns
         self._sentinel = n
         self._inv_res = 1.0 / self.resolution
 
@@ -244,7 +275,7 @@ class DistanceField:
         idx = i0 * self._wp
         idx += j0
         idx = np.where(inside, idx, self._sentinel).astype(np.intp)
-        c = np.take(self._coef, idx, axis=0)     # (n, 4) in one gather
+        c = np.take(self._coef, self._row[idx], axis=0)     # (n, 4) in one gather
         c0, c1, c2, c3 = c[:, 0], c[:, 1], c[:, 2], c[:, 3]
         np.multiply(c3, v, out=gx)
         gx += c1                                 # d f / d fu = c1 + c3 fv

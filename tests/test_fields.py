@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy import integrate, ndimage
 
-from factors.fields import (DistanceField, EndPointModel, LikelihoodFieldModel, endpoints)
+from factors.fields import (DistanceField, EndPointModel, LikelihoodFieldModel, clamped_edt, endpoints)
 
 
 def brute_force_distance(occ: np.ndarray, res: float, max_dist: float) -> np.ndarray:
@@ -290,3 +290,30 @@ def test_end_point_fit_recovers_parameters(sigma, z_hit, md):
     assert fit.sigma_hit == pytest.approx(sigma, rel=0.05)
     with pytest.raises(ValueError, match="max_dist"):
         EndPointModel.fit(np.array([0.1, md + 1]), md, 10.0)
+
+
+def test_clamped_edt_is_the_full_edt_clamped_and_field_is_unchanged():
+    """The tiled EDT (only tiles near an occupied cell) equals min(EDT, max_dist) exactly, and
+    the field's sparse patch table interpolates exactly as the dense one (every patch) would."""
+    rng = np.random.default_rng(3)
+    occ = np.zeros((700, 540), bool)
+    t = np.linspace(0.0, 1.0, 4000)
+    for _ in range(6):                                    # walls: random segments, plus clutter
+        a, b = rng.integers(0, occ.shape, 2), rng.integers(0, occ.shape, 2)
+        occ[(a[0] + t * (b[0] - a[0])).astype(int), (a[1] + t * (b[1] - a[1])).astype(int)] = True
+    occ[rng.random(occ.shape) < 2e-5] = True
+    for res, md in ((0.025, 0.5), (0.05, 0.3)):
+        ref = np.minimum(ndimage.distance_transform_edt(~occ, sampling=res), md)
+        np.testing.assert_array_equal(clamped_edt(occ, res, md), ref)
+    f = DistanceField(occ, 0.025, (1.0, -2.0), max_dist=0.5)
+    p = np.pad(f.distance, 1, mode="edge")
+    a, b, c, d = p[:-1, :-1], p[:-1, 1:], p[1:, :-1], p[1:, 1:]
+    q = np.c_[rng.uniform(0.5, 15.0, 20000), rng.uniform(-2.5, 16.0, 20000)]
+    u, v = (q[:, 0] - 1.0) / 0.025 + 0.5, (q[:, 1] + 2.0) / 0.025 + 0.5
+    inside = (u >= 0.5) & (u < occ.shape[1] + 0.5) & (v >= 0.5) & (v < occ.shape[0] + 0.5)
+    j, i = np.floor(u).astype(int), np.floor(v).astype(int)
+    fu, fv = u - j, v - i
+    i, j = np.where(inside, i, 0), np.where(inside, j, 0)
+    dense = a[i, j] + (b[i, j] - a[i, j]) * fu + (c[i, j] - a[i, j]) * fv + (a[i, j] - b[i, j] - c[i, j] + d[i, j]) * fu * fv
+    np.testing.assert_allclose(f(q), np.where(inside, dense, 0.5), atol=1e-12)
+    assert f._coef.shape[0] < 0.5 * a.size                # most patches are far from any wall
