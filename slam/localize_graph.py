@@ -3,9 +3,11 @@ factors, started from MCL's estimate once MCL has converged.
 
     MCL (slam.localize) until its cloud is compact (the filter's own convergence test); MCL
     keeps running beside the smoother and restarts it at its estimate when the two part by
-    more than ``restart_m`` and the scan is more likely at MCL's estimate than at the
+    more than ``restart_m`` and a sequential test (Wald's SPRT over the scans since they
+    parted, RestartTest) decides the scans are more likely at MCL's estimate than at the
     smoother's pose (odometry that slipped further than its factors allow; where MCL's
-    estimate is the worse one, e.g. off along a corridor, the smoother keeps its pose)
+    estimate is the worse one, e.g. off along a corridor or on random particles, the smoother
+    keeps its pose)
     prior         PriorFactorPose2 at MCL's estimate, MCL's covariance
     for each later scan:
         odometry      BetweenFactorPose2 of the odometry increment; its covariance is the motion
@@ -52,7 +54,8 @@ class GraphConfig:
     min_sigma_theta: float = 0.001
     relinearize_threshold: float = 0.01
     restart_m: float = 0.2           # restart at MCL's estimate when farther than this (m) and
-                                     # the scan fits MCL's estimate better (scan_nll)
+                                     # the scans fit MCL's estimate better (RestartTest)
+    restart_error: float = 0.01      # the restart test's error rates (Wald's SPRT, both kinds)
     min_inliers: float = 0.5         # below this inlier share at the start pose: correlative search
     search_xy: float = 1.0           # the search window's cap (m, rad): bounds its cost
     search_th: float = 0.5
@@ -230,13 +233,54 @@ class GraphLocalizer:
         return self.last_pose
 
 
+class RestartTest:
+    """Wald's sequential probability ratio test between the smoother's pose and MCL's estimate,
+    scan by scan while the two are more than ``restart_m`` apart:
+        L_t = sum_{s <= t} [nll_s(smoother's pose) - nll_s(MCL's estimate)]   (scan_nll, tempered)
+    restart at MCL's estimate when L_t >= ln((1 - b) / a), drop the challenge when
+    L_t <= ln(b / (1 - a)) (a = b = ``restart_error``: +-ln 99). One challenge follows one
+    hypothesis: MCL's estimate must move with the odometry (within ``restart_m`` of the last one
+    composed with the increment), else the test starts again at 0: a cloud that jumps between
+    places (random particles of augmented MCL) is not one hypothesis gathering evidence."""
+
+    def __init__(self, restart_m: float, error: float) -> None:
+        if not 0 < error < 0.5:
+            raise ValueError(f"restart_error: must be in (0, 0.5), got {error!r}")
+        self.restart_m = float(restart_m)
+        self.upper = float(np.log((1 - error) / error))
+        self.lower = float(np.log(error / (1 - error)))
+        self.reset()
+
+    def reset(self) -> None:
+        self.llr, self.pose, self.odo = 0.0, None, None
+
+    def step(self, localizer: "GraphLocalizer", mcl_pose: np.ndarray, graph_pose: np.ndarray,
+             odo: np.ndarray, scan) -> bool:
+        """Add one scan's evidence; True: restart the smoother at ``mcl_pose`` now."""
+        if self.pose is not None:
+            moved = compose(self.pose, relative_pose(self.odo, odo)[0])[0]
+            if np.hypot(*(moved[:2] - mcl_pose[:2])) > self.restart_m:
+                self.reset()
+        self.pose, self.odo = np.asarray(mcl_pose, float), np.asarray(odo, float)
+        if _usable(localizer, scan.ranges):
+            at_mcl, at_graph = localizer.scan_nll([mcl_pose, graph_pose], scan.ranges, scan.angles)
+            self.llr += at_graph - at_mcl
+        if self.llr >= self.upper:
+            self.reset()
+            return True
+        if self.llr <= self.lower:
+            self.reset()
+        return False
+
+
 def run_graph(mcl: MCL, localizer: GraphLocalizer, scans: list, odometry: np.ndarray, *, start=None,
               start_cov=None, progress: bool | None = None, snapshots: tuple[int, ...] = ()
               ) -> LocalizationResult:
     """MCL until converged, then the fixed-lag smoother (see module doc). MCL keeps running
-    beside it: when the smoother's newest pose is more than ``restart_m`` from MCL's (converged)
-    estimate and the scan's likelihood is higher at MCL's estimate, the smoother restarts there
-    (a slip the odometry factors could not follow).
+    beside it: while the smoother's newest pose is more than ``restart_m`` from MCL's (converged)
+    estimate, the scans' likelihoods at the two feed a sequential test (RestartTest); the
+    smoother restarts at MCL's estimate when the test decides for it (a slip the odometry
+    factors could not follow).
     ``snapshots``: MCL's particles at those scans."""
     t0 = time.perf_counter()
     n = len(scans)
@@ -254,6 +298,7 @@ def run_graph(mcl: MCL, localizer: GraphLocalizer, scans: list, odometry: np.nda
         from tqdm import tqdm
         it = tqdm(it, desc="graph localization", unit="scan", file=sys.stderr, mininterval=1.0)
     first, restarts, snaps = None, 0, {}
+    test = RestartTest(localizer.cfg.restart_m, localizer.cfg.restart_error)
     for i in it:
         s = scans[i]
         count[i] = mcl.particles.shape[0]
@@ -266,8 +311,9 @@ def run_graph(mcl: MCL, localizer: GraphLocalizer, scans: list, odometry: np.nda
                 localizer.start(i, est, covs[i], odometry[i], s.ranges, s.angles)
         else:
             poses[i] = localizer.step(odometry[i], s.ranges, s.angles, guess=est if conv[i] else None)
-            if conv[i] and np.hypot(*(poses[i, :2] - est[:2])) > localizer.cfg.restart_m \
-                    and _scan_prefers(localizer, est, poses[i], s):
+            if not (conv[i] and np.hypot(*(poses[i, :2] - est[:2])) > localizer.cfg.restart_m):
+                test.reset()
+            elif test.step(localizer, est, poses[i], odometry[i], s):
                 restarts += 1
                 poses[i] = localizer.start(i, est, covs[i], odometry[i], s.ranges, s.angles)
         if i in snapshots:
@@ -286,12 +332,4 @@ def _usable(localizer: GraphLocalizer, ranges: np.ndarray) -> bool:
     return int(((ranges < localizer.range_max) & (ranges > localizer.min_range)).sum()) >= 10
 
 
-def _scan_prefers(localizer: GraphLocalizer, mcl_pose: np.ndarray, graph_pose: np.ndarray, scan) -> bool:
-    """True when the scan is more likely at MCL's estimate than at the smoother's pose."""
-    if not _usable(localizer, scan.ranges):
-        return True                 # nothing to judge by: trust the filter
-    at_mcl, at_graph = localizer.scan_nll([mcl_pose, graph_pose], scan.ranges, scan.angles)
-    return at_mcl < at_graph
-
-
-__all__ = ["GraphConfig", "GraphLocalizer", "odometry_covariance", "run_graph"]
+__all__ = ["GraphConfig", "GraphLocalizer", "RestartTest", "odometry_covariance", "run_graph"]
