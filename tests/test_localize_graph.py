@@ -14,7 +14,7 @@ from slam.datasets.simulated import dead_reckoning, room_world, simulate_laser
 from factors.beam import BeamMixture
 from slam.localize import (MCL, FreeSpace, MCLConfig, MotionNoise, Scan, map_distance_field,
                            sample_motion_model_odometry)
-from slam.localize_graph import GraphConfig, GraphLocalizer, odometry_covariance, run_graph
+from slam.localize_graph import GraphConfig, GraphLocalizer, RestartTest, odometry_covariance, run_graph
 from slam.se2 import relative_pose
 
 
@@ -89,6 +89,35 @@ def test_smoother_follows_the_scans_through_an_odometry_slip():
         out[label] = (np.hypot(*(p[:2] - pose[:2])), loc.searches)
     assert out["search"][0] < 0.05 and out["search"][1] >= 1        # the scan alone: 0.034 m off
     assert out["none"][0] > 0.3 and out["none"][1] == 0
+
+
+def test_restart_test_is_a_sequential_test_on_one_hypothesis():
+    """RestartTest (Wald's SPRT, +-ln 99 tempered nats): MCL's estimate at the true poses against
+    a smoother 0.2 m off restarts once the summed scan evidence passes ln 99, after more than one
+    scan when one scan gives less; the same evidence from an estimate that jumps between places
+    (not moving with the odometry) never restarts; evidence against MCL never does."""
+    w = room_world(1)
+    laser = BeamMixture(0.94, 0.02, 0.02, 0.02, sigma_hit=0.02, lambda_short=0.5, range_max=25.0)
+    sim = simulate_laser(1, w, n_beams=91, range_max=25.0, step=0.1, laps=0.1,
+                         odometry_sigma=(0.0, 0.0, 0.0), model=laser)
+    loc = GraphLocalizer(map_distance_field(w.to_grid(), 2.0), 0.05, 0.9, 25.0, MotionNoise(),
+                         GraphConfig(progress=False, beams=10))   # 10 beams: 2-4.3 nats per scan
+    scans = [Scan(f"{i}", sim.ranges[i], sim.angles) for i in range(len(sim.poses))]
+    off = sim.poses + [0.0, 0.2, 0.0]
+    one = np.array([np.subtract(*loc.scan_nll([o, p], s.ranges, s.angles)) for o, p, s in zip(off, sim.poses, scans)])
+    assert 0 < one.min() and one.max() < np.log(99)                # one scan alone is not enough
+    llr = np.cumsum(one)
+
+    def run(mcl_poses, graph_poses):
+        t = RestartTest(0.2, 0.01)
+        return [i for i in range(len(scans)) if t.step(loc, mcl_poses[i], graph_poses[i], sim.poses[i], scans[i])]
+
+    restarts = run(sim.poses, off)
+    assert restarts and restarts[0] == int(np.argmax(llr >= np.log(99)))
+    jumping = sim.poses.copy()
+    jumping[1::2, 0] += 1.0                       # odd scans' estimate 1 m away: not one hypothesis
+    assert run(jumping, off) == []
+    assert run(off, sim.poses) == []
 
 
 def test_map_field_penalises_end_points_inside_obstacles():
