@@ -34,7 +34,10 @@ The pipeline (``LandmarkSLAM.run``), one line per step:
        sigma inflated by sqrt((1 + rho) / (1 - rho)) for the residuals' lag-1 autocorrelation rho
        along each landmark's readings (AR(1) errors: fewer independent readings than readings),
        re-solved. Then, with the tuned noise, the odometry heading rate by marginal likelihood
-       over a grid (``heading_rates``) and the command-delay profile;
+       over a grid (``heading_rates``) and the command-delay profile; last, the walk replayed
+       along the solved path (every landmark re-initialised from its first readings) and LM from
+       there, kept when that lowers the graph error (``_rewalk_landmarks``: a wrong joint basin
+       of landmarks and path that no single-landmark relocation leaves);
     5. marginal covariances of the landmarks; a ``LandmarkResult`` with trajectory, landmarks,
        covariances, timings.
 
@@ -745,6 +748,7 @@ class LandmarkSLAM:
                 values, its = self._profile_command_delay(values, active, N, scaled, cal)
                 walk.iterations += its
                 values, error = self._batch(walk, values, active, scaled, cal)
+            values, error = self._rewalk_landmarks(walk, values, active, scaled, cal)
             return self.build_graph(N, active, scaled, calibrated=cal), values, error
         if cal:
             values.insert(ODO_KEY, gtsam.Point3(*self.params.odometry_scale))
@@ -857,6 +861,43 @@ class LandmarkSLAM:
             added.append(j)
         walk.history.append({"retriangulated": added, "uninitialised": sorted(walk.queues)})
         return values, np.sort(np.asarray(walk.active, int)), added
+
+    def _rewalk_landmarks(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray, scaled: bool,
+                          cal: bool) -> tuple[gtsam.Values, float]:
+        """A wrong joint basin (MR.CLAM 7 robot 3 range-only: five landmarks 1.2-2.5 m off, the
+        path bent to fit them) that no single-landmark relocation leaves: the walk is replayed
+        along the solved path, every landmark re-initialised from its first readings as the walk
+        does (``_first_triangulation``), then LM at the tuned noise from (path, new map); kept when
+        that lowers the graph error (a higher likelihood at the same noise), else the estimate
+        and its calibration stay."""
+        N = len(self.log.times)
+        poses = _poses_of(values, N)
+        act = np.asarray(active, int)
+        cand = gtsam.Values(values)
+        for j in sorted(walk.landmarks):
+            pt = self._first_triangulation(j, act[self.m_lm[act] == j], poses)
+            if pt is not None:
+                cand.update(L(j), gtsam.Point2(*pt))
+        error = float(self.build_graph(N, act, scaled, calibrated=cal).error(values))
+        before = replace(self.params)
+        new_values, new_error = self._batch(walk, cand, act, scaled, cal)
+        kept = new_error < error
+        walk.history.append({"rewalk_error": new_error, "error": error, "rewalked": kept})
+        if not kept:
+            self.params = before
+            return values, error
+        return new_values, new_error
+
+    def _first_triangulation(self, j: int, q: np.ndarray, poses: np.ndarray) -> np.ndarray | None:
+        """The walk's initialisation of landmark j replayed at ``poses``: ``_try_initialise`` on
+        growing prefixes (min_obs, 2 min_obs, ...) of its readings q (in time order); None when
+        no prefix has good geometry."""
+        step = self.cfg.init.min_obs
+        for n in range(step, len(q) + 1, step):
+            pt = self._try_initialise(j, list(q[:n]), poses)
+            if pt is not None:
+                return pt
+        return None
 
     def _relocate_landmarks(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray
                             ) -> tuple[gtsam.Values, list[int]]:

@@ -336,6 +336,37 @@ def test_relocate_moves_a_range_only_landmark_out_of_its_wrong_minimum():
     assert np.allclose(np.asarray(out.atPoint2(L(1))), log.gt_landmarks[1])
 
 
+def test_rewalk_replays_the_initialisation_along_the_path_and_keeps_a_better_basin():
+    """Range-only: three landmarks far from their places (a wrong basin); replaying the walk's
+    initialisation along the path re-triangulates every landmark from its first readings, and
+    LM from there lowers the graph error at the same noise: kept. From the right map the
+    estimate stays where it is."""
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+    from factors.noise import GaussianUniform
+    from slam.landmarks import LandmarkSLAM, _Walk
+    from slam.optimize import optimize
+    log = _world_log(8, sigma_r=0.05, laps=1.0)
+    slam = LandmarkSLAM(log, LandmarkConfig.of(sensor="range", noise="mixture-adaptive", range_sigma=0.05,
+                                               marginals=False))
+    slam.tuned = [GaussianUniform([0.05], 0.95, 1.0 / slam.range_span)]
+    active = np.arange(len(slam.m_pose))
+    graph = slam.build_graph(len(log.gt_poses), active)
+    for shift in (np.array([4.0, -3.0]), np.zeros(2)):
+        start = gtsam.Values()
+        for i, p in enumerate(log.gt_poses):
+            start.insert(X(i), gtsam.Pose2(*p))
+        for j, p in log.gt_landmarks.items():
+            start.insert(L(j), gtsam.Point2(*(p + (shift if j < 3 else 0.0))))
+        values = optimize(graph, start, "lm").values  # a converged estimate, as in the pipeline
+        walk = _Walk(poses=log.gt_poses.copy(), values=values, landmarks=dict(log.gt_landmarks))
+        out, error = slam._rewalk_landmarks(walk, values, active, False, False)
+        if shift.any():
+            assert walk.history[-1]["rewalked"] and error < graph.error(values)
+        err = max(np.hypot(*(np.asarray(out.atPoint2(L(j))) - p)) for j, p in log.gt_landmarks.items())
+        assert err < 0.05
+
+
 def test_unwind_headings_removes_an_extra_turn_of_the_path():
     """A heading slip: over a stretch the estimate winds its heading one extra turn (2 pi) away
     from the odometry, every bearing there an outlier (MR.CLAM 7 robot 4). The poses between the
