@@ -19,6 +19,7 @@ Values-copy trap). Demos and plots: slam/demos.py.
 """
 from __future__ import annotations
 
+import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -31,9 +32,9 @@ from factors.noise import GaussianUniform
 from slam.datasets.carmen import LaserScan
 from slam.frontend2d import (FrontEndChain, FrontEndConfig, LocalMap, OdometryNoise, moved_enough, scan_end_points,
                              transform)
-from slam.loops2d import ClosureVerifier, LoopConfig, LoopSearch, relative_bound, select_candidates
-from slam.optimize import optimize
-from slam.posegraph import LoopClosure, edge_noise
+from slam.loops2d import ClosureVerifier, LoopConfig, LoopSearch, _with_floor, relative_bound, select_candidates
+from slam.optimize import checked_marginals, optimize
+from slam.posegraph import LoopClosure, edge_noise, relative_covariance
 from slam.se2 import compose, relative_pose
 
 X = gtsam.symbol_shorthand.X
@@ -187,6 +188,8 @@ class LaserSLAM:
                 self.local_map.rebuild(self.kf_pose, self.kf_points, pose)
             self.attach_scan(pose)
         self.smooth(final=True)
+        if self.free_opposite_along_heading():
+            self.smooth(final=True)
         return self.result(scans, odo, t_start)
 
     # ------------------------------------------------------------------ steps
@@ -349,6 +352,46 @@ class LaserSLAM:
         f = gtsam.BetweenFactorPose2(X(lc.i), X(lc.j), _pose2(lc.relative),
                                      edge_noise(lc.noise_covariance, self.cfg.loops.floor))
         return float(np.sqrt(2.0 * f.error(values)))
+
+    def free_opposite_along_heading(self) -> int:
+        """Final step: a revisit in the opposite direction (|relative heading| > 90 deg: scan and
+        submap see the place from opposite sides) measures the lateral offset and the heading, but
+        its along-heading error is larger than its covariance claims and shared by the closures of
+        the revisit (BENCHMARKS.md, Laser SLAM 2D). Its along-heading variance gets + that of a
+        uniform over its search window, (2 w)^2 / 12 (no information), and the graph is smoothed;
+        where the along-heading variance of T_i^-1 T_j in that graph (joint marginals) is still more
+        than ``along_informative`` times the closure's own, the loop needs it and it is given back.
+        Returns the number of closures left without along-heading information (0: nothing to do)."""
+        c = self.cfg.loops
+        opposite = [lc for lc in self.closures
+                    if lc.accepted and abs(float(lc.relative[2])) > math.pi / 2 and math.isfinite(lc.window_xy)]
+        if not c.opposite_along or not opposite:
+            return 0
+        kept = {id(lc): (lc.smoother_covariance, lc.smoother_outlier_density) for lc in opposite}
+        for lc in opposite:
+            base = lc.noise_covariance
+            free = base + np.diag([(2.0 * lc.window_xy) ** 2 / 12.0, 0.0, 0.0])
+            det = np.linalg.det(_with_floor(free, c.floor)) / np.linalg.det(_with_floor(base, c.floor))
+            lc.smoother_outlier_density = lc.noise_outlier_density * math.sqrt(det)
+            lc.smoother_covariance = free
+        self._noise_cache.clear()
+        self.smooth(final=True)
+        g = gtsam.NonlinearFactorGraph(self.graph)
+        for lc in self.closures:
+            if lc.accepted:
+                g.add(gtsam.BetweenFactorPose2(X(lc.i), X(lc.j), _pose2(lc.relative), edge_noise(lc.noise_covariance, c.floor)))
+        marg = checked_marginals(g, self.values)
+        freed = 0
+        for lc in opposite:
+            var = relative_covariance(marg, self.values, X(lc.i), X(lc.j))[0, 0]
+            if var > c.along_informative * _with_floor(lc.covariance, c.floor)[0, 0]:
+                lc.smoother_covariance, lc.smoother_outlier_density = kept[id(lc)]
+            else:
+                freed += 1
+        self._noise_cache.clear()
+        self._n_optimised_closures = 0
+        self.stats["opposite_along_free"] = freed
+        return freed
 
     def smooth(self, final: bool = False) -> None:
         """Graduated robust optimisation: the mixture's inlier scale goes 30 -> 10 -> 3 -> 1 when the

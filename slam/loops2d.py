@@ -84,6 +84,11 @@ class LoopConfig:
     sandwich_cov: bool = False        # True: closure covariance = the match's cluster-robust sandwich
                                       # (slam.frontend2d.sandwich_covariance, beams grouped by surface);
                                       # off: FR079 0.0486 m, above its 0.045 target (BENCHMARKS.md)
+    opposite_along: bool = True       # final smoothing: revisits in the opposite direction keep their
+                                      # along-heading information only where the graph needs it
+                                      # (LaserSLAM.free_opposite_along_heading)
+    along_informative: float = 10.0   # ... where the graph's along-heading variance without it is this
+                                      # many times the closure's (chosen on FR079 / MIT CSAIL, BENCHMARKS.md)
     w_inlier: float = 0.8             # prior probability of a verified closure (mixture weight)
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # closure sigma floor (m, m, rad)
     confirm_within: int = 60          # a pending closure waits this many keyframes for a partner
@@ -328,7 +333,7 @@ class LoopSearch:
             # a false match lands anywhere in the window: uniform density there, in whitened units
             volume = (2 * cand.window_xy) ** 2 * 2 * cand.window_th
             lc = LoopClosure(cand.j, k, best.pose, cov, quality=quality,
-                             outlier_density=_whitened_density(cov, c.floor, volume))
+                             outlier_density=_whitened_density(cov, c.floor, volume), window_xy=cand.window_xy)
             if c.smoother_lattice_cov == "all" or (c.smoother_lattice_cov == "opposite" and abs(best.pose[2]) > math.pi / 2):
                 lc.smoother_covariance = cov + 0.5 * (lat + lat.T)     # what the smoother believes
                 lc.smoother_outlier_density = _whitened_density(lc.smoother_covariance, c.floor, volume)

@@ -24,6 +24,7 @@ class LoopClosure:
     smoother_covariance: np.ndarray | None = None   # the smoother's, if not ``covariance`` (which
                                                     # the verification uses)
     smoother_outlier_density: float = math.nan      # ... and its outlier density
+    window_xy: float = math.nan      # half width of the search window the match came from (m)
 
     @property
     def noise_covariance(self) -> np.ndarray:
@@ -38,6 +39,15 @@ class LoopClosure:
     @property
     def accepted(self) -> bool:
         return self.gamma > 0.5
+
+
+def relative_covariance(marginals: gtsam.Marginals, values: gtsam.Values, a: int, b: int) -> np.ndarray:
+    """(3, 3) covariance of the Pose2 relative pose T_a^-1 T_b in b's tangent, from the joint
+    marginal P of keys a, b: H P H^T with H = [-Ad(T_ab^-1), I] (first order, right perturbation)."""
+    jm = marginals.jointMarginalCovariance(gtsam.KeyVector([a, b]))
+    P = np.block([[jm.at(a, a), jm.at(a, b)], [jm.at(b, a), jm.at(b, b)]])
+    H = np.hstack([-values.atPose2(a).between(values.atPose2(b)).inverse().AdjointMap(), np.eye(3)])
+    return H @ P @ H.T
 
 
 def edge_noise(cov: np.ndarray, floor) -> gtsam.noiseModel.Gaussian:
