@@ -1,6 +1,7 @@
 """Laser SLAM 2D, issue 9 diagnosis: are the loop closures' covariances what limits FR079?
 
-Runs the defaults once on a log, then, on the final pose graph (accepted closures as Gaussians,
+Runs the defaults once on a log (without the final along-heading step of opposite revisits,
+``LoopConfig.opposite_along``), then, on the final pose graph (accepted closures as Gaussians,
 covariance + floor):
 
 1. the leave-one-out innovation of every accepted closure against the graph without it, from the
@@ -36,8 +37,9 @@ from laser2d import load, split_relations  # noqa: E402
 
 from slam.evaluate import relations_error  # noqa: E402
 from slam.laser2d import X, LaserConfig, LaserSLAM, _pose2  # noqa: E402
+from slam.loops2d import LoopConfig  # noqa: E402
 from slam.optimize import checked_marginals  # noqa: E402
-from slam.posegraph import edge_noise  # noqa: E402
+from slam.posegraph import edge_noise, relative_covariance  # noqa: E402
 from slam.se2 import compose, logmap, relative_pose  # noqa: E402
 
 
@@ -55,13 +57,10 @@ def innovations(slam: LaserSLAM) -> list[tuple[bool, float, np.ndarray]]:
     marg = checked_marginals(g, slam.values)
     out = []
     for lc in acc:
-        jm = marg.jointMarginalCovariance(gtsam.KeyVector([X(lc.i), X(lc.j)]))
         a, b = X(lc.i), X(lc.j)
-        P = np.block([[jm.at(a, a), jm.at(a, b)], [jm.at(b, a), jm.at(b, b)]])
         t_ij = slam.values.atPose2(a).between(slam.values.atPose2(b))
-        H = np.hstack([-t_ij.inverse().AdjointMap(), np.eye(3)])
         sigma = edge_noise(lc.covariance, floor).covariance()
-        c_r = sigma - H @ P @ H.T
+        c_r = sigma - relative_covariance(marg, slam.values, a, b)
         lam = np.linalg.eigvalsh(c_r)
         if lam.min() <= 1e-12 * lam.max():
             continue
@@ -92,7 +91,8 @@ def main(argv=None) -> int:
         print(f"--scales: expected positive numbers separated by commas, got {args.scales!r}", file=sys.stderr)
         return 2
     log, odo, odo_mode, rel = load(args.log, args.max_scans)
-    slam = LaserSLAM(LaserConfig(progress=True, odometry=odo_mode))
+    # the defaults without their last step (LaserSLAM.free_opposite_along_heading): the closures as verified
+    slam = LaserSLAM(LaserConfig(progress=True, odometry=odo_mode, loops=LoopConfig(opposite_along=False)))
     load0, t0 = os.getloadavg()[0], time.perf_counter()
     res = slam.run(log.scans, odo)
     print(f"run {time.perf_counter() - t0:.0f} s, load {load0:.1f}-{os.getloadavg()[0]:.1f}", file=sys.stderr)

@@ -188,8 +188,7 @@ class LaserSLAM:
                 self.local_map.rebuild(self.kf_pose, self.kf_points, pose)
             self.attach_scan(pose)
         self.smooth(final=True)
-        if self.free_opposite_along_heading():
-            self.smooth(final=True)
+        self.free_opposite_along_heading()
         return self.result(scans, odo, t_start)
 
     # ------------------------------------------------------------------ steps
@@ -360,8 +359,8 @@ class LaserSLAM:
         the revisit (BENCHMARKS.md, Laser SLAM 2D). Its along-heading variance gets + that of a
         uniform over its search window, (2 w)^2 / 12 (no information), and the graph is smoothed;
         where the along-heading variance of T_i^-1 T_j in that graph (joint marginals) is still more
-        than ``along_informative`` times the closure's own, the loop needs it and it is given back.
-        Returns the number of closures left without along-heading information (0: nothing to do)."""
+        than ``along_informative`` times the closure's own, the loop needs it and it is given back;
+        then the graph is smoothed again. Returns the number of closures left without it."""
         c = self.cfg.loops
         opposite = [lc for lc in self.closures
                     if lc.accepted and abs(float(lc.relative[2])) > math.pi / 2 and math.isfinite(lc.window_xy)]
@@ -389,8 +388,8 @@ class LaserSLAM:
             else:
                 freed += 1
         self._noise_cache.clear()
-        self._n_optimised_closures = 0
         self.stats["opposite_along_free"] = freed
+        self.smooth(final=True)
         return freed
 
     def smooth(self, final: bool = False) -> None:

@@ -483,3 +483,58 @@ def test_loop_closure_sandwich_covariance():
     Li = np.linalg.inv(np.linalg.cholesky(fe.alpha * hess))
     assert np.linalg.eigvalsh(Li @ S @ Li.T).min() > 1.0 - 1e-3   # >= the model's covariance
     assert S[0, 0] > S[1, 1]
+
+
+def test_relative_covariance_is_the_between_factor_covariance():
+    """Pose b = a (+) z with z ~ N(., Sigma) and a uncertain: T_a^-1 T_b has covariance Sigma."""
+    from slam.optimize import checked_marginals
+    from slam.posegraph import relative_covariance
+    g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    sigma = np.array([[4e-3, 1e-3, 2e-4], [1e-3, 2e-3, -1e-4], [2e-4, -1e-4, 1e-3]])
+    a, z = gtsam.Pose2(1.0, 2.0, 0.7), gtsam.Pose2(3.0, -1.0, 2.5)
+    g.add(gtsam.PriorFactorPose2(0, a, gtsam.noiseModel.Diagonal.Sigmas(np.array([0.3, 0.2, 0.1]))))
+    g.add(gtsam.BetweenFactorPose2(0, 1, z, gtsam.noiseModel.Gaussian.Covariance(sigma)))
+    v.insert(0, a)
+    v.insert(1, a.compose(z))
+    np.testing.assert_allclose(relative_covariance(checked_marginals(g, v), v, 0, 1), sigma, rtol=1e-6, atol=1e-12)
+
+
+def _out_and_back(third_pass: bool, opposite_along: bool = True):
+    """Keyframes 0.5 m apart: out along +x (0-19), back along -x 1 m aside (20-39), and, with
+    ``third_pass``, out again (40-59); exact steps, each claiming 4.5 cm along x. An
+    opposite-direction closure 34 -> 5 that is 0.1 m off along its heading (claimed sd 6.4 cm), a
+    same-direction closure 45 -> 5 that is right."""
+    from slam.loops2d import LoopConfig
+    xs = 0.5 * np.arange(20)
+    truth = np.r_[np.c_[xs, np.zeros(20), np.zeros(20)], np.c_[xs[::-1], np.ones(20), np.full(20, np.pi)]]
+    if third_pass:
+        truth = np.r_[truth, np.c_[xs, np.full(20, 0.5), np.zeros(20)]]
+    slam = LaserSLAM(LaserConfig(progress=False, loops=LoopConfig(opposite_along=opposite_along)))
+    for k in range(len(truth)):
+        slam.add_keyframe(k, truth[k], _scan(), np.zeros((1, 2)), np.diag([2e-3, 1e-4, 1e-5]))
+    wrong = compose(relative_pose(truth[5], truth[34])[0], np.array([0.1, 0.0, 0.0]))[0]
+    slam.closures.append(LoopClosure(5, 34, wrong, np.diag([4e-3, 1e-4, 1e-5]), outlier_density=1e-3, window_xy=1.2))
+    if third_pass:
+        slam.closures.append(LoopClosure(5, 45, relative_pose(truth[5], truth[45])[0], np.diag([1e-4, 1e-4, 1e-5]),
+                                         outlier_density=1e-3, window_xy=1.2))
+    slam.smooth(final=True)
+    freed = slam.free_opposite_along_heading()
+    est = np.array(slam.kf_pose)
+    return freed, relative_pose(est[5], est[34])[0] - relative_pose(truth[5], truth[34])[0], slam
+
+
+def test_opposite_revisit_keeps_its_along_heading_information_only_where_the_graph_needs_it():
+    """Where a same-direction closure and the chain already fix the along-heading offset, the
+    opposite-direction closure's along-heading information is freed (its variance + (2 w)^2 / 12)
+    and its 0.1 m along-heading error no longer bends the map (with it: 0.08 m of it shows);
+    where it alone closes the loop (the chain leaves that offset more than 10x as uncertain as the
+    closure) it keeps it, and the map follows it."""
+    freed, err, slam = _out_and_back(third_pass=True)
+    assert freed == 1 and slam.stats["opposite_along_free"] == 1
+    opp = slam.closures[0]
+    assert opp.accepted and abs(opp.noise_covariance[0, 0] - opp.covariance[0, 0] - 2.4 ** 2 / 12) < 1e-12
+    assert abs(err[0]) < 0.02
+    assert abs(_out_and_back(third_pass=True, opposite_along=False)[1][0]) > 0.05
+    freed_alone, err_alone, slam_alone = _out_and_back(third_pass=False)
+    assert freed_alone == 0 and slam_alone.closures[0].smoother_covariance is None
+    assert abs(err_alone[0]) > 0.05
