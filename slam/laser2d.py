@@ -12,6 +12,8 @@ One step per line of :meth:`LaserSLAM.run` (the model: kiss-icp's ``register_fra
             verify         chi-square gate + pairwise cycle consistency of closures
             smooth         gtsam LM (slam.optimize), every closure with the Gaussian-uniform
                            mixture of factors.noise, graduated (inlier scale 30 -> 1)
+    at the end:       smooth; closures of revisits in the opposite direction keep their along-heading
+                      information only where the graph needs it (free_opposite_along_heading); smooth
     scan poses = optimised keyframe (+) matched offset of the scan from its keyframe
 
 The pose graph holds only built-in gtsam factors, so gtsam's C++ LM runs it (no CustomFactor
@@ -356,20 +358,19 @@ class LaserSLAM:
         """Final step: a revisit in the opposite direction (|relative heading| > 90 deg: scan and
         submap see the place from opposite sides) measures the lateral offset and the heading, but
         its along-heading error is larger than its covariance claims and shared by the closures of
-        the revisit (BENCHMARKS.md, Laser SLAM 2D). Its along-heading variance gets + that of a
-        uniform over its search window, (2 w)^2 / 12 (no information), and the graph is smoothed;
+        the revisit (BENCHMARKS.md, Laser SLAM 2D). Its along-heading variance gets
+        + ``along_free_sd``^2 (1 m: no information), and the graph is smoothed;
         where the along-heading variance of T_i^-1 T_j in that graph (joint marginals) is still more
         than ``along_informative`` times the closure's own, the loop needs it and it is given back;
         then the graph is smoothed again. Returns the number of closures left without it."""
         c = self.cfg.loops
-        opposite = [lc for lc in self.closures
-                    if lc.accepted and abs(float(lc.relative[2])) > math.pi / 2 and math.isfinite(lc.window_xy)]
+        opposite = [lc for lc in self.closures if lc.accepted and abs(float(lc.relative[2])) > math.pi / 2]
         if not c.opposite_along or not opposite:
             return 0
         kept = {id(lc): (lc.smoother_covariance, lc.smoother_outlier_density) for lc in opposite}
         for lc in opposite:
             base = lc.noise_covariance
-            free = base + np.diag([(2.0 * lc.window_xy) ** 2 / 12.0, 0.0, 0.0])
+            free = base + np.diag([c.along_free_sd ** 2, 0.0, 0.0])
             det = np.linalg.det(_with_floor(free, c.floor)) / np.linalg.det(_with_floor(base, c.floor))
             lc.smoother_outlier_density = lc.noise_outlier_density * math.sqrt(det)
             lc.smoother_covariance = free

@@ -29,7 +29,7 @@
    symmetric corridor, never bends the map.
 In the smoother every closure carries the Gaussian-uniform mixture of ``factors.noise``, on its
 ``LoopClosure.noise_covariance`` (the verification's, unless ``smoother_lattice_cov`` gives the
-smoother its own).
+smoother its own; in the final smoothing, ``opposite_along``: ``LaserSLAM.free_opposite_along_heading``).
 """
 from __future__ import annotations
 
@@ -87,8 +87,9 @@ class LoopConfig:
     opposite_along: bool = True       # final smoothing: revisits in the opposite direction keep their
                                       # along-heading information only where the graph needs it
                                       # (LaserSLAM.free_opposite_along_heading)
+    along_free_sd: float = 1.0        # ... elsewhere its along-heading sd is + this (m): no information
     along_informative: float = 10.0   # ... where the graph's along-heading variance without it is this
-                                      # many times the closure's (chosen on FR079 / MIT CSAIL, BENCHMARKS.md)
+                                      # many times the closure's (both chosen on FR079 / MIT CSAIL, BENCHMARKS.md)
     w_inlier: float = 0.8             # prior probability of a verified closure (mixture weight)
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # closure sigma floor (m, m, rad)
     confirm_within: int = 60          # a pending closure waits this many keyframes for a partner
@@ -333,7 +334,7 @@ class LoopSearch:
             # a false match lands anywhere in the window: uniform density there, in whitened units
             volume = (2 * cand.window_xy) ** 2 * 2 * cand.window_th
             lc = LoopClosure(cand.j, k, best.pose, cov, quality=quality,
-                             outlier_density=_whitened_density(cov, c.floor, volume), window_xy=cand.window_xy)
+                             outlier_density=_whitened_density(cov, c.floor, volume))
             if c.smoother_lattice_cov == "all" or (c.smoother_lattice_cov == "opposite" and abs(best.pose[2]) > math.pi / 2):
                 lc.smoother_covariance = cov + 0.5 * (lat + lat.T)     # what the smoother believes
                 lc.smoother_outlier_density = _whitened_density(lc.smoother_covariance, c.floor, volume)

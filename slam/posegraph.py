@@ -24,7 +24,6 @@ class LoopClosure:
     smoother_covariance: np.ndarray | None = None   # the smoother's, if not ``covariance`` (which
                                                     # the verification uses)
     smoother_outlier_density: float = math.nan      # ... and its outlier density
-    window_xy: float = math.nan      # half width of the search window the match came from (m)
 
     @property
     def noise_covariance(self) -> np.ndarray:

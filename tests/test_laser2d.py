@@ -513,10 +513,10 @@ def _out_and_back(third_pass: bool, opposite_along: bool = True):
     for k in range(len(truth)):
         slam.add_keyframe(k, truth[k], _scan(), np.zeros((1, 2)), np.diag([2e-3, 1e-4, 1e-5]))
     wrong = compose(relative_pose(truth[5], truth[34])[0], np.array([0.1, 0.0, 0.0]))[0]
-    slam.closures.append(LoopClosure(5, 34, wrong, np.diag([4e-3, 1e-4, 1e-5]), outlier_density=1e-3, window_xy=1.2))
+    slam.closures.append(LoopClosure(5, 34, wrong, np.diag([4e-3, 1e-4, 1e-5]), outlier_density=1e-3))
     if third_pass:
         slam.closures.append(LoopClosure(5, 45, relative_pose(truth[5], truth[45])[0], np.diag([1e-4, 1e-4, 1e-5]),
-                                         outlier_density=1e-3, window_xy=1.2))
+                                         outlier_density=1e-3))
     slam.smooth(final=True)
     freed = slam.free_opposite_along_heading()
     est = np.array(slam.kf_pose)
@@ -525,14 +525,14 @@ def _out_and_back(third_pass: bool, opposite_along: bool = True):
 
 def test_opposite_revisit_keeps_its_along_heading_information_only_where_the_graph_needs_it():
     """Where a same-direction closure and the chain already fix the along-heading offset, the
-    opposite-direction closure's along-heading information is freed (its variance + (2 w)^2 / 12)
+    opposite-direction closure's along-heading information is freed (its variance + 1 m^2)
     and its 0.1 m along-heading error no longer bends the map (with it: 0.08 m of it shows);
     where it alone closes the loop (the chain leaves that offset more than 10x as uncertain as the
     closure) it keeps it, and the map follows it."""
     freed, err, slam = _out_and_back(third_pass=True)
     assert freed == 1 and slam.stats["opposite_along_free"] == 1
     opp = slam.closures[0]
-    assert opp.accepted and abs(opp.noise_covariance[0, 0] - opp.covariance[0, 0] - 2.4 ** 2 / 12) < 1e-12
+    assert opp.accepted and abs(opp.noise_covariance[0, 0] - opp.covariance[0, 0] - 1.0) < 1e-12
     assert abs(err[0]) < 0.02
     assert abs(_out_and_back(third_pass=True, opposite_along=False)[1][0]) > 0.05
     freed_alone, err_alone, slam_alone = _out_and_back(third_pass=False)
