@@ -62,6 +62,8 @@ class FrontEndConfig:
     odometry_factors: bool = True     # odometry increments in the graph, noise learned by EM
     odometry_gate: bool = False       # widen a match's covariance where it fails the chi-square test
                                       # against the odometry (``OdometryNoise.gate``)
+    gate_pose: bool = False           # ... and go on from the odometry's step there (the keyframe's
+                                      # pose; the match edge stays in the graph, widened)
     static_map: str = "off"           # local map of the static end points only (``static_points``:
                                       # "majority" or "confirmed"; "off": every end point)
 

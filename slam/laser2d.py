@@ -231,7 +231,11 @@ class LaserSLAM:
             self.odometry_noise.add(self.odo_rel[-1], rel, cov)
             self.odometry_noise.fit_if_due()
             if fe.odometry_gate and cov is not None:
-                cov = self.odometry_noise.gate(self.odo_rel[-1], rel, cov)
+                wide = self.odometry_noise.gate(self.odo_rel[-1], rel, cov)
+                if fe.gate_pose and wide is not cov:    # suspect match: the front end goes on from the
+                    self.kf_pose[k] = compose(self.kf_pose[k - 1], self.odo_rel[-1])[0]   # odometry's step
+                    self.values.update(X(k), _pose2(self.kf_pose[k]))
+                cov = wide
         noise = edge_noise(np.eye(3) * 1e-2 if cov is None else cov, fe.floor)
         self.chain_cov.append(noise.covariance())
         honest = self.scan_honest[scan_index] if scan_index < len(self.scan_honest) else None

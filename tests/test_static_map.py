@@ -91,3 +91,23 @@ def test_a_match_that_disagrees_with_the_odometry_gets_its_doubt_as_covariance()
 def test_static_points_rejects_an_unknown_rule():
     with pytest.raises(ValueError, match="rule"):
         static_points([np.zeros(3)], [np.zeros((3, 2))], 0.15, "median")
+
+
+def test_gate_pose_keeps_the_heading_through_a_view_filled_by_a_near_object():
+    """fr-clinic scan 5101 (BENCHMARKS.md): an object right in front of the laser for two scans
+    turns the match by ~20 deg where the odometry goes straight, and the front end keeps that
+    heading. With ``gate_pose`` the keyframe step that fails the odometry gate takes the
+    odometry's step: the heading error after it stays small (simulated room, no loop closing)."""
+    from slam.demos import simulated_scans
+    from slam.laser2d import LaserConfig, run_laser_slam
+    from slam.se2 import relative_pose
+    scans, truth = simulated_scans(seed=0, laps=0.34)             # 192 scans
+    for k in (150, 151):
+        scans[k].ranges = 0.8 + 0.3 * np.sin(3 * scans[k].angles)
+    err = {}
+    for gate_pose in (False, True):
+        fe = FrontEndConfig(odometry_gate=gate_pose, gate_pose=gate_pose)
+        P = np.asarray(run_laser_slam(scans, LaserConfig(progress=False, loop_closing=False, front_end=fe)).poses)
+        e = relative_pose(truth[140], truth[140:]) - relative_pose(P[140], P[140:])
+        err[gate_pose] = np.degrees(np.abs((e[:, 2] + np.pi) % (2 * np.pi) - np.pi).max())
+    assert err[False] > 10.0 and err[True] < 3.0
