@@ -87,9 +87,10 @@ class LoopConfig:
     opposite_along: bool = True       # final smoothing: revisits in the opposite direction keep their
                                       # along-heading information only where the graph needs it
                                       # (LaserSLAM.free_opposite_along_heading)
-    along_free_sd: float = 1.0        # ... elsewhere its along-heading sd is + this (m): no information
-    along_informative: float = 10.0   # ... where the graph's along-heading variance without it is this
-                                      # many times the closure's (both chosen on FR079 / MIT CSAIL, BENCHMARKS.md)
+    along_informative: float = 10.0   # ... needs it: its along-heading variance without it is this many
+                                      # times the closure's
+    along_free_sd: float = 1.0        # ... elsewhere the closure's along-heading sd is + this (m): no
+                                      # information (both chosen on FR079 / MIT CSAIL, BENCHMARKS.md)
     w_inlier: float = 0.8             # prior probability of a verified closure (mixture weight)
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # closure sigma floor (m, m, rad)
     confirm_within: int = 60          # a pending closure waits this many keyframes for a partner
