@@ -185,7 +185,7 @@ class GraphLocalizer:
             core = self._scan_core(ranges, angles)
             g.add(make_scan_to_map_factor(X(k), core))
             if guess is not None and np.hypot(*(guess[:2] - init[:2])) > self.sigma \
-                    and core.nll(guess) < core.nll(init):
+                    and self._within_slip(guess, init, inc) and core.nll(guess) < core.nll(init):
                 init = np.asarray(guess, dtype=float)
             if core.inlier_fraction(init) < self.cfg.min_inliers:
                 init = self._search(core, init, inc)
@@ -209,16 +209,28 @@ class GraphLocalizer:
                 sigma_hit=max(m.sigma_hit, self.field.resolution), z_hit=m.z_hit, z_rand=m.z_rand,
                 max_dist=m.max_dist, range_max=m.range_max),
                 pad=int(np.ceil(self.cfg.search_xy / self.field.resolution)) + 1)  # shifts stay inside
-        cov = odometry_covariance(inc, self.motion, self.cfg.min_sigma_xy, self.cfg.min_sigma_theta)
-        wide = self.motion.slip_scale if self.motion.slip_fraction > 0 else 1.0
-        w_xy = min(3.0 * wide * float(np.sqrt(max(cov[0, 0], cov[1, 1]))) + self.field.resolution,
-                   self.cfg.search_xy)
-        w_th = min(3.0 * wide * float(np.sqrt(cov[2, 2])), self.cfg.search_th)
+        w_xy, w_th = self._slip_window(inc)
         step_th = self.field.resolution / max(float(np.median(np.hypot(*core.points.T))), self.field.resolution)
         poses, _ = correlative_search(self._score, core.points, init, window_xy=w_xy, window_th=w_th,
                                       step_th=step_th)
         best = refine(core, poses[0]).pose
         return best if core.nll(best) < core.nll(init) else init
+
+    def _slip_window(self, inc: np.ndarray) -> tuple[float, float]:
+        """Half-widths (m, rad) of the odometry factor's heavy-tail 3-sigma region around the
+        prediction (slip_scale x its covariance; at most ``search_xy`` / ``search_th``)."""
+        cov = odometry_covariance(inc, self.motion, self.cfg.min_sigma_xy, self.cfg.min_sigma_theta)
+        wide = self.motion.slip_scale if self.motion.slip_fraction > 0 else 1.0
+        w_xy = min(3.0 * wide * float(np.sqrt(max(cov[0, 0], cov[1, 1]))) + self.field.resolution,
+                   self.cfg.search_xy)
+        return w_xy, min(3.0 * wide * float(np.sqrt(cov[2, 2])), self.cfg.search_th)
+
+    def _within_slip(self, guess: np.ndarray, init: np.ndarray, inc: np.ndarray) -> bool:
+        """MCL's estimate is a start for LM only inside the slip window: farther away it is another
+        hypothesis (a cloud of random particles, Intel global seed 8 at scan 11446: 1.8 m off), which
+        only the restart test (``RestartTest``) may adopt."""
+        w_xy, w_th = self._slip_window(inc)
+        return bool(np.hypot(*(guess[:2] - init[:2])) <= w_xy and abs(wrap_angle(guess[2] - init[2])) <= w_th)
 
     def _update(self, g, v, odo: np.ndarray) -> np.ndarray:
         stamps = gtsam.FixedLagSmootherKeyTimestampMap()

@@ -215,3 +215,19 @@ def test_kidnapped_robot_recovers_on_intel_scans(shared_data, intel_map):
     assert err[:200].max() < 0.5 and err[200] > 5.0
     off = np.flatnonzero(err[200:] > 0.5)
     assert res.stats["injected"] > 0 and off[-1] + 1 < 100, f"recovered after {off[-1] + 1} scans"
+
+
+def test_mcl_estimate_starts_lm_only_inside_the_slip_window():
+    """A new pose starts at MCL's estimate only inside the odometry factor's heavy-tail 3-sigma
+    region (the correlative search's window): Intel global seed 8 at scan 11446 started it at a
+    cloud of random particles 1.8 m off, which only the restart test may adopt."""
+    w = room_world(1)
+    loc = GraphLocalizer(map_distance_field(w.to_grid(), 2.0), 0.05, 0.9, 25.0, MotionNoise(),
+                         GraphConfig(progress=False))
+    inc = np.array([0.05, 0.0, 0.01])
+    init = np.array([1.0, 2.0, 0.3])
+    w_xy, w_th = loc._slip_window(inc)
+    assert 0.0 < w_xy <= loc.cfg.search_xy and 0.0 < w_th <= loc.cfg.search_th
+    assert loc._within_slip(init + [0.5 * w_xy, 0.0, 0.0], init, inc)
+    assert not loc._within_slip(init + [1.8, 0.0, 0.0], init, inc)
+    assert not loc._within_slip(init + [0.0, 0.0, 1.5 * w_th], init, inc)
