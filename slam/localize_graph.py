@@ -172,7 +172,8 @@ class GraphLocalizer:
         odometry reports forward motion) would leave LM at the prediction with every beam an
         outlier, a wrong optimum the odometry factors then keep. So the new pose starts at the
         odometry's prediction, or at ``guess`` (MCL's estimate) if the two are more than
-        sigma_hit apart and the scan is more likely there; and where fewer than half of the
+        sigma_hit apart, the guess lies inside the slip window (``_within_slip``) and the scan
+        is more likely there; and where fewer than half of the
         beams are inliers at that start (``min_inliers``), at the best pose of a correlative
         search over the odometry factor's heavy-tail 3-sigma region (``_search``)."""
         inc = relative_pose(self.last_odo, odo)[0]
