@@ -25,7 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from slam.datasets import dataset_path  # noqa: E402
-from slam.datasets.carmen import Relations, read_carmen, read_relations  # noqa: E402
+from slam.datasets.carmen import Relations, laser_mount, read_carmen, read_relations  # noqa: E402
 from slam.evaluate import relations_error  # noqa: E402
 from slam.frontend2d import FrontEndConfig  # noqa: E402
 from slam.laser2d import LaserConfig, build_map, odometry_at_scans, run_laser_slam  # noqa: E402
@@ -63,7 +63,7 @@ def load(name: str, max_scans: int | None):
     odo = None
     if odo_mode == "odom":
         odo = odometry_at_scans(log.scans, np.array([o.time for o in log.odometry]),
-                                np.array([o.pose for o in log.odometry]), "odom")
+                                np.array([o.pose for o in log.odometry]), "odom", laser_mount(log.scans, log.params))
     rel = None
     if rel_file:
         rel = read_relations(dataset_path(*rel_file.split("/")))
@@ -79,17 +79,17 @@ def run_dataset(name: str, out: Path, figures: Path | None, max_scans: int | Non
     for m in methods:
         cfg = LaserConfig(progress=progress, odometry=odo_mode, **METHODS[m])
         load0 = os.getloadavg()[0]
-        res = run_laser_slam(log.scans, cfg, odometry=odo)
+        res = run_laser_slam(log.scans, cfg, odometry=odo, mount=laser_mount(log.scans, log.params))
         r = {"keyframes": len(res.keyframes), "loop_closures": res.accepted_closures,
              "candidates": len(res.loop_closures), "seconds": res.seconds, "load": load0,
              "stats": res.stats}
         if rel is not None:
-            r["errors"] = {k: relations_error((res.stamps, res.poses), v) for k, v in split_relations(rel).items()
+            r["errors"] = {k: relations_error((res.stamps, res.robot_poses), v) for k, v in split_relations(rel).items()
                            if len(v)}
         if m == "ours":
             row["result"] = res
             if rel is not None:
-                row["odometry"] = {k: relations_error((res.stamps, res.odometry), v)
+                row["odometry"] = {k: relations_error((res.stamps, res.robot_odometry), v)
                                    for k, v in split_relations(rel).items() if len(v)}
             t0 = time.perf_counter()
             grid = build_map(res, log.scans, 0.05, progress=False)

@@ -35,6 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from laser2d import load, split_relations  # noqa: E402
 
+from slam.datasets.carmen import laser_mount, robot_poses  # noqa: E402
 from slam.evaluate import relations_error  # noqa: E402
 from slam.laser2d import X, LaserConfig, LaserSLAM, _pose2  # noqa: E402
 from slam.loops2d import LoopConfig  # noqa: E402
@@ -71,9 +72,9 @@ def innovations(slam: LaserSLAM) -> list[tuple[bool, float, np.ndarray]]:
     return out
 
 
-def relations(slam: LaserSLAM, stamps, rel) -> dict:
+def relations(slam: LaserSLAM, stamps, rel, mount: np.ndarray) -> dict:
     kp = np.array(slam.kf_pose)
-    poses = compose(kp[np.asarray(slam.scan_kf)], np.asarray(slam.scan_rel))
+    poses = robot_poses(compose(kp[np.asarray(slam.scan_kf)], np.asarray(slam.scan_rel)), mount)
     return {k: relations_error((stamps, poses), v) for k, v in split_relations(rel).items() if len(v.t1)}
 
 
@@ -123,7 +124,7 @@ def main(argv=None) -> int:
         slam._noise_cache.clear()
         slam.values = values0
         slam.smooth(final=True)
-        e = relations(slam, res.stamps, rel)
+        e = relations(slam, res.stamps, rel, res.mount)
         print(f"| {s:g} | {e['all']['trans_mean_m']:.4f} ± {e['all']['trans_std_m']:.4f} | "
               f"{e['short']['trans_mean_m']:.4f} | {e['long']['trans_mean_m']:.4f} |")
     return 0

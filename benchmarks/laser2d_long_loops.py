@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from laser2d import load, split_relations  # noqa: E402
 
 from slam.consistency import map_inconsistency  # noqa: E402
+from slam.datasets.carmen import laser_mount  # noqa: E402
 from slam.evaluate import relations_error  # noqa: E402
 from slam.laser2d import LaserConfig, run_laser_slam  # noqa: E402
 from slam.loops2d import LoopConfig  # noqa: E402
@@ -50,9 +51,9 @@ def main(argv=None) -> int:
         cfg = LaserConfig(progress=True, odometry=odo_mode,
                           loops=replace(LoopConfig(), min_gap=args.min_gap, overlap_quality=seen))
         load0, t0 = os.getloadavg()[0], time.perf_counter()
-        res = run_laser_slam(log.scans, cfg, odometry=odo)
+        res = run_laser_slam(log.scans, cfg, odometry=odo, mount=laser_mount(log.scans, log.params))
         sec, load1 = time.perf_counter() - t0, os.getloadavg()[0]
-        errs = {k: relations_error((res.stamps, res.poses), r) for k, r in split_relations(rel).items() if len(r.t1)}
+        errs = {k: relations_error((res.stamps, res.robot_poses), r) for k, r in split_relations(rel).items() if len(r.t1)}
         inc = map_inconsistency(log.scans, np.asarray(res.poses), progress=False)
         s = res.stats
         rows.append((name, s, res, errs, inc, sec, load0, load1))

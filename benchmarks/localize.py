@@ -40,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from factors.grid import OccupancyGrid  # noqa: E402
 from slam.commands.localize import LOST_M, read_reference, reference_at  # noqa: E402
 from slam.datasets import dataset_path  # noqa: E402
-from slam.datasets.carmen import read_carmen, read_relations  # noqa: E402
+from slam.datasets.carmen import laser_mount, read_carmen, read_relations, robot_poses  # noqa: E402
 from slam.evaluate import relations_error  # noqa: E402
 from slam.localize import LocalizeConfig, MCLConfig, ParticleCount, Recovery, localize  # noqa: E402
 
@@ -108,11 +108,14 @@ def run_ours(grid, scans, odometry, n_min: int, n_max: int, start, method: str, 
 
 
 # ---------------------------------------------------------------------- metrics
-def metrics(run: dict, stamps, times, rel, ref) -> dict:
-    e = relations_error((stamps, run["poses"]), rel)
+def metrics(run: dict, stamps, times, rel, ref, mount: np.ndarray) -> dict:
+    """Relations error and reference RMSE / lost scans of a run's laser poses, in the robot's frame
+    (relations and the reference trajectory are the robot's; ``mount``: the laser on the robot)."""
+    poses = robot_poses(run["poses"], mount)
+    e = relations_error((stamps, poses), rel)
     rp = reference_at(ref[0], ref[1], times)
     ok = np.isfinite(rp[:, 0])
-    err = np.hypot(*(run["poses"][ok, :2] - rp[ok, :2]).T)
+    err = np.hypot(*(poses[ok, :2] - rp[ok, :2]).T)
     lost = np.zeros(len(times), bool)
     lost[ok] = err > LOST_M
     stays = np.flatnonzero(lost)
@@ -152,7 +155,7 @@ def main() -> int:
                           ("ours graph", lambda: run_ours(grid, log.scans, odo, args.min_particles,
                                                           args.particles, odo[0], "graph", False))):
             run = fn()
-            rows[label] = {**metrics(run, stamps, times, rel, ref),
+            rows[label] = {**metrics(run, stamps, times, rel, ref, laser_mount(log.scans, log.params)),
                            **{k: v for k, v in run.items() if k in ("particles_mean", "params", "calibration_seconds")}}
             print(f"{name} {label}: {json.dumps(rows[label])}", file=sys.stderr, flush=True)
         out[name] = {"scans": len(times), "duration_s": float(times[-1] - times[0]), "rows": rows,
@@ -191,13 +194,13 @@ def run_global(args) -> dict:
     for seed in range(args.global_seeds):
         run = run_ours(grid, log.scans, odo, args.min_particles, args.global_particles, None,
                        args.global_method, True, seed)
-        m = metrics(run, stamps, times, rel, ref)
+        m = metrics(run, stamps, times, rel, ref, laser_mount(log.scans, log.params))
         res["ours"].append(m)
         print(f"global seed {seed}: converged after {m['converged_after']} scans, lost {m['lost']}, "
               f"{m['ms_per_scan']:.2f} ms/scan", file=sys.stderr, flush=True)
     if not args.no_amcl_global:
         run = run_amcl(grid, log.scans, odo, args.min_particles, args.global_particles, None, True)
-        res["amcl"] = metrics(run, stamps, times, rel, ref)
+        res["amcl"] = metrics(run, stamps, times, rel, ref, laser_mount(log.scans, log.params))
     ok = [m["converged_after"] <= 300 for m in res["ours"]]
     print(f"\n### Global localization, Intel ({args.global_particles} particles max, uniform start)\n")
     print("| run | converged after (scans) | scans > 0.5 m off (whole log) | relations error (m) | ms/scan |")

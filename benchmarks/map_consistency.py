@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from slam.consistency import ConsistencyConfig, inconsistency_report   # noqa: E402
 from slam.datasets import data_root                 # noqa: E402
-from slam.datasets.carmen import read_carmen, read_relations   # noqa: E402
+from slam.datasets.carmen import laser_mount, laser_poses, read_carmen, read_relations, robot_poses   # noqa: E402
 from slam.evaluate import relations_error            # noqa: E402
 from slam.laser2d import odometry_at_scans           # noqa: E402
 from slam.se2 import compose, relative_pose          # noqa: E402
@@ -83,12 +83,13 @@ def main() -> None:
         stamps = log.stamps()
         rel = read_relations(data_root() / rel_path) if rel_path else None
         traj = read_trajectory(args.trajectories / f"{name}.txt")
-        slam = traj.pose2()
+        mount = laser_mount(log.scans, log.params)
+        slam = laser_poses(traj.pose2(), mount)   # the CLI writes the robot's poses; rays start at the laser
         if len(slam) != len(log.scans) or np.abs(traj.times - np.array([s.time for s in log.scans])).max() > 1e-5:
             raise ValueError(f"{args.trajectories / (name + '.txt')}: not one pose per scan of {log_path}")
         if odo_src == "odom":
             odo = odometry_at_scans(log.scans, np.array([o.time for o in log.odometry]),
-                                    np.array([o.pose for o in log.odometry]).reshape(-1, 3), "odom")
+                                    np.array([o.pose for o in log.odometry]).reshape(-1, 3), "odom", mount)
         else:
             odo = np.array([s.pose for s in log.scans])
         cases = [("SLAM", log.scans, slam, stamps)]
@@ -104,7 +105,7 @@ def main() -> None:
             former = inconsistency_report(scans, poses, FORMER).inconsistency
             err = None
             if rel is not None and st is not None:
-                e = relations_error((st, poses), rel)
+                e = relations_error((st, robot_poses(poses, mount)), rel)
                 err = (e["trans_mean_m"], e["rot_mean_deg"])
             rows.append((name, label, r.inconsistency, former, r.tested, r.end_points, r.scans_used, err, dt))
             print(f"{name} {label}: {r.inconsistency:.4f} (former {former:.4f}; {dt:.1f} s)", file=sys.stderr)

@@ -167,8 +167,8 @@ def laser_slam(out: Path) -> None:
     rel = np.array(rows)
     cfg = LaserConfig(progress=False, front_end=FrontEndConfig(resolution=0.03), loops=LoopConfig(min_gap=20))
     res = run_laser_slam(scans, cfg)
-    e = relations_error((res.stamps, res.poses), rel)
-    o = relations_error((res.stamps, res.odometry), rel)
+    e = relations_error((res.stamps, res.robot_poses), rel)
+    o = relations_error((res.stamps, res.robot_odometry), rel)
     print(f"{n} simulated scans (181 beams, beam-mixture readings), {len(res.keyframes)} keyframes, "
           f"{res.accepted_closures} loop closures, {res.seconds:.1f} s")
     print(f"{'relations error (n=%d)' % e['n']:<26}{'translation m':>16}{'rotation deg':>16}")

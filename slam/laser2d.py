@@ -31,7 +31,7 @@ import numpy as np
 
 from factors.detection import wrap_angle
 from factors.noise import GaussianUniform
-from slam.datasets.carmen import LaserScan
+from slam.datasets.carmen import LaserScan, laser_mount, laser_poses, robot_poses
 from slam.frontend2d import (FrontEndChain, FrontEndConfig, LocalMap, OdometryNoise, moved_enough, scan_end_points,
                              transform)
 from slam.loops2d import ClosureVerifier, LoopConfig, LoopSearch, _with_floor, relative_bound, select_candidates
@@ -83,6 +83,16 @@ class LaserResult:
     values: gtsam.Values | None = None
     stats: dict = field(default_factory=dict)
     chain: FrontEndChain | None = None  # the front end's claims (covariances), for slam.relations_nees
+    mount: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the laser's pose on the robot
+
+    @property
+    def robot_poses(self) -> np.ndarray:
+        """(N, 3) the robot's poses (``poses`` are the laser's): the frame of relations and ground truth."""
+        return robot_poses(self.poses, self.mount)
+
+    @property
+    def robot_odometry(self) -> np.ndarray:
+        return robot_poses(self.odometry, self.mount)
 
     @property
     def accepted_closures(self) -> int:
@@ -97,9 +107,11 @@ def _pose2(p: np.ndarray) -> gtsam.Pose2:
 
 
 def odometry_at_scans(scans: list[LaserScan], odom_times: np.ndarray | None = None,
-                      odom_poses: np.ndarray | None = None, mode: str = "flaser") -> np.ndarray:
-    """(N, 3) odometry pose of every scan: the laser line's own pose fields, or the ODOM lines
-    linearly interpolated at the scan times (``mode="odom"``, for corrected logs)."""
+                      odom_poses: np.ndarray | None = None, mode: str = "flaser",
+                      mount: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) odometry pose of the laser at every scan: the laser line's own pose fields, or the
+    ODOM lines (the robot's) linearly interpolated at the scan times, composed with the laser's
+    ``mount`` on the robot (``mode="odom"``, for corrected logs; ``slam.datasets.carmen.laser_mount``)."""
     if mode == "flaser":
         return np.array([s.pose for s in scans]).reshape(-1, 3)
     if mode != "odom":
@@ -120,7 +132,7 @@ def odometry_at_scans(scans: list[LaserScan], odom_times: np.ndarray | None = No
     th = np.unwrap(odom_poses[:, 2])
     out = np.stack([np.interp(t, odom_times, odom_poses[:, 0]), np.interp(t, odom_times, odom_poses[:, 1]),
                     wrap_angle(np.interp(t, odom_times, th))], axis=1)
-    return out
+    return out if mount is None else laser_poses(out, mount)
 
 
 def _check_scan_times(t: np.ndarray, odom_times: np.ndarray, scans: list[LaserScan]) -> None:
@@ -174,7 +186,10 @@ class LaserSLAM:
         self.stats = {"optimise_s": 0.0, "optimise_calls": 0, "odometry_factors": 0}
 
     # ------------------------------------------------------------------ the loop
-    def run(self, scans: list[LaserScan], odometry: np.ndarray | None = None) -> LaserResult:
+    def run(self, scans: list[LaserScan], odometry: np.ndarray | None = None,
+            mount: np.ndarray | None = None) -> LaserResult:
+        """Poses of the laser; ``mount`` (the laser on the robot, default ``laser_mount(scans)``)
+        gives the result's ``robot_poses``."""
         t_start = time.perf_counter()
         odo = self._odo = self._odometry(scans, odometry)
         pose, last_kf = odo[0].copy(), None
@@ -191,7 +206,7 @@ class LaserSLAM:
             self.attach_scan(pose)
         self.smooth(final=True)
         self.free_opposite_along_heading()
-        return self.result(scans, odo, t_start)
+        return self.result(scans, odo, t_start, laser_mount(scans) if mount is None else mount)
 
     # ------------------------------------------------------------------ steps
     def predict(self, pose: np.ndarray, odo: np.ndarray, i: int) -> np.ndarray:
@@ -435,7 +450,7 @@ class LaserSLAM:
         from tqdm import tqdm
         return tqdm(range(n), desc="laser slam", unit="scan", file=sys.stderr, mininterval=1.0)
 
-    def result(self, scans: list[LaserScan], odo: np.ndarray, t_start: float) -> LaserResult:
+    def result(self, scans: list[LaserScan], odo: np.ndarray, t_start: float, mount: np.ndarray) -> LaserResult:
         kp = np.array(self.kf_pose)
         poses = compose(kp[np.asarray(self.scan_kf)], np.asarray(self.scan_rel))
         stats = {**self.stats, **self.local_map.stats, **self.loop_search.stats, **self.verifier.stats,
@@ -443,7 +458,8 @@ class LaserSLAM:
         return LaserResult(stamps=[s.stamp for s in scans], poses=poses, odometry=odo, keyframes=list(self.kf_scan),
                            keyframe_poses=kp, loop_closures=self.closures, seconds=time.perf_counter() - t_start,
                            optimize_iterations=self.opt_iterations, graph=self._graph_with_closures(1.0),
-                           values=self.values, stats=stats, chain=self.chain_record())
+                           values=self.values, stats=stats, chain=self.chain_record(),
+                           mount=np.asarray(mount, dtype=float).reshape(3))
 
     def chain_record(self) -> FrontEndChain:
         """The front end's claims: each scan's keyframe, offset and match covariances, each step's."""
@@ -462,9 +478,9 @@ class LaserSLAM:
 
 
 def run_laser_slam(scans: list[LaserScan], config: LaserConfig | None = None,
-                   odometry: np.ndarray | None = None) -> LaserResult:
+                   odometry: np.ndarray | None = None, mount: np.ndarray | None = None) -> LaserResult:
     """Run the whole pipeline on a list of scans (see the module docstring)."""
-    return LaserSLAM(config).run(scans, odometry)
+    return LaserSLAM(config).run(scans, odometry, mount)
 
 
 def build_map(result: LaserResult, scans: list[LaserScan], resolution: float = 0.05, progress: bool = True,

@@ -7,7 +7,8 @@ import gzip
 import numpy as np
 import pytest
 
-from slam.datasets.carmen import (CarmenFormatError, flaser_angles, read_carmen, read_relations)
+from slam.datasets.carmen import (CarmenFormatError, LaserScan, flaser_angles, laser_mount, laser_poses, read_carmen,
+                                  read_relations, robot_poses)
 from slam.evaluate import relations_error
 
 FLASER_LINE = "FLASER 3 1.0 2.0 81.83 0.5 0.25 0.1 0.5 0.25 0.1 976052857.337530 nohost 0.000246\n"
@@ -166,3 +167,40 @@ def test_relations_error_exact_and_perturbed():
     np.testing.assert_allclose(relations_error((stamps, moved), tab)["trans_mean_m"], 0.1, atol=1e-9)
     with pytest.raises(ValueError, match="no estimated pose"):
         relations_error(dict(zip(stamps[1:], poses[1:])), np.array([[float(stamps[0]), float(stamps[1]), 0, 0, 0]]))
+
+
+def test_laser_mount_read_from_each_log(shared_data):
+    """The laser's pose on the robot: the scans' laser vs robot pose fields, else the PARAM."""
+    fr = read_carmen(shared_data("fr079", "fr079.clf.bz2"), max_scans=300)
+    np.testing.assert_allclose(laser_mount(fr.scans, fr.params), [-0.04, 0, 0], atol=1e-6)  # = its PARAM
+    clinic = read_carmen(shared_data("fr_clinic", "fr-clinic_robotlaser.clf.bz2"), max_scans=300)
+    np.testing.assert_allclose(laser_mount(clinic.scans, clinic.params), [0.22, 0, 0], atol=1e-6)
+    intel = read_carmen(shared_data("intel_lab", "intel.clf.bz2"), max_scans=300)
+    np.testing.assert_array_equal(laser_mount(intel.scans, intel.params), np.zeros(3))
+    # corrected logs write one pose twice: the PARAM says where the laser sits
+    fr101 = read_carmen(shared_data("fr101", "freiburg-101-corrected.log.gz"), max_scans=300)
+    assert all(np.array_equal(s.pose, s.odom) for s in fr101.scans)
+    np.testing.assert_array_equal(laser_mount(fr101.scans, fr101.params), [-0.04, 0, 0])
+    np.testing.assert_array_equal(laser_mount(fr101.scans), np.zeros(3))
+    with pytest.raises(CarmenFormatError, match="robot_frontlaser_offset 'x'"):
+        laser_mount(fr101.scans, {"robot_frontlaser_offset": "x"})
+
+
+def test_laser_mount_needs_one_fixed_transform():
+    """Pose fields that are not one rigid transform (a simulator's, a test's) are not a mount."""
+    rng = np.random.default_rng(0)
+    scans = [LaserScan(stamp="0", time=0.0, ranges=np.ones(2), angles=np.zeros(2), max_range=80.0,
+                       pose=rng.normal(size=3), odom=np.zeros(3)) for _ in range(20)]
+    np.testing.assert_array_equal(laser_mount(scans), np.zeros(3))
+    np.testing.assert_array_equal(laser_mount(scans, {"robot_frontlaser_offset": "0.1"}), [0.1, 0, 0])
+
+
+def test_robot_and_laser_poses_are_inverse():
+    """FR079's laser sits 4 cm behind the robot's reference point: the robot is 4 cm ahead of it."""
+    P = np.array([[1.0, 2.0, 0.0], [1.0, 2.0, np.pi / 2], [-3.0, 0.5, -2.5]])
+    mount = np.array([-0.04, 0.0, 0.0])
+    R = robot_poses(P, mount)
+    np.testing.assert_allclose(R[:2, :2], [[1.04, 2.0], [1.0, 2.04]], atol=1e-12)
+    np.testing.assert_allclose(laser_poses(R, mount), P, atol=1e-12)
+    m = np.array([0.2, -0.1, 0.3])
+    np.testing.assert_allclose(robot_poses(laser_poses(P, m), m), P, atol=1e-12)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from slam.cli import main
-from slam.datasets.carmen import read_carmen, read_relations
+from slam.datasets.carmen import laser_poses, read_carmen, read_relations
 from slam.evaluate import relations_error
 from slam.laser2d import LaserConfig, LaserSLAM, odometry_at_scans, run_laser_slam
 from slam.posegraph import LoopClosure
@@ -23,8 +23,8 @@ def test_intel_subset_accuracy(shared_data):
     assert len(rel) == 166
     res = run_laser_slam(log.scans, LaserConfig(progress=False))
     assert res.poses.shape == (1500, 3) and np.isfinite(res.poses).all()
-    e = relations_error((res.stamps, res.poses), rel)
-    o = relations_error((res.stamps, res.odometry), rel)
+    e = relations_error((res.stamps, res.robot_poses), rel)
+    o = relations_error((res.stamps, res.robot_odometry), rel)
     assert e["trans_mean_m"] < 0.025 and e["rot_mean_deg"] < 0.3
     assert e["rot_mean_deg"] < 0.3 * o["rot_mean_deg"]
     assert len(res.keyframes) > 100
@@ -104,6 +104,10 @@ def test_odometry_from_odom_lines_refuses_stamps_that_carry_no_time():
     t = list(np.linspace(0.0, 10.0, 200))
     t[100], t[101] = t[101], t[100]
     assert odometry_at_scans(scans_at(t), ot, op, "odom").shape == (200, 3)
+    # the ODOM lines are the robot's poses: with the laser's mount they give the laser's
+    robot = odometry_at_scans(scans_at(t), ot, op, "odom")
+    np.testing.assert_allclose(odometry_at_scans(scans_at(t), ot, op, "odom", np.array([0.22, 0.0, 0.0])),
+                               laser_poses(robot, np.array([0.22, 0.0, 0.0])), atol=1e-12)
 
 
 def test_cli_json_trajectory_and_map(shared_data, tmp_path, capsys):
@@ -125,6 +129,25 @@ def test_cli_json_trajectory_and_map(shared_data, tmp_path, capsys):
     assert all(len(ln.split()) == 8 for ln in lines)           # TUM: timestamp x y z qx qy qz qw
     for ext in ("pgm", "yaml", "png"):
         assert (tmp_path / f"map.{ext}").stat().st_size > 0
+
+
+def test_cli_trajectory_is_the_robots(shared_data, tmp_path, capsys):
+    """fr-clinic's laser sits 0.22 m ahead of the robot's reference point: --trajectory writes the
+    robot's poses (the frame of relations and ground truth), the JSON says which mount it used."""
+    from slam.datasets.carmen import robot_poses
+    from slam.trajectory import read_trajectory
+    log = shared_data("fr_clinic", "fr-clinic_robotlaser.clf.bz2")
+    traj = tmp_path / "traj.txt"
+    assert main(["laser", "--log", str(log), "--max-scans", "40", "--json", "--no-progress",
+                 "--trajectory", str(traj)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    np.testing.assert_allclose(out["laser_mount"], [0.22, 0.0, 0.0], atol=1e-6)
+    scans = read_carmen(log, max_scans=40).scans
+    res = run_laser_slam(scans, LaserConfig(progress=False))
+    written = read_trajectory(traj, "tum").pose2()
+    np.testing.assert_allclose(written, robot_poses(res.poses, res.mount), atol=1e-6)
+    ahead = relative_pose(res.poses, written)      # each robot pose 0.22 m behind its laser pose
+    np.testing.assert_allclose(ahead, np.tile([-0.22, 0.0, 0.0], (40, 1)), atol=1e-6)
 
 
 def test_cli_bad_log_is_a_clean_error(tmp_path, capsys):

@@ -11,7 +11,10 @@ from slam.commands._common import (add_progress_arg, add_trajectory_args, check_
 
 
 def register(sub) -> None:
-    p = sub.add_parser("laser", help="2D laser SLAM on a CARMEN log (FLASER / ROBOTLASER1 / ODOM)")
+    p = sub.add_parser("laser", help="2D laser SLAM on a CARMEN log (FLASER / ROBOTLASER1 / ODOM)",
+                       description="2D laser SLAM on a CARMEN log. --trajectory and --relations use the "
+                                   "robot's poses: the laser's mount on the robot is read from the log "
+                                   "(JSON key laser_mount); the map is built from the laser's.")
     p.add_argument("--log", type=Path, required=True, help="CARMEN log (.clf/.log, optionally .bz2/.gz)")
     p.add_argument("--relations", type=Path, default=None,
                    help="Kümmerle et al. relations file: report the relations error")
@@ -32,7 +35,7 @@ def register(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from slam.datasets.carmen import read_carmen, read_relations
+    from slam.datasets.carmen import laser_mount, read_carmen, read_relations
     from slam.evaluate import relations_error
     from slam.laser2d import LaserConfig, build_map, odometry_at_scans, run_laser_slam
 
@@ -45,14 +48,16 @@ def run(args: argparse.Namespace) -> int:
     if not log.scans:
         raise ValueError(f"{args.log}: no FLASER / ROBOTLASER1 line")
     cfg = LaserConfig(progress=args.progress, odometry=args.odometry, loop_closing=not args.no_loops)
+    mount = laser_mount(log.scans, log.params)
     odo = None
     if args.odometry == "odom":
         odo = odometry_at_scans(log.scans, np.array([o.time for o in log.odometry]),
-                                np.array([o.pose for o in log.odometry]).reshape(-1, 3), "odom")
-    res = run_laser_slam(log.scans, cfg, odometry=odo)
+                                np.array([o.pose for o in log.odometry]).reshape(-1, 3), "odom", mount)
+    res = run_laser_slam(log.scans, cfg, odometry=odo, mount=mount)
     out = {"log": str(args.log), "scans": len(log.scans), "keyframes": len(res.keyframes),
            "loop_closures": res.accepted_closures, "loop_closure_candidates": len(res.loop_closures),
-           "optimize_iterations": res.optimize_iterations, "seconds": round(res.seconds, 3)}
+           "optimize_iterations": res.optimize_iterations, "seconds": round(res.seconds, 3),
+           "laser_mount": [float(v) for v in res.mount]}
     from slam.consistency import map_inconsistency   # ray-traced contradictions (no ground truth needed)
     inc = map_inconsistency(log.scans, np.asarray(res.poses).reshape(-1, 3), progress=args.progress)
     out["map_inconsistency"] = inc if np.isfinite(inc) else None   # None: no place seen twice
@@ -61,14 +66,14 @@ def run(args: argparse.Namespace) -> int:
             rel = read_relations(args.relations)
         if args.max_scans is not None:
             rel = rel.within(res.stamps)
-        e = relations_error((res.stamps, res.poses), rel)
-        o = relations_error((res.stamps, res.odometry), rel)
+        e = relations_error((res.stamps, res.robot_poses), rel)   # relations are the robot's
+        o = relations_error((res.stamps, res.robot_odometry), rel)
         out.update(trans_err_mean_m=e["trans_mean_m"], trans_err_std_m=e["trans_std_m"],
                    rot_err_mean_deg=e["rot_mean_deg"], rot_err_std_deg=e["rot_std_deg"], relations=e["n"],
                    odometry_trans_err_mean_m=o["trans_mean_m"], odometry_rot_err_mean_deg=o["rot_mean_deg"])
     else:
         out.update(trans_err_mean_m=None, trans_err_std_m=None, rot_err_mean_deg=None, rot_err_std_deg=None)
-    if write_trajectory_arg(args, res.stamps, np.asarray(res.poses).reshape(-1, 3)):
+    if write_trajectory_arg(args, res.stamps, res.robot_poses):
         out["trajectory"] = str(args.trajectory)
     if args.map_prefix is not None:
         grid = build_map(res, log.scans, cfg.map.resolution, progress=args.progress, usable_range=cfg.map.usable_range)

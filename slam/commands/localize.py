@@ -36,7 +36,8 @@ def register(sub) -> None:
     p.add_argument("--relations", type=Path, default=None,
                    help="Kümmerle et al. relations file: report the relations error")
     p.add_argument("--reference", type=Path, default=None,
-                   help="reference trajectory (TUM, or 'timestamp x y theta'): RMSE and lost fraction")
+                   help="reference trajectory of the robot (TUM, or 'timestamp x y theta', e.g. "
+                        "`sensor-slam laser --trajectory`): RMSE and lost fraction")
     p.add_argument("--max-scans", type=int, default=None, help="use only the first N laser scans")
     p.add_argument("--json", action="store_true", help="print one JSON object with the results")
     add_trajectory_args(p)
@@ -76,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from factors.grid import OccupancyGrid
-    from slam.datasets.carmen import read_carmen, read_relations
+    from slam.datasets.carmen import laser_mount, laser_poses, read_carmen, read_relations, robot_poses
     from slam.evaluate import relations_error
     from slam.localize import (LocalizeConfig, MCLConfig, ParticleCount, Recovery, SensorConfig, localize)
     from slam.localize_plots import plot_particles, snapshot_indices
@@ -121,6 +122,8 @@ def run(args: argparse.Namespace) -> int:
     snaps = snapshot_indices(len(scans), args.global_start) if args.plot is not None else ()
     loc = localize(grid, scans, odometry, cfg, start=start, snapshots=snaps)
     res = loc.result
+    mount = laser_mount(scans, log.params)   # the filter tracks the laser; relations, reference and
+    robot = robot_poses(res.poses, mount)    # --trajectory are the robot's poses
 
     duration = float(times[-1] - times[0])
     out = {"log": str(args.log), "map": str(args.map_yaml), "model": args.model, "method": args.method,
@@ -138,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
                ref_rmse_m=None, lost_fraction=None, converged_after_scans=None)
     if rel is not None:
         r = rel.within(res.stamps) if args.max_scans is not None else rel
-        e = relations_error((res.stamps, res.poses), r)
+        e = relations_error((res.stamps, robot), r)
         out.update(trans_err_mean_m=e["trans_mean_m"], trans_err_std_m=e["trans_std_m"],
                    rot_err_mean_deg=e["rot_mean_deg"], rot_err_std_deg=e["rot_std_deg"], relations=e["n"])
     if ref is not None:
@@ -146,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
         ok = np.isfinite(rp[:, 0])
         if not ok.any():
             raise ValueError(f"--reference {args.reference}: no timestamp overlaps the log's")
-        err = np.hypot(*(res.poses[ok, :2] - rp[ok, :2]).T)
+        err = np.hypot(*(robot[ok, :2] - rp[ok, :2]).T)
         lost = err > LOST_M
         out.update(ref_rmse_m=float(np.sqrt(np.mean(err ** 2))), lost_fraction=float(lost.mean()),
                    lost_scans=int(lost.sum()), first_lost_scan=int(np.flatnonzero(ok)[np.argmax(lost)]) if lost.any() else None,
@@ -157,11 +160,12 @@ def run(args: argparse.Namespace) -> int:
             out["converged_after_scans"] = _stays(good)
     elif args.global_start:
         out["converged_after_scans"] = out["filter_converged_after_scans"]
-    if write_trajectory_arg(args, res.stamps, res.poses):
+    if write_trajectory_arg(args, res.stamps, robot):
         out["trajectory"] = str(args.trajectory)
     if args.plot is not None and res.snapshots:
         rp = reference_at(ref[0], ref[1], times) if ref is not None else None
-        out["plot"] = str(plot_particles(args.plot, grid, res.snapshots, res.poses, rp,
+        out["plot"] = str(plot_particles(args.plot, grid, res.snapshots, res.poses,
+                                         None if rp is None else laser_poses(rp, mount),
                                          title=f"{Path(args.log).name}: {args.method}, {args.model}"))
     if args.json:
         print(json.dumps(out))

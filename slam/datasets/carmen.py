@@ -25,6 +25,8 @@ from typing import Iterator
 
 import numpy as np
 
+from slam.se2 import compose, relative_pose
+
 FLASER_FOV = np.pi  # FLASER messages carry no angles; every log here covers 180 degrees
 
 
@@ -232,6 +234,42 @@ def read_carmen(path: str | Path, max_scans: int | None = None, max_range: float
         else:
             log.params[m[1]] = m[2]
     return log
+
+
+def laser_mount(scans: list[LaserScan], params: dict[str, str] | None = None) -> np.ndarray:
+    """(3,) pose (x forward, y left, theta) of the laser in the robot's frame, read from the log.
+
+    First the scans' own pose fields: FLASER ``x y theta`` / ROBOTLASER1 ``laser_*`` is the laser's
+    pose, ``odom_*`` / ``robot_*`` the robot's; where their relative pose is one fixed transform, that
+    is the mount (FR079: (-0.04, 0, 0), fr-clinic: (0.22, 0, 0)). Where the log writes one pose twice
+    (corrected logs), CARMEN's ``PARAM robot_frontlaser_offset`` (the laser's distance ahead of the
+    robot's reference point; ``params``: ``CarmenLog.params``); else the laser sits at the reference
+    point. Relations (Kümmerle et al. 2009), ODOM lines and ground truth are the robot's poses, the
+    scans' end points the laser's: ``robot_poses`` / ``laser_poses`` convert.
+    """
+    if scans:
+        rel = relative_pose(np.array([s.odom for s in scans]), np.array([s.pose for s in scans]))
+        mount = np.median(rel, axis=0)
+        rigid = np.all(np.abs(rel - mount) < 1e-3)   # one fixed transform (logs print ~6 digits)
+        if rigid and np.any(np.abs(mount) > 1e-6):
+            return mount
+    value = (params or {}).get("robot_frontlaser_offset")
+    if value is None:
+        return np.zeros(3)
+    try:
+        return np.array([float(value), 0.0, 0.0])
+    except ValueError:
+        raise CarmenFormatError(f"PARAM robot_frontlaser_offset {value!r} is not a number") from None
+
+
+def robot_poses(laser_poses: np.ndarray, mount: np.ndarray) -> np.ndarray:
+    """(N, 3) robot poses of (N, 3) laser poses: x_robot = x_laser (+) mount^-1."""
+    return compose(np.asarray(laser_poses, dtype=float).reshape(-1, 3), relative_pose(mount, np.zeros(3)))
+
+
+def laser_poses(robot: np.ndarray, mount: np.ndarray) -> np.ndarray:
+    """(N, 3) laser poses of (N, 3) robot poses: x_laser = x_robot (+) mount."""
+    return compose(np.asarray(robot, dtype=float).reshape(-1, 3), np.asarray(mount, dtype=float).reshape(1, 3))
 
 
 @dataclass
