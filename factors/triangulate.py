@@ -9,7 +9,9 @@ Least squares:
 - trilateration from n >= 3 beacons: linearised system 2 b_i . p - |p|^2 = |b_i|^2 - d_i^2 solved for
   (x, y, |p|^2), then Gauss-Newton on ||p - b_i|| - d_i;
 - intersection of n >= 2 rays: sum_i (I - u_i u_i^T)(p - o_i) = 0, then Gauss-Newton on the wrapped
-  bearing errors.
+  bearing errors;
+- intersection of n >= 2 depth lines (a camera's depth along its optical axis u_i: u_i . (p - o_i)
+  = z_i, linear in p, solved exactly by weighted least squares).
 Degenerate geometry (collinear beacons, parallel rays, inconsistent distances, too few inputs) raises
 ``DegenerateGeometryError`` (a ValueError), never NaN. Each least-squares result carries a
 conditioning figure (GDOP and the smallest singular value of the Jacobian) so a pipeline can wait
@@ -25,7 +27,7 @@ from factors.detection import wrap_angle
 from factors.validate import as_finite, positive_scalar, same_length
 
 __all__ = ["DegenerateGeometryError", "Triangulation", "two_distances", "two_bearings",
-           "trilaterate", "intersect_rays", "invert_range_bearing", "wrap_angle"]
+           "trilaterate", "intersect_rays", "intersect_depths", "invert_range_bearing", "wrap_angle"]
 
 REL_TOL = 1e-9   # relative tolerance for tangency / parallelism tests
 COLLINEAR_TOL = 1e-6  # smallest/largest singular value of centred beacon positions below this: collinear
@@ -260,6 +262,42 @@ def intersect_rays(origins, angles, weights=None, *, refine: bool = True, max_it
         raise DegenerateGeometryError("intersect_rays: no finite solution")
     rms = float(np.sqrt(np.mean(wrap_angle(np.arctan2(diff[:, 1], diff[:, 0]) - th) ** 2)))
     return Triangulation(p, gdop, smin, rms, it)
+
+
+def intersect_depths(origins, axes, depths, weights=None, *, min_angle: float = 1e-6) -> Triangulation:
+    """Least-squares point from n >= 2 depths along optical axes: u_i . (p - o_i) = z_i with
+    u_i = (cos axis_i, sin axis_i), origins (n, 2), world-frame axis angles (n,), depths (n,)
+    (a pinhole camera's depth of the point, e.g. a range read from an object's apparent size).
+
+    Linear in p: the weighted normal equations (sum w_i u_i u_i^T) p = sum w_i u_i (z_i + u_i . o_i)
+    give the exact least-squares point. ``gdop`` is in metres per metre of depth error. Raises
+    DegenerateGeometryError for fewer than 2 depths, (near-)parallel axes (spread of directions
+    below ``min_angle`` rad: only the point's coordinate along them is determined) or a point
+    behind the cameras (the median depth at the solution <= 0).
+    """
+    o = as_finite("origins", origins, ndim=2)
+    if o.shape[1:] != (2,):
+        raise ValueError(f"origins: expected shape (n, 2), got {o.shape}")
+    th = as_finite("axes", axes, ndim=1)
+    z = as_finite("depths", depths, ndim=1)
+    n = same_length(origins=o, axes=th, depths=z)
+    w = _weights(weights, n)
+    if n < 2:
+        raise DegenerateGeometryError(f"intersect_depths: needs >= 2 depths, got {n}")
+    if float(np.max(np.abs(np.sin(th[:, None] - th[None, :])))) < min_angle:
+        raise DegenerateGeometryError("intersect_depths: parallel axes (only the depth direction is determined)")
+    u = np.column_stack([np.cos(th), np.sin(th)])
+    sw = np.sqrt(w)
+    J = u * sw[:, None]
+    gdop, smin = _conditioning(J)
+    if not np.isfinite(gdop):
+        raise DegenerateGeometryError("intersect_depths: parallel axes (singular normal equations)")
+    p, *_ = np.linalg.lstsq(J, (z + np.sum(u * o, axis=1)) * sw, rcond=None)
+    depth = np.sum((p - o) * u, axis=1)
+    if np.median(depth) <= 0:
+        raise DegenerateGeometryError("intersect_depths: the point lies behind the cameras")
+    rms = float(np.sqrt(np.mean((depth - z) ** 2)))
+    return Triangulation(p, gdop, smin, rms, 0)
 
 
 def invert_range_bearing(poses, ranges, bearings) -> np.ndarray:

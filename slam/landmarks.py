@@ -41,6 +41,11 @@ The pipeline (``LandmarkSLAM.run``), one line per step:
     5. marginal covariances of the landmarks; a ``LandmarkResult`` with trajectory, landmarks,
        covariances, timings.
 
+Range model (``range_model``): "distance" ||l - t|| (radio ranging: Plaza), or "depth" (a camera's
+range read from an object's apparent size, MR.CLAM: pinhole projection gives the depth along the
+optical axis, u . R^T (l - t); ``depth_range_factor``), with depth-line triangulation
+(factors.triangulate.intersect_depths) in place of trilateration; mixture-adaptive only.
+
 Range scale / offset (Plaza ranges read ~7 % long): EXTRA VARIABLES, s = (a, b) in one Point2,
 with a CustomFactor on (pose, landmark, s) whose prediction is a + b ||l - t||
 (``scaled_range_factor``), solved jointly with the map by the Python-driven LM of slam/optimize.py
@@ -74,8 +79,8 @@ from gtsam.symbol_shorthand import L, X
 
 from factors.custom import SensorFactor, register
 from factors.noise import GaussianUniform, robust_model
-from factors.triangulate import (DegenerateGeometryError, intersect_rays, invert_range_bearing,
-                                 trilaterate, wrap_angle)
+from factors.triangulate import (DegenerateGeometryError, intersect_depths, intersect_rays,
+                                 invert_range_bearing, trilaterate, wrap_angle)
 from slam.datasets.landmark_log import LandmarkLog
 from slam.optimize import Incremental, optimize
 from slam.se2 import compose_chain
@@ -90,6 +95,8 @@ class MeasurementNoise:
     range_sigma: float = 0.5            # m
     bearing_sigma: float = 0.05         # rad
     inlier_weight: float = 0.95         # mixture: prior weight of the Gaussian component
+    range_model: str = "distance"       # "depth": a camera's range is the depth along its optical axis
+                                        # (``depth_range_factor``, depth-line triangulation; mixture-adaptive)
 
 
 @dataclass
@@ -141,7 +148,7 @@ class SelfTuning:
 
 # flat names (LandmarkConfig.of, suggested_config overrides) -> (group, field)
 _FLAT = {"range_sigma": ("measurement", "range_sigma"), "bearing_sigma": ("measurement", "bearing_sigma"),
-         "inlier_weight": ("measurement", "inlier_weight"),
+         "inlier_weight": ("measurement", "inlier_weight"), "range_model": ("measurement", "range_model"),
          "odometry_rate": ("odometry", "rate"), "odometry_floor": ("odometry", "floor"),
          "odometry_noise": ("odometry", "noise"), "prior_sigmas": ("odometry", "prior_sigmas"),
          "calibrate_odometry": ("odometry", "calibrate"), "command_delays": ("odometry", "command_delays"),
@@ -197,6 +204,8 @@ class LandmarkConfig:
                       ("init_max_std", self.init.max_std)):
             if not np.isfinite(v) or v <= 0:
                 raise ValueError(f"{nm}: must be > 0, got {v}")
+        if m.range_model not in ("distance", "depth"):
+            raise ValueError(f"range_model: expected 'distance' or 'depth', got {m.range_model!r}")
         if not 0 < m.inlier_weight <= 1:
             raise ValueError(f"inlier_weight: must be in (0, 1], got {m.inlier_weight}")
         if self.odometry.noise not in ("gaussian", "huber", "cauchy"):
@@ -318,6 +327,25 @@ register("landmarks.scaled_range",
          lambda keys, model, z, bearing: scaled_range_factor(keys[0], keys[1], z, model, bearing, keys[2]))
 
 
+DEPTH_BASE = 1e6  # m: depth_range_factor's virtual sensor distance behind the camera
+
+
+def depth_range_factor(pose_key: int, point_key: int, z: float, model, offset: float = 0.0,
+                       yaw: float = 0.0) -> gtsam.RangeFactorWithTransform2D:
+    """A camera's range read from an object's apparent size is its DEPTH along the optical axis
+    (pinhole projection: image size = f H / depth, Hartley & Zisserman 2004, sec. 6.1), not its
+    distance: h = a + u . R^T (l - t), u = (cos psi, sin psi) the axis in the robot frame, a the
+    offset (the camera ahead of the rotation centre, the size calibration).
+
+    gtsam's own RangeFactorWithTransform2D from a virtual sensor D = DEPTH_BASE behind the camera
+    along its axis, measured z - a + D: ||l_b + D u|| - D = u . l_b + (u_perp . l_b)^2 / (2 (D + u . l_b))
+    + ..., the depth to within 1.3e-5 m for lateral offsets up to 5 m; a gtsam factor, so
+    slam.selftune's vectorised IRLS and posterior variance run on it."""
+    D = DEPTH_BASE
+    return gtsam.RangeFactorWithTransform2D(pose_key, point_key, float(z) - offset + D, model,
+                                            gtsam.Pose2(-D * np.cos(yaw), -D * np.sin(yaw), yaw))
+
+
 ODO_KEY = gtsam.symbol("k", 0)  # Point3 (k_t, k_r, kappa): true motion = (k_t dx, k_t dy, k_r dtheta + kappa dx)
 
 
@@ -406,6 +434,9 @@ class LandmarkSLAM:
         self.lm_init: dict[int, np.ndarray] = {}  # triangulated start of each landmark
         self.isam2_failed = False
         self.tuned: list | None = None  # mixture-adaptive: the EM-tuned per-component mixtures
+        # the depth model is mixture-adaptive's (its per-component graph); the fixed-noise paths
+        # keep gtsam's distance factors (BearingRangeFactor2D has no depth form)
+        self.depth = c.measurement.range_model == "depth" and need_r and c.noise == "mixture-adaptive"
         dt = np.diff(log.times)
         self.dt = np.maximum(dt, 1e-3) if len(dt) else dt
 
@@ -538,6 +569,8 @@ class LandmarkSLAM:
                 i, j = int(self.m_pose[k]), int(self.m_lm[k])
                 if comp == "bearing":
                     g.add(gtsam.BearingFactor2D(X(i), L(j), gtsam.Rot2(self.m_b[k]), model))
+                elif self.depth:
+                    g.add(depth_range_factor(X(i), L(j), self.m_r[k], model, p.range_offset))
                 elif scaled:
                     g.add(scaled_range_factor(X(i), L(j), float(self.m_r[k]), model))
                 else:
@@ -556,7 +589,7 @@ class LandmarkSLAM:
         q = np.asarray(queue[-c.init.window:])
         if c.sensor == "range-bearing":
             P = poses[self.m_pose[q]]
-            pts = invert_range_bearing(P, (self.m_r[q] - p.range_offset) / p.range_scale, self.m_b[q])
+            pts = invert_range_bearing(P, self._distances(q), self.m_b[q])
             return np.median(pts, axis=0)
         if len(q) < c.init.min_obs:
             return None
@@ -570,6 +603,14 @@ class LandmarkSLAM:
                 return pt
         return None
 
+    def _distances(self, q: np.ndarray) -> np.ndarray:
+        """Distances of readings q with their bearings: (z - a) / b, or with ``range_model``
+        "depth" (z - a) / cos(bearing) (z the depth along the optical axis)."""
+        p = self.params
+        if self.depth:
+            return (self.m_r[q] - p.range_offset) / np.maximum(np.cos(self.m_b[q]), 0.1)
+        return (self.m_r[q] - p.range_offset) / p.range_scale
+
     def _triangulate(self, q: np.ndarray, poses: np.ndarray) -> np.ndarray | None:
         """Trilateration (range-only) or ray intersection (bearing-only) of the readings q at
         the current poses; None when the geometry is poor (GDOP * sigma > max_std, poses almost
@@ -577,7 +618,12 @@ class LandmarkSLAM:
         c, p = self.cfg, self.params
         P = poses[self.m_pose[q]]
         try:
-            if c.sensor == "range":
+            if c.sensor == "range" and self.depth:
+                tri = intersect_depths(P[:, :2], P[:, 2], self.m_r[q] - p.range_offset)
+                sigma = p.range_sigma
+                if tri.rms > 4 * sigma * max(1.0, np.sqrt(len(q)) / 10):
+                    return None  # inconsistent (drifted poses or outliers): wait
+            elif c.sensor == "range":
                 xy = P[:, :2]
                 sv = np.linalg.svd(xy - xy.mean(axis=0), compute_uv=False)
                 if sv[0] <= 0 or sv[1] / sv[0] < c.init.min_spread:
@@ -736,7 +782,7 @@ class LandmarkSLAM:
         values = walk.values if walk.inc is None else walk.inc.estimate()
         active = np.sort(np.asarray(walk.active, int))
         adaptive = c.noise == "mixture-adaptive"
-        scaled = adaptive and c.em.range_scale and c.sensor != "bearing"
+        scaled = adaptive and c.em.range_scale and c.sensor != "bearing" and not self.depth
         cal = c.odometry.calibrate
         if scaled:
             values.insert(SCALE_KEY, gtsam.Point2(self.params.range_offset, self.params.range_scale))
@@ -982,6 +1028,9 @@ class LandmarkSLAM:
         for comp in self.components():
             if comp == "bearing":
                 out.append(wrap_angle(np.arctan2(g[:, 1], g[:, 0]) - P[:, 2] - self.m_b[q]))
+            elif self.depth:
+                out.append(self.params.range_offset + np.cos(P[:, 2]) * g[:, 0] + np.sin(P[:, 2]) * g[:, 1]
+                           - self.m_r[q])
             else:
                 out.append(self.params.range_offset + self.params.range_scale * np.hypot(g[:, 0], g[:, 1])
                            - self.m_r[q])
@@ -999,13 +1048,15 @@ class LandmarkSLAM:
         p = self.params
         P = poses[self.m_pose[q]]
         if self.cfg.sensor == "range-bearing":
-            return np.median(invert_range_bearing(P, np.maximum((self.m_r[q] - p.range_offset) / p.range_scale, 0.0),
-                                                  self.m_b[q]), axis=0)
+            return np.median(invert_range_bearing(P, np.maximum(self._distances(q), 0.0), self.m_b[q]), axis=0)
         w = np.ones(len(q))
         pt = None
         try:
             for _ in range(iterations):
-                if self.cfg.sensor == "range":
+                if self.cfg.sensor == "range" and self.depth:
+                    pt = intersect_depths(P[:, :2], P[:, 2], self.m_r[q] - p.range_offset,
+                                          weights=w).point
+                elif self.cfg.sensor == "range":
                     pt = trilaterate(P[:, :2], np.maximum((self.m_r[q] - p.range_offset) / p.range_scale, 0.0),
                                      weights=w, max_rms=1e6).point
                 else:
@@ -1168,7 +1219,9 @@ def suggested_config(log: LandmarkLog, **overrides) -> LandmarkConfig:
     """The defaults of the log's kind (slam.datasets.registry: plaza, mrclam, victoria), one set
     for every log of that kind and every sensor; ``overrides`` (LandmarkConfig fields) win.
 
-    MR.CLAM: velocity-command odometry (rate per sqrt(s) (0.01, 0.005, 0.03); EM on the data at the
+    MR.CLAM: ranges from a monocular camera (the barcode tube's apparent size), i.e. depths along
+    the optical axis (``range_model="depth"``, ``depth_range_factor``; pinhole physics, the same for
+    every robot); velocity-command odometry (rate per sqrt(s) (0.01, 0.005, 0.03); EM on the data at the
     converged estimate agrees: benchmarks/outlier_stress.py), calibrated odometry scales and
     command delay (profile likelihood), iSAM2 front end over chunks of 20 keyframes (not run by
     mixture-adaptive: ``adaptive_walk`` with the nominal mixture helps robot 1 range-only, 0.82 ->
@@ -1181,6 +1234,7 @@ def suggested_config(log: LandmarkLog, **overrides) -> LandmarkConfig:
     kw: dict = {}
     if kind == "mrclam":
         kw.update(range_sigma=0.1, bearing_sigma=0.03, odometry_rate=(0.01, 0.005, 0.03), chunk=20, frontend="isam2",
+                  range_model="depth",
                   estimate_range_scale=False, calibrate_odometry=True, command_delays=(0.0, 0.1, 0.2, 0.3),
                   init_min_obs=6, init_max_std=0.5, init_min_spread=0.2)
     elif kind == "plaza":

@@ -502,3 +502,78 @@ def test_range_bearing_inflates_each_component_for_its_own_correlation():
     assert res.noise.range_sigma == pytest.approx(last["em_sigma"][1] * np.sqrt((1 + rho_r) / (1 - rho_r)), rel=1e-9)
     off = run_landmark_slam(log, LandmarkConfig.of(correlation_passes=0, **kw))
     assert not [h for h in off.history if "residual_lag1" in h]
+
+
+def _depth(poses: np.ndarray, points: np.ndarray, yaw: float = 0.0) -> np.ndarray:
+    """Depth of points (n, 2) along the optical axis (heading + yaw) of poses (n, 3)."""
+    g = points - poses[:, :2]
+    return np.cos(poses[:, 2] + yaw) * g[:, 0] + np.sin(poses[:, 2] + yaw) * g[:, 1]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_depth_range_factor_is_the_depth_with_its_jacobians_and_loss(seed):
+    """depth_range_factor (gtsam's RangeFactorWithTransform2D from a virtual sensor far behind):
+    residual a + depth - z to within 2e-5 m for lateral offsets up to 5 m, Jacobians those of the
+    depth u . R^T (l - t) (numeric), and error() = -log p(r) + const under its GaussianUniform."""
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+    from factors.noise import GaussianUniform
+    from slam.landmarks import depth_range_factor
+    r = np.random.default_rng(seed)
+    pose = np.array([*r.uniform(-5, 5, 2), r.uniform(-np.pi, np.pi)])
+    a, yaw = r.uniform(-0.2, 0.2), r.uniform(-0.1, 0.1)
+    nz = GaussianUniform([0.05], 0.9, 1.0 / 10.0)
+    consts = []
+    for _ in range(5):
+        ax = pose[2] + yaw + r.uniform(-0.8, 0.8)
+        lm = pose[:2] + r.uniform(1, 6) * np.array([np.cos(ax), np.sin(ax)])
+        z = a + _depth(pose[None], lm[None], yaw)[0] + r.normal(0, 0.1)
+        f = depth_range_factor(X(0), L(0), z, nz.model(), a, yaw)
+        v = gtsam.Values()
+        v.insert(X(0), gtsam.Pose2(*pose))
+        v.insert(L(0), gtsam.Point2(*lm))
+        res = a + _depth(pose[None], lm[None], yaw)[0] - z
+        assert abs(f.unwhitenedError(v)[0] - res) < 2e-5
+        A, _ = f.linearize(v).jacobian()
+        g = lm - pose[:2]
+        u = np.array([np.cos(pose[2] + yaw), np.sin(pose[2] + yaw)])
+        R = np.array([[np.cos(pose[2]), -np.sin(pose[2])], [np.sin(pose[2]), np.cos(pose[2])]])
+        exact = np.concatenate([-u @ R, [u @ np.array([[0.0, 1.0], [-1.0, 0.0]]) @ g], u])  # d/dt, d/dtheta, d/dl
+        w = float(A[0] @ exact / (exact @ exact))
+        assert np.allclose(A[0] / w, exact, atol=1e-4)  # the exact Jacobian times one weight
+        assert np.allclose(_numeric_jacobian(f, v, [(X(0), 3), (L(0), 2)], eps=1e-4)[0], exact, atol=1e-3)
+        consts.append(f.error(v) + float(np.sum(nz.logpdf(f.unwhitenedError(v)))))
+    assert np.ptp(consts) < 1e-3
+
+
+def _camera_log(seed: int, offset: float = 0.0, yaw: float = 0.0, sigma: float = 0.02) -> LandmarkLog:
+    """The simulated world of _world_log seen by a forward camera (field of view +-0.7 rad) whose
+    'range' is the depth along its optical axis: z = offset + depth + N(0, sigma^2)."""
+    t = np.linspace(0, 2 * np.pi, 600)
+    xy = np.column_stack([7 * np.cos(t) + 2 * np.cos(7 * t), 7 * np.sin(t) + 2 * np.sin(7 * t)])  # a looping walk
+    v = np.gradient(xy, axis=0)
+    poses = np.column_stack([xy, np.arctan2(v[:, 1], v[:, 0])])
+    log = _world_log(seed, sigma_r=0.0, sigma_b=0.005, odo_sigma=(0.02, 0.01, 0.005), range_max=9.0, poses=poses)
+    keep = np.abs(log.meas_bearing - yaw) < 0.7
+    for name in ("meas_pose", "meas_landmark", "meas_range", "meas_bearing"):
+        setattr(log, name, getattr(log, name)[keep])
+    pts = np.array([log.gt_landmarks[int(j)] for j in log.meas_landmark])
+    rng = np.random.default_rng(seed + 100)
+    log.meas_range = offset + _depth(log.gt_poses[log.meas_pose], pts, yaw) + rng.normal(0, sigma, len(pts))
+    return log
+
+
+def test_range_only_with_the_camera_depth_model_recovers_path_and_map():
+    """range_model="depth": a forward camera's depths give range-only a heading handle; the
+    pipeline (walk triangulating depth lines, selftune on depth_range_factor) recovers the path
+    and map and the tuned sigma, where the distance model misreads the depths."""
+    log = _camera_log(21)
+    kw = dict(sensor="range", noise="mixture-adaptive", range_sigma=0.1, init_max_std=0.5,
+              estimate_range_scale=False, odometry_rate=(0.02, 0.01, 0.005), marginals=False)
+    res = run_landmark_slam(log, LandmarkConfig.of(range_model="depth", **kw))
+    ev = evaluate(log, res)
+    assert res.uninitialised == []
+    assert ev["ate_rmse_aligned_m"] < 0.1 and ev["landmark_mean_error_aligned_m"] < 0.1
+    assert abs(res.noise.range_sigma - 0.02) < 0.015
+    dist = evaluate(log, run_landmark_slam(log, LandmarkConfig.of(range_model="distance", **kw)))
+    assert ev["ate_rmse_aligned_m"] < 0.5 * dist["ate_rmse_aligned_m"]

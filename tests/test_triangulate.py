@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from factors.triangulate import (DegenerateGeometryError, intersect_rays, invert_range_bearing,
-                                 trilaterate, two_bearings, two_distances, wrap_angle)
+from factors.triangulate import (DegenerateGeometryError, intersect_depths, intersect_rays,
+                                 invert_range_bearing, trilaterate, two_bearings, two_distances, wrap_angle)
 
 rng = np.random.default_rng(7)
 
@@ -136,6 +136,47 @@ def test_intersect_rays_degenerate():
         intersect_rays([[0, 0], [0, 1], [0, 2]], [0.5, 0.5, 0.5])
     with pytest.raises(DegenerateGeometryError, match="behind"):
         intersect_rays([[0, 0], [1, 0]], [np.pi * 0.75, np.pi * 0.25])
+
+
+@pytest.mark.parametrize("n", [2, 3, 8])
+def test_intersect_depths_exact(n):
+    """Depths along optical axes that point near (not at) the landmark give it back exactly."""
+    l = np.array([5.0, -3.0])
+    o = rng.uniform(-20, 20, (n, 2))
+    axes = np.arctan2(l[1] - o[:, 1], l[0] - o[:, 0]) + np.linspace(-0.5, 0.5, n)
+    z = np.sum((l - o) * np.column_stack([np.cos(axes), np.sin(axes)]), axis=1)
+    res = intersect_depths(o, axes, z)
+    assert np.allclose(res.point, l, atol=1e-8)
+    assert res.rms < 1e-9 and res.sigma_min > 0
+
+
+def test_intersect_depths_noisy_and_conditioning():
+    """Noisy depths: the weighted least-squares point is near the truth, GDOP = sqrt(trace((J^T J)^-1))
+    of the unit axes, and nearly parallel axes are poorly conditioned."""
+    l = np.array([0.0, 4.0])
+    o = np.column_stack([np.linspace(-3, 3, 40), np.zeros(40)])
+    wide = np.arctan2(l[1] - o[:, 1], l[0] - o[:, 0])
+    z = np.sum((l - o) * np.column_stack([np.cos(wide), np.sin(wide)]), axis=1) + rng.normal(0, 0.02, 40)
+    r_w = intersect_depths(o, wide, z)
+    assert np.hypot(*(r_w.point - l)) < 0.1
+    u = np.column_stack([np.cos(wide), np.sin(wide)])
+    assert r_w.gdop == pytest.approx(np.sqrt(np.trace(np.linalg.inv(u.T @ u))), rel=1e-9)
+    narrow = np.full(40, np.pi / 2) + np.linspace(-0.01, 0.01, 40)
+    r_n = intersect_depths(o, narrow, np.sum((l - o) * np.column_stack([np.cos(narrow), np.sin(narrow)]), axis=1))
+    assert r_n.gdop > 20 * r_w.gdop
+
+
+def test_intersect_depths_degenerate_and_bad_input():
+    with pytest.raises(DegenerateGeometryError, match=">= 2"):
+        intersect_depths([[0, 0]], [0.0], [1.0])
+    with pytest.raises(DegenerateGeometryError, match="parallel"):
+        intersect_depths([[0, 0], [0, 1], [0, 2]], [0.5, 0.5, 0.5], [1.0, 1.0, 1.0])
+    with pytest.raises(DegenerateGeometryError, match="behind"):
+        intersect_depths([[0, 0], [0, 1]], [0.1, -0.1], [-2.0, -2.0])
+    with pytest.raises(ValueError, match="depths"):
+        intersect_depths([[0, 0], [0, 1]], [0.1, -0.1], [np.nan, 1.0])
+    with pytest.raises(ValueError, match="lengths|axes"):
+        intersect_depths([[0, 0], [0, 1]], [0.1], [1.0, 1.0])
 
 
 def test_invert_range_bearing_roundtrip():
