@@ -122,6 +122,8 @@ def test_config_and_input_errors():
         run_landmark_slam(log, LandmarkConfig.of(sensor="sonar"))
     with pytest.raises(ValueError, match="noise"):
         run_landmark_slam(log, LandmarkConfig.of(noise="student"))
+    with pytest.raises(ValueError, match="range_model"):
+        run_landmark_slam(log, LandmarkConfig.of(range_model="sonar"))
     log.meas_range[:] = np.nan
     with pytest.raises(ValueError, match="no measurement"):
         run_landmark_slam(log, LandmarkConfig.of(sensor="range"))
