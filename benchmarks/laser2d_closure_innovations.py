@@ -1,7 +1,6 @@
 """Laser SLAM 2D, issue 9 diagnosis: are the loop closures' covariances what limits FR079?
 
-Runs the defaults once on a log (without the final along-heading step of opposite revisits,
-``LoopConfig.opposite_along``), then, on the final pose graph (accepted closures as Gaussians,
+Runs the defaults once on a log, then, on the final pose graph (accepted closures as Gaussians,
 covariance + floor):
 
 1. the leave-one-out innovation of every accepted closure against the graph without it, from the
@@ -38,7 +37,6 @@ from laser2d import load, split_relations  # noqa: E402
 from slam.datasets.carmen import laser_mount, robot_poses  # noqa: E402
 from slam.evaluate import relations_error  # noqa: E402
 from slam.laser2d import X, LaserConfig, LaserSLAM, _pose2  # noqa: E402
-from slam.loops2d import LoopConfig  # noqa: E402
 from slam.optimize import checked_marginals  # noqa: E402
 from slam.posegraph import edge_noise, relative_covariance  # noqa: E402
 from slam.se2 import compose, logmap, relative_pose  # noqa: E402
@@ -92,8 +90,7 @@ def main(argv=None) -> int:
         print(f"--scales: expected positive numbers separated by commas, got {args.scales!r}", file=sys.stderr)
         return 2
     log, odo, odo_mode, rel = load(args.log, args.max_scans)
-    # the defaults without their last step (LaserSLAM.free_opposite_along_heading): the closures as verified
-    slam = LaserSLAM(LaserConfig(progress=True, odometry=odo_mode, loops=LoopConfig(opposite_along=False)))
+    slam = LaserSLAM(LaserConfig(progress=True, odometry=odo_mode))
     load0, t0 = os.getloadavg()[0], time.perf_counter()
     res = slam.run(log.scans, odo)
     print(f"run {time.perf_counter() - t0:.0f} s, load {load0:.1f}-{os.getloadavg()[0]:.1f}", file=sys.stderr)

@@ -12,8 +12,7 @@ One step per line of :meth:`LaserSLAM.run` (the model: kiss-icp's ``register_fra
             verify         chi-square gate + pairwise cycle consistency of closures
             smooth         gtsam LM (slam.optimize), every closure with the Gaussian-uniform
                            mixture of factors.noise, graduated (inlier scale 30 -> 1)
-    at the end:       smooth; closures of revisits in the opposite direction keep their along-heading
-                      information only where the graph needs it (free_opposite_along_heading); smooth
+    at the end:       smooth
     scan poses = optimised keyframe (+) matched offset of the scan from its keyframe
 
 The pose graph holds only built-in gtsam factors, so gtsam's C++ LM runs it (no CustomFactor
@@ -21,7 +20,6 @@ Values-copy trap). Demos and plots: slam/demos.py.
 """
 from __future__ import annotations
 
-import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -34,9 +32,9 @@ from factors.noise import GaussianUniform
 from slam.datasets.carmen import LaserScan, laser_mount, laser_poses, robot_poses
 from slam.frontend2d import (FrontEndChain, FrontEndConfig, LocalMap, OdometryNoise, moved_enough, scan_end_points,
                              transform)
-from slam.loops2d import ClosureVerifier, LoopConfig, LoopSearch, _with_floor, relative_bound, select_candidates
-from slam.optimize import checked_marginals, optimize
-from slam.posegraph import LoopClosure, edge_noise, relative_covariance
+from slam.loops2d import ClosureVerifier, LoopConfig, LoopSearch, relative_bound, select_candidates
+from slam.optimize import optimize
+from slam.posegraph import LoopClosure, edge_noise
 from slam.se2 import compose, relative_pose
 
 X = gtsam.symbol_shorthand.X
@@ -205,7 +203,6 @@ class LaserSLAM:
                 self.local_map.rebuild(self.kf_pose, self.kf_points, pose)
             self.attach_scan(pose)
         self.smooth(final=True)
-        self.free_opposite_along_heading()
         return self.result(scans, odo, t_start, laser_mount(scans) if mount is None else mount)
 
     # ------------------------------------------------------------------ steps
@@ -372,45 +369,6 @@ class LaserSLAM:
         f = gtsam.BetweenFactorPose2(X(lc.i), X(lc.j), _pose2(lc.relative),
                                      edge_noise(lc.noise_covariance, self.cfg.loops.floor))
         return float(np.sqrt(2.0 * f.error(values)))
-
-    def free_opposite_along_heading(self) -> int:
-        """Final step: a revisit in the opposite direction (|relative heading| > 90 deg: scan and
-        submap see the place from opposite sides) measures the lateral offset and the heading, but
-        its along-heading error is larger than its covariance claims and shared by the closures of
-        the revisit (BENCHMARKS.md, Laser SLAM 2D). Its along-heading variance gets
-        + ``along_free_sd``^2 (1 m: no information), and the graph is smoothed;
-        where the along-heading variance of T_i^-1 T_j in that graph (joint marginals) is still more
-        than ``along_informative`` times the closure's own, the loop needs it and it is given back;
-        then the graph is smoothed again. Returns the number of closures left without it."""
-        c = self.cfg.loops
-        opposite = [lc for lc in self.closures if lc.accepted and abs(float(lc.relative[2])) > math.pi / 2]
-        if not c.opposite_along or not opposite:
-            return 0
-        kept = {id(lc): (lc.smoother_covariance, lc.smoother_outlier_density) for lc in opposite}
-        for lc in opposite:
-            base = lc.noise_covariance
-            free = base + np.diag([c.along_free_sd ** 2, 0.0, 0.0])
-            det = np.linalg.det(_with_floor(free, c.floor)) / np.linalg.det(_with_floor(base, c.floor))
-            lc.smoother_outlier_density = lc.noise_outlier_density * math.sqrt(det)
-            lc.smoother_covariance = free
-        self._noise_cache.clear()
-        self.smooth(final=True)
-        g = gtsam.NonlinearFactorGraph(self.graph)
-        for lc in self.closures:
-            if lc.accepted:
-                g.add(gtsam.BetweenFactorPose2(X(lc.i), X(lc.j), _pose2(lc.relative), edge_noise(lc.noise_covariance, c.floor)))
-        marg = checked_marginals(g, self.values)
-        freed = 0
-        for lc in opposite:
-            var = relative_covariance(marg, self.values, X(lc.i), X(lc.j))[0, 0]
-            if var > c.along_informative * _with_floor(lc.covariance, c.floor)[0, 0]:
-                lc.smoother_covariance, lc.smoother_outlier_density = kept[id(lc)]
-            else:
-                freed += 1
-        self._noise_cache.clear()
-        self.stats["opposite_along_free"] = freed
-        self.smooth(final=True)
-        return freed
 
     def smooth(self, final: bool = False) -> None:
         """Graduated robust optimisation: the mixture's inlier scale goes 30 -> 10 -> 3 -> 1 when the

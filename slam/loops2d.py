@@ -29,7 +29,7 @@
    symmetric corridor, never bends the map.
 In the smoother every closure carries the Gaussian-uniform mixture of ``factors.noise``, on its
 ``LoopClosure.noise_covariance`` (the verification's, unless ``smoother_lattice_cov`` gives the
-smoother its own; in the final smoothing, ``opposite_along``: ``LaserSLAM.free_opposite_along_heading``).
+smoother its own).
 """
 from __future__ import annotations
 
@@ -84,13 +84,6 @@ class LoopConfig:
     sandwich_cov: bool = False        # True: closure covariance = the match's cluster-robust sandwich
                                       # (slam.frontend2d.sandwich_covariance, beams grouped by surface);
                                       # off: FR079 0.0486 m, above its 0.045 target (BENCHMARKS.md)
-    opposite_along: bool = True       # final smoothing: revisits in the opposite direction keep their
-                                      # along-heading information only where the graph needs it
-                                      # (LaserSLAM.free_opposite_along_heading)
-    along_informative: float = 10.0   # ... needs it: its along-heading variance without it is this many
-                                      # times the closure's
-    along_free_sd: float = 1.0        # ... elsewhere the closure's along-heading sd is + this (m): no
-                                      # information (both chosen on FR079 / MIT CSAIL, BENCHMARKS.md)
     w_inlier: float = 0.8             # prior probability of a verified closure (mixture weight)
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # closure sigma floor (m, m, rad)
     confirm_within: int = 60          # a pending closure waits this many keyframes for a partner
