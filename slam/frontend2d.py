@@ -19,7 +19,10 @@ is weak, the odometry carries the step. Every scan keeps its own beam angles,
 count and maximum range (ROBOTLASER1 logs change them from line to line): nothing here
 stacks scans into one array. Optionally (``FrontEndConfig.static_map``, off: MIT CSAIL's map worse,
 fr-clinic's no better, BENCHMARKS.md) the local map holds only the end points the other local keyframes confirm
-and do not see through (``static_points``: moving objects out).
+and do not see through (``static_points``: moving objects out). Optionally
+(``FrontEndConfig.degenerate_odometry``, off: fr-clinic's score no better, BENCHMARKS.md) a match that
+even the recovery search leaves with fewer than ``recover_below`` of its beams agreeing with the map
+is degenerate and the scan takes the odometry's prediction.
 """
 from __future__ import annotations
 
@@ -54,6 +57,10 @@ class FrontEndConfig:
     info_beams: int = 180             # a match's information is capped at that of this many beams
     local_keyframes: int = 12         # local map = last N keyframes, cropped to local_radius
     recover_below: float = 0.5        # inlier fraction below which a correlative search re-matches
+    degenerate_odometry: bool = False # a match still below it after that search is degenerate: the
+                                      # scan goes on from the odometry's prediction, no match edge
+                                      # information (``LocalMap.match``; off: fr-clinic's scan-5101
+                                      # turn goes, but 60 closures, not 158, BENCHMARKS.md)
     recover_window_xy: float = 0.3    # (m, half width)
     recover_window_th: float = 0.4    # (rad, half width)
     surface_incidence: float = 0.1745 # end points of one surface up to this grazing angle (rad,
@@ -140,7 +147,7 @@ class LocalMap:
         self.coarse = EndPointResidual.make(0.12, cfg.z_hit, cfg.max_dist, 1e3, 1.0)
         self.field: DistanceField | None = None
         self._grid: ScoreGrid | None = None
-        self.stats = {"match_s": 0.0, "local_map_s": 0.0, "recoveries": 0}
+        self.stats = {"match_s": 0.0, "local_map_s": 0.0, "recoveries": 0, "degenerate": 0}
 
     @property
     def ready(self) -> bool:
@@ -176,9 +183,15 @@ class LocalMap:
         return sandwich_covariance(ScanToMap(self.field, pts, self.residual), pose, surface_runs(pts, self.cfg))
 
     def match(self, pts: np.ndarray, guess: np.ndarray,
-              prior: GaussianUniform | None = None) -> tuple[np.ndarray, np.ndarray]:
+              prior: GaussianUniform | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """(pose, covariance): LM on the tempered NLL from ``guess``; a correlative search around
         it when the match is poor (fast turn, slip). Covariance = (J^T J)^-1 * info_scale.
+
+        Degenerate match (``degenerate_odometry``): when even the best pose of that search has
+        fewer than ``recover_below`` of the beams agreeing with the map (mean inlier
+        responsibility), most beams hit something the map does not hold (a person or a door right
+        in front of the laser, fr-clinic scan 5101: 17 % agree) and the few that agree fix no
+        pose: the result is ``(guess, None)``, the odometry's step, with no match information.
 
         ``prior``: noise of the odometry step (``OdometryNoise.model``). The recovery search then
         keeps the candidate of highest posterior, NLL(x) - log p_odo(Logmap(guess^-1 (+) x)), not
@@ -191,6 +204,9 @@ class LocalMap:
         if m.inlier_fraction < self.cfg.recover_below:
             m = self._recover(core, pts, guess, m, prior)
         self.stats["match_s"] += time.perf_counter() - t0
+        if self.cfg.degenerate_odometry and m.inlier_fraction < self.cfg.recover_below:
+            self.stats["degenerate"] += 1
+            return guess.copy(), None
         return m.pose, m.covariance * self.info_scale(pts.shape[0])
 
     def _recover(self, core: ScanToMap, pts: np.ndarray, guess: np.ndarray, m,

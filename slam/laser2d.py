@@ -215,7 +215,7 @@ class LaserSLAM:
             pose, cov, honest = guess, None, None
         else:
             pose, cov = self.local_map.match(pts, guess, self.odometry_noise.model)
-            honest = self.local_map.honest_covariance(pts, pose) if self.cfg.honest_covariances else None
+            honest = self.local_map.honest_covariance(pts, pose) if self.cfg.honest_covariances and cov is not None else None
         self.scan_cov.append(cov)
         self.scan_honest.append(honest)
         return pose, cov

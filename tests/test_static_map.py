@@ -93,11 +93,36 @@ def test_static_points_rejects_an_unknown_rule():
         static_points([np.zeros(3)], [np.zeros((3, 2))], 0.15, "median")
 
 
+def test_a_view_filled_by_a_near_object_is_a_degenerate_match():
+    """fr-clinic scan 5101 (BENCHMARKS.md): an object right in front of the laser; no pose makes
+    ``recover_below`` of the beams agree with the corridor's local map. ``LocalMap.match`` returns
+    the guess without covariance (the odometry's step); a scan of the corridor itself is matched."""
+    fe = FrontEndConfig()
+    xs = 0.25 * np.arange(12)
+    guess = np.array([3.0, 0.02, 0.01])
+    near = _scan(3.0, [3.8])
+    near.ranges = 0.8 + 0.3 * np.sin(3 * near.angles)
+    out = {}
+    for on in (True, False):
+        lm = LocalMap(FrontEndConfig(degenerate_odometry=on))
+        lm.rebuild([np.array([x, 0.0, 0.0]) for x in xs], [scan_end_points(_scan(x, [15.0]), fe, dense=True) for x in xs], guess)
+        out[on] = lm.match(scan_end_points(near, fe), guess)
+        if on:
+            assert lm.stats["degenerate"] == 1 and lm.stats["recoveries"] == 1
+            pose, cov = lm.match(scan_end_points(_scan(3.0, [15.0]), fe), guess)
+            assert cov is not None and abs(pose[1]) < abs(guess[1]) and abs(pose[2]) < abs(guess[2])
+            assert lm.stats["degenerate"] == 1
+    np.testing.assert_array_equal(out[True][0], guess)
+    assert out[True][1] is None
+    assert out[False][1] is not None                              # off: the match keeps its covariance
+
+
 def test_gate_pose_keeps_the_heading_through_a_view_filled_by_a_near_object():
     """fr-clinic scan 5101 (BENCHMARKS.md): an object right in front of the laser for two scans
     turns the match by ~20 deg where the odometry goes straight, and the front end keeps that
     heading. With ``gate_pose`` the keyframe step that fails the odometry gate takes the
-    odometry's step: the heading error after it stays small (simulated room, no loop closing)."""
+    odometry's step, with ``degenerate_odometry`` the degenerate scan does: the
+    heading error after them stays small (simulated room, no loop closing)."""
     from slam.demos import simulated_scans
     from slam.laser2d import LaserConfig, run_laser_slam
     from slam.se2 import relative_pose
@@ -105,9 +130,9 @@ def test_gate_pose_keeps_the_heading_through_a_view_filled_by_a_near_object():
     for k in (150, 151):
         scans[k].ranges = 0.8 + 0.3 * np.sin(3 * scans[k].angles)
     err = {}
-    for gate_pose in (False, True):
-        fe = FrontEndConfig(odometry_gate=gate_pose, gate_pose=gate_pose)
+    for name, fe in (("match", FrontEndConfig()), ("gate_pose", FrontEndConfig(odometry_gate=True, gate_pose=True)),
+                     ("degenerate", FrontEndConfig(degenerate_odometry=True))):
         P = np.asarray(run_laser_slam(scans, LaserConfig(progress=False, loop_closing=False, front_end=fe)).poses)
         e = relative_pose(truth[140], truth[140:]) - relative_pose(P[140], P[140:])
-        err[gate_pose] = np.degrees(np.abs((e[:, 2] + np.pi) % (2 * np.pi) - np.pi).max())
-    assert err[False] > 10.0 and err[True] < 3.0
+        err[name] = np.degrees(np.abs((e[:, 2] + np.pi) % (2 * np.pi) - np.pi).max())
+    assert err["match"] > 10.0 and err["gate_pose"] < 3.0 and err["degenerate"] < 3.0, err
