@@ -579,3 +579,17 @@ def test_range_only_with_the_camera_depth_model_recovers_path_and_map():
     assert abs(res.noise.range_sigma - 0.02) < 0.015
     dist = evaluate(log, run_landmark_slam(log, LandmarkConfig.of(range_model="distance", **kw)))
     assert ev["ate_rmse_aligned_m"] < 0.5 * dist["ate_rmse_aligned_m"]
+
+
+def test_range_bearing_with_the_camera_depth_model():
+    """range_model="depth" on range-bearing: the inversion takes d = z / cos(bearing) and the range
+    component is the depth factor; path and map recovered, the range sigma tuned near the truth."""
+    log = _camera_log(22)
+    kw = dict(sensor="range-bearing", noise="mixture-adaptive", range_sigma=0.1, bearing_sigma=0.02, init_max_std=0.5,
+              estimate_range_scale=False, odometry_rate=(0.02, 0.01, 0.005), marginals=False)
+    res = run_landmark_slam(log, LandmarkConfig.of(range_model="depth", **kw))
+    ev = evaluate(log, res)
+    assert ev["ate_rmse_aligned_m"] < 0.1 and ev["landmark_mean_error_aligned_m"] < 0.1
+    assert abs(res.noise.range_sigma - 0.02) < 0.015
+    dist = evaluate(log, run_landmark_slam(log, LandmarkConfig.of(range_model="distance", **kw)))
+    assert ev["landmark_mean_error_aligned_m"] < 0.5 * dist["landmark_mean_error_aligned_m"]
