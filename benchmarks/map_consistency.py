@@ -13,8 +13,11 @@ on the real CARMEN logs, next to the relations error where the log has relations
 Rows per log: the SLAM trajectory; the same with its second half turned by 2 and by 5 degrees
 about its middle pose (a loop left open: doubled walls); raw odometry; the GMapping-corrected
 log's own poses where the data has one (a reference map; its own scans). The score must rank
-them as the relations do. Two scores per row: the default (each end point's own beam
-uncertainty) and the former fixed 0.2 m surface margin (``ConsistencyConfig(surface_margin=0.2)``).
+them as the relations do. Three scores per row: the default (each end point's own beam
+uncertainty, end points the scans of their own time contradict not tested), the same before that
+own-time test (``ConsistencyConfig(own_time_test=False)``) and the former fixed 0.2 m surface
+margin (``ConsistencyConfig(surface_margin=0.2, own_time_test=False)``). PNGs: the end points, the
+contradicting ones coloured by the time of their scan, for the default and the previous score.
 """
 from __future__ import annotations
 
@@ -45,7 +48,8 @@ LOGS = {
     "fr101": ("fr101/freiburg-101-corrected.log.gz", "odom", None, "fr101/freiburg-101-corrected.log.gz"),
 }
 TURNS_DEG = (2.0, 5.0)
-FORMER = ConsistencyConfig(surface_margin=0.2)   # the score before the beam uncertainty
+PREVIOUS = ConsistencyConfig(own_time_test=False)   # the score before the own-time test
+FORMER = ConsistencyConfig(surface_margin=0.2, own_time_test=False)   # ... and before the beam uncertainty
 
 
 def turn_second_half(poses: np.ndarray, deg: float) -> np.ndarray:
@@ -63,9 +67,12 @@ def plot(report, path: Path, title: str) -> None:
     ok = report.tested_mask & ~report.contradicts
     ax.scatter(*report.points[~report.tested_mask].T, s=0.02, c="0.7")
     ax.scatter(*report.points[ok].T, s=0.02, c="k")
-    ax.scatter(*report.points[report.contradicts].T, s=0.2, c="r")
+    c = report.contradicts
+    sc = ax.scatter(*report.points[c].T, s=0.2, c=(report.times[c] - report.times.min()) / 60.0, cmap="jet")
+    fig.colorbar(sc, ax=ax, shrink=0.6, label="time of the contradicted end point's scan (min)")
     ax.set_aspect("equal")
-    ax.set_title(f"{title}: {report.inconsistency:.3f} of tested end points contradicted (red)")
+    ax.set_title(f"{title}: {report.inconsistency:.3f} of tested end points contradicted (coloured; "
+                 f"black: tested, grey: not)", fontsize=9)
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
@@ -102,25 +109,30 @@ def main() -> None:
             t0 = time.perf_counter()
             r = inconsistency_report(scans, poses)
             dt = time.perf_counter() - t0
+            before = inconsistency_report(scans, poses, PREVIOUS)
             former = inconsistency_report(scans, poses, FORMER).inconsistency
             err = None
             if rel is not None and st is not None:
                 e = relations_error((st, robot_poses(poses, mount)), rel)
                 err = (e["trans_mean_m"], e["rot_mean_deg"])
-            rows.append((name, label, r.inconsistency, former, r.tested, r.end_points, r.scans_used, err, dt))
-            print(f"{name} {label}: {r.inconsistency:.4f} (former {former:.4f}; {dt:.1f} s)", file=sys.stderr)
+            rows.append((name, label, r.inconsistency, before.inconsistency, former, r.tested, before.tested,
+                         r.end_points, r.scans_used, err, dt))
+            print(f"{name} {label}: {r.inconsistency:.4f} (before the own-time test {before.inconsistency:.4f}, "
+                  f"former {former:.4f}; {dt:.1f} s)", file=sys.stderr)
             if args.plots is not None and label == "SLAM":
                 args.plots.mkdir(parents=True, exist_ok=True)
                 plot(r, args.plots / f"{name}_consistency.png", f"{name} (sensor-slam laser)")
+                plot(before, args.plots / f"{name}_consistency_before.png",
+                     f"{name} (sensor-slam laser), before the own-time test")
             if args.plots is not None and label == f"SLAM, 2nd half +{TURNS_DEG[-1]:g} deg":
                 plot(r, args.plots / f"{name}_turned_consistency.png", f"{name}, {label[6:]}")
     print(f"\nload average {os.getloadavg()[0]:.2f} (2 cores)")
-    print("| log | poses | map_inconsistency | former (0.2 m margin) | tested end points | of end points | "
-          "scans used | relations error m / deg | seconds |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for n, label, inc, old, nt, ne, ns, err, dt in rows:
+    print("| log | poses | map_inconsistency | before the own-time test | former (0.2 m margin) | tested end points "
+          "(before) | of end points | scans used | relations error m / deg | seconds |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for n, label, inc, prev, old, nt, nt_prev, ne, ns, err, dt in rows:
         e = f"{err[0]:.4f} / {err[1]:.3f}" if err else "-"
-        print(f"| {n} | {label} | {inc:.4f} | {old:.4f} | {nt} | {ne} | {ns} | {e} | {dt:.1f} |")
+        print(f"| {n} | {label} | {inc:.4f} | {prev:.4f} | {old:.4f} | {nt} ({nt_prev}) | {ne} | {ns} | {e} | {dt:.1f} |")
 
 
 if __name__ == "__main__":

@@ -7,10 +7,20 @@ score counts exactly that:
     for every used scan i and every beam end point e of it (world frame, optimised pose):
         F(c) = rays of scans j with |t_j - t_i| >= gap that passed through cell c (free),
         H(c) = end points of those scans in c (hits)
-        e is *tested*       if F(c_e) + H(c_e) >= min_views
+        e is *tested*       if F(c_e) + H(c_e) >= min_views and the scans of its own time do
+                            not contradict it (the same test below with the scans of its own
+                            and the two neighbouring blocks, the ones F and H leave out)
         e *contradicts*     if tested and F(c) > H(c) for c = c_e and the four cells of its
                             3-sigma cross (the far-in-time scans saw all of them free)
     map_inconsistency = contradicting / tested
+
+A map fault is a wall the scans of one time agree on and another pass, minutes later, looked
+through. An end point that the scans of its own time already looked through (its whole 3-sigma
+cross) is no evidence about the map: a person walking, a see-through railing or glass pane
+(returns at some incidences, rays through it at others), a stray short reading. MIT CSAIL's
+atrium and lobby (BENCHMARKS.md, "Map consistency"); ``own_time_test=False``: the score before
+that test. The price: a front-end jump inside one block, whose scans then contradict each other,
+is not tested either (the score never compared scans of one time).
 
 Each end point is only as exact as its beam (uncertainty of one return, 3 sigma as the
 convention, nothing tuned on a map): along the ray the range noise sigma_hit (the scan model's)
@@ -28,8 +38,8 @@ beams at grazing incidence (1 deg beams are 0.26 m wide at 15 m) that tolerance 
 physics says, on short beams it shrinks to 3 sigma_hit. "Far apart in
 time": scans are grouped into blocks of ``gap`` seconds; block b is compared with every block
 except b - 1, b, b + 1 (so |t_j - t_i| >= gap, and the local front end's own consistency
-does not count). Dynamic objects (people, doors) contradict in any map: the score of a
-consistent map is small but not zero; a loop left open raises it.
+does not count). Objects moved between passes (chairs, doors left open) contradict in any
+map: the score of a consistent map is small but not zero; a loop left open raises it.
 
 Vectorised: per block, the samples of all rays of its scans (numpy repeat/arange), unique cells
 per scan, counts by bincount; end points tested by one gather per scan (5 cells each).
@@ -57,6 +67,8 @@ class ConsistencyConfig:
     gap: float = 30.0               # "far apart in time" (s): the block length
     usable_range: float = 20.0      # beams at or beyond min(max range, this) are ignored (m)
     min_views: int = 2              # an end point is tested if its cell was seen this often by far scans
+    own_time_test: bool = True      # ... and the scans of its own time do not contradict it (False:
+                                    # the score before issue 9's MIT CSAIL diagnosis)
     kf_distance: float = 0.2        # use a scan after this much motion since the last used one (m) ...
     kf_angle: float = 0.2           # ... or this much rotation (rad)
 
@@ -71,6 +83,7 @@ class ConsistencyReport:
     points: np.ndarray         # (end_points, 2) world end points
     contradicts: np.ndarray    # (end_points,) bool
     tested_mask: np.ndarray    # (end_points,) bool
+    times: np.ndarray          # (end_points,) time of each end point's scan (s)
 
 
 def select_scans(poses: np.ndarray, distance: float, angle: float) -> np.ndarray:
@@ -212,16 +225,21 @@ def inconsistency_report(scans: list[LaserScan], poses, config: ConsistencyConfi
                             e - k_across[:, None] * across, e + k_across[:, None] * across])
         c = _cells(crosses.reshape(-1, 2), lo, res, shape)
         near = [k for k in (block[m] - 1, block[m], block[m] + 1) if k in free_b]
-        F = (free_tot[c] - sum(_lookup(free_b[k], c) for k in near)).reshape(5, -1)
-        H = (hit_tot[c] - sum(_lookup(hit_b[k], c) for k in near)).reshape(5, -1)
+        F_near = sum(_lookup(free_b[k], c) for k in near).reshape(5, -1)
+        H_near = sum(_lookup(hit_b[k], c) for k in near).reshape(5, -1)
+        F = free_tot[c].reshape(5, -1) - F_near
+        H = hit_tot[c].reshape(5, -1) - H_near
         t = F[0] + H[0] >= cfg.min_views
+        if cfg.own_time_test:
+            t &= ~(F_near > H_near).all(axis=0)
         tested.append(t)
         contradicts.append(t & (F > H).all(axis=0))
     contradicts = np.concatenate(contradicts)
     tested = np.concatenate(tested)
     nt, nc = int(tested.sum()), int(contradicts.sum())
+    point_times = np.repeat(times[idx], [r[0].shape[0] for r in rays])
     return ConsistencyReport(nc / nt if nt else float("nan"), nc, nt, int(pts.shape[0]), int(idx.size),
-                             pts, contradicts, tested)
+                             pts, contradicts, tested, point_times)
 
 
 def map_inconsistency(scans: list[LaserScan], poses, config: ConsistencyConfig | None = None,

@@ -1,6 +1,7 @@
 """Map consistency score without ground truth (slam/consistency.py)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -100,3 +101,26 @@ def test_beam_width_from_the_log_or_the_angles(shared_data):
     s = clinic.scans[0]
     s.angular_resolution = np.nan
     assert beam_width(s) == pytest.approx(np.median(np.diff(s.angles)))
+
+
+def test_see_through_surface_is_no_map_fault(sim):
+    """A surface the laser sees through at some moments (glass, a railing: every other scan's
+    beams that end beyond 70 % of the room's width go 1 m further) is contradicted by the scans of
+    its own time, so it is not tested: the score stays near the clean map's, while without the
+    own-time test it triples; the rotated half still shows."""
+    scans, true = sim
+    ends = np.concatenate([p[0] + s.ranges * np.cos(p[2] + s.angles) for s, p in zip(scans, true)])
+    x_min = np.percentile(ends, 70)
+    glass = []
+    for i, (s, p) in enumerate(zip(scans, true)):
+        r = s.ranges.copy()
+        if i % 2:
+            r[(p[0] + r * np.cos(p[2] + s.angles) > x_min) & (r < s.max_range - 1.5)] += 1.0
+        glass.append(dataclasses.replace(s, ranges=r))
+    before = ConsistencyConfig(own_time_test=False)
+    clean, seen_through = map_inconsistency(scans, true), map_inconsistency(glass, true)
+    assert seen_through < 0.1 and seen_through < 2 * clean
+    assert map_inconsistency(glass, true, before) > 2 * map_inconsistency(scans, true, before)
+    assert map_inconsistency(glass, _rotate_second_half(true, 2.0)) > 5 * seen_through
+    r = inconsistency_report(glass, true)
+    assert r.times.shape == (r.end_points,) and r.times.min() >= scans[0].time
