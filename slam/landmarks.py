@@ -37,7 +37,8 @@ The pipeline (``LandmarkSLAM.run``), one line per step:
        over a grid (``heading_rates``) and the command-delay profile; last, the walk replayed
        along the solved path (every landmark re-initialised from its first readings) and LM from
        there, kept when that lowers the graph error (``_rewalk_landmarks``: a wrong joint basin
-       of landmarks and path that no single-landmark relocation leaves);
+       of landmarks and path that no single-landmark relocation leaves); on velocity-command
+       logs a last LM with the steps of zero commanded motion at rest (``_hold_standstills``);
     5. marginal covariances of the landmarks; a ``LandmarkResult`` with trajectory, landmarks,
        covariances, timings.
 
@@ -110,6 +111,8 @@ class OdometryModel:
     command_delays: tuple[float, ...] = ()  # velocity-command logs: profile the execution delay (s)
     heading_rates: tuple[float, ...] = ()   # mixture-adaptive: heading rates (rad/sqrt(s)) profiled by
                                             # marginal likelihood after EM (``_profile_heading_rate``)
+    hold_standstills: bool = True       # velocity-command logs, mixture-adaptive: a last solve with the
+                                        # steps of zero commanded motion at rest (``_hold_standstills``)
 
 
 @dataclass
@@ -152,7 +155,7 @@ _FLAT = {"range_sigma": ("measurement", "range_sigma"), "bearing_sigma": ("measu
          "odometry_rate": ("odometry", "rate"), "odometry_floor": ("odometry", "floor"),
          "odometry_noise": ("odometry", "noise"), "prior_sigmas": ("odometry", "prior_sigmas"),
          "calibrate_odometry": ("odometry", "calibrate"), "command_delays": ("odometry", "command_delays"),
-         "heading_rates": ("odometry", "heading_rates"),
+         "heading_rates": ("odometry", "heading_rates"), "hold_standstills": ("odometry", "hold_standstills"),
          "init_min_obs": ("init", "min_obs"), "init_max_std": ("init", "max_std"),
          "init_min_spread": ("init", "min_spread"), "init_window": ("init", "window"),
          "landmark_prior_sigma": ("init", "landmark_prior_sigma"),
@@ -437,16 +440,24 @@ class LandmarkSLAM:
         # the depth model is mixture-adaptive's (its per-component graph); the fixed-noise paths
         # keep gtsam's distance factors (BearingRangeFactor2D has no depth form)
         self.depth = c.measurement.range_model == "depth" and need_r and c.noise == "mixture-adaptive"
+        self.at_rest = False  # odometry sigmas by commanded moving time (``_hold_standstills``)
         dt = np.diff(log.times)
         self.dt = np.maximum(dt, 1e-3) if len(dt) else dt
 
     # -- graph pieces ---------------------------------------------------------------
     def odometry_sigmas(self) -> np.ndarray:
-        """Per-step odometry sigmas: the file's when it gives them (scaled by the EM factor), else rate * sqrt(dt)."""
+        """Per-step odometry sigmas: the file's when it gives them (scaled by the EM factor), else
+        max(rate * sqrt(dt), floor); with ``at_rest`` dt is the step's commanded moving time
+        (slam.datasets.mrclam.command_moving_time: a robot commanded to stand still does not move)."""
         if self.log.odometry_sigmas is not None:
             return self.log.odometry_sigmas * self.params.odometry_rate[None, :] / np.array(self.cfg.odometry.rate)
+        dt = self.dt
+        if self.at_rest:
+            from slam.datasets.mrclam import command_moving_time
+            delay = self.params.command_delay
+            dt = command_moving_time(self.log, self.log.extra["command_delay"] if delay is None else delay)
         rate = self.params.odometry_rate
-        return np.maximum(rate[None, :] * np.sqrt(self.dt)[:, None], np.array(self.cfg.odometry.floor))
+        return np.maximum(rate[None, :] * np.sqrt(dt)[:, None], np.array(self.cfg.odometry.floor))
 
     def odometry(self) -> np.ndarray:
         """The odometry with the current calibration applied: (k_t dx, k_t dy, k_r dtheta + kappa dx)."""
@@ -795,6 +806,7 @@ class LandmarkSLAM:
                 walk.iterations += its
                 values, error = self._batch(walk, values, active, scaled, cal)
             values, error = self._rewalk_landmarks(walk, values, active, scaled, cal)
+            values, error = self._hold_standstills(walk, values, active, scaled, cal, error)
             return self.build_graph(N, active, scaled, calibrated=cal), values, error
         if cal:
             values.insert(ODO_KEY, gtsam.Point3(*self.params.odometry_scale))
@@ -933,6 +945,22 @@ class LandmarkSLAM:
             self.params = before
             return values, error
         return new_values, new_error
+
+    def _hold_standstills(self, walk: "_Walk", values: gtsam.Values, active: np.ndarray, scaled: bool,
+                          cal: bool, error: float) -> tuple[gtsam.Values, float]:
+        """A robot commanded to stand still does not move, but the odometry noise rate * sqrt(dt)
+        lets the estimate wander through a standstill (MR.CLAM 7 robot 4 range-only: 180 s at
+        rest without a sighting, the estimate drifts 0.3 m and 1.4 rad there). The last step of
+        the graduated schedule: the odometry sigmas by commanded moving time (``at_rest``; a step
+        at rest keeps the floor), LM from the solved estimate at the tuned noise. Last, because
+        from dead reckoning the tight steps hold a drifted path in a wrong basin (robot 4 with them
+        from the start: 0.56 m). Velocity-command logs only (``hold_standstills``)."""
+        if not (self.cfg.odometry.hold_standstills and "commands" in self.log.extra):
+            return values, error
+        self.at_rest = True
+        values, new_error = self._batch(walk, values, active, scaled, cal)
+        walk.history.append({"standstills_held": True, "error": new_error})
+        return values, new_error
 
     def _first_triangulation(self, j: int, q: np.ndarray, poses: np.ndarray) -> np.ndarray | None:
         """The walk's initialisation of landmark j replayed at ``poses``: ``_try_initialise`` on

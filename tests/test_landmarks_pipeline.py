@@ -593,3 +593,78 @@ def test_range_bearing_with_the_camera_depth_model():
     assert abs(res.noise.range_sigma - 0.02) < 0.015
     dist = evaluate(log, run_landmark_slam(log, LandmarkConfig.of(range_model="distance", **kw)))
     assert ev["landmark_mean_error_aligned_m"] < 0.5 * dist["landmark_mean_error_aligned_m"]
+
+
+def test_command_moving_time_counts_the_seconds_of_nonzero_commands():
+    """Commands (t, v, omega) executed ``delay`` s late: moving 0.5-2.5 s (v), at rest
+    2.5-5.5 s, turning in place from 5.5 s (omega alone is motion); before the first command the
+    robot stands still, the last command holds to the end."""
+    from slam.datasets.mrclam import command_moving_time
+    times = np.arange(8.0)
+    log = LandmarkLog(name="cmd", times=times, odometry=np.zeros((7, 3)), start=np.zeros(3),
+                      meas_pose=np.zeros(0, int), meas_landmark=np.zeros(0, int), meas_range=np.zeros(0),
+                      meas_bearing=np.zeros(0),
+                      extra={"commands": np.array([[0.0, 0.2, 0.0], [2.0, 0.0, 0.0], [5.0, 0.0, 0.3]])})
+    assert np.allclose(command_moving_time(log, 0.5), [0.5, 1.0, 0.5, 0.0, 0.0, 0.5, 1.0])
+    assert np.allclose(command_moving_time(log, 0.0), [1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0])
+
+
+def _standstill_log():
+    """A range-only loop with a 20 s standstill in the middle (commands zero there, no sighting),
+    the commands beside the odometry as in an MR.CLAM log."""
+    from dataclasses import replace
+    poses = loop_trajectory(np.array([[-8.0, -8.0], [8.0, -8.0], [8.0, 8.0], [-8.0, 8.0]]),
+                            step=0.5, laps=1.0, corner_radius=2.0)
+    k0 = len(poses) // 2
+    poses = np.concatenate([poses[:k0], np.repeat(poses[k0:k0 + 1], 21, axis=0), poses[k0 + 1:]])
+    log = _world_log(11, sigma_r=0.05, odo_sigma=(0.01, 0.005, 0.002), poses=poses)
+    seen = (log.meas_pose <= k0) | (log.meas_pose > k0 + 20)
+    rest = np.zeros(len(poses) - 1, bool)
+    rest[k0:k0 + 20] = True
+    odo = np.where(rest[:, None], 0.0, log.odometry)
+    cmd = np.column_stack([log.times[:-1], np.where(rest, 0.0, 0.5), np.zeros(len(rest))])
+    return replace(log, odometry=odo, meas_pose=log.meas_pose[seen], meas_landmark=log.meas_landmark[seen],
+                   meas_range=log.meas_range[seen], meas_bearing=log.meas_bearing[seen],
+                   extra={"commands": cmd, "command_delay": 0.0}), k0
+
+
+def test_hold_standstills_keeps_a_robot_at_rest_still():
+    """The last step on velocity-command logs: the odometry sigmas by commanded moving time (a
+    step at rest keeps the floor, the others unchanged), LM from the solved estimate. Poses that
+    wander through a standstill without sightings (0.2 m, 0.3 rad) end at one pose; a log
+    without commands, or ``hold_standstills=False``, is left as it is."""
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+    from factors.noise import GaussianUniform
+    from slam.landmarks import LandmarkSLAM, _Walk, _poses_of
+    log, k0 = _standstill_log()
+    cfg = dict(sensor="range", noise="mixture-adaptive", range_sigma=0.05, odometry_rate=(0.01, 0.005, 0.03),
+               marginals=False)
+    slam = LandmarkSLAM(log, LandmarkConfig.of(**cfg))
+    slam.tuned = [GaussianUniform([0.05], 0.95, 1.0 / slam.range_span)]
+    moving = slam.odometry_sigmas()
+    slam.at_rest = True
+    held = slam.odometry_sigmas()
+    assert np.allclose(held[k0:k0 + 20], 1e-3) and np.allclose(np.delete(held, np.s_[k0:k0 + 20], 0),
+                                                                np.delete(moving, np.s_[k0:k0 + 20], 0))
+    slam.at_rest = False
+    N = len(log.times)
+    wander = np.zeros((N, 3))
+    wander[k0 + 1:k0 + 20] = np.array([0.2, -0.1, 0.3]) * np.sin(np.linspace(0, np.pi, 21)[1:-1])[:, None]
+    values = gtsam.Values()
+    for i, p in enumerate(log.gt_poses + wander):
+        values.insert(X(i), gtsam.Pose2(*p))
+    for j, p in log.gt_landmarks.items():
+        values.insert(L(j), gtsam.Point2(*p))
+    active = np.arange(len(slam.m_pose))
+    walk = _Walk(poses=log.gt_poses.copy(), values=values, landmarks=dict(log.gt_landmarks))
+    free = np.max(np.ptp(_poses_of(slam._batch(walk, values, active, False, False)[0], N)[k0:k0 + 21], axis=0))
+    out, error = slam._hold_standstills(walk, values, active, False, False, 0.0)
+    held = np.max(np.ptp(_poses_of(out, N)[k0:k0 + 21], axis=0))
+    assert slam.at_rest and walk.history[-1]["standstills_held"]
+    assert held < 0.003 < 0.01 < free  # LM at the plain sigmas lets the poses at rest spread
+    assert error < slam.build_graph(N, active).error(values)
+    off = LandmarkSLAM(log, LandmarkConfig.of(**cfg, hold_standstills=False))
+    assert off._hold_standstills(walk, values, active, False, False, 1.0) == (values, 1.0) and not off.at_rest
+    plain = LandmarkSLAM(_world_log(11, sigma_r=0.05), LandmarkConfig.of(**cfg))
+    assert plain._hold_standstills(walk, values, active, False, False, 1.0) == (values, 1.0)

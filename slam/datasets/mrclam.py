@@ -151,3 +151,15 @@ def command_odometry(log: LandmarkLog, delay: float) -> np.ndarray:
     kv, kw = log.extra["command_scale"]
     path = integrate_unicycle(odo[:, 0] + delay, kv * odo[:, 1], kw * odo[:, 2], log.times, log.start)
     return relative_pose(path[:-1], path[1:])
+
+
+def command_moving_time(log: LandmarkLog, delay: float) -> np.ndarray:
+    """Seconds (N-1,) of each keyframe step during which the velocity command executed ``delay``
+    seconds after its timestamp is not zero (v or omega); before the first command the robot
+    stands still, the last command holds to the end (as ``integrate_unicycle``)."""
+    odo = log.extra["commands"]
+    t = odo[:, 0] + delay
+    moving = (odo[:, 1] != 0) | (odo[:, 2] != 0)
+    knots = np.append(t, max(t[-1], log.times[-1]) + 1.0)
+    cum = np.concatenate([[0.0], np.cumsum(np.diff(knots) * moving)])
+    return np.diff(np.interp(log.times, knots, cum))
