@@ -64,8 +64,8 @@ class LoopConfig:
     overlap_radius: float = 4.0       # scans of keyframes this close overlap enough to match (m)
     min_window_xy: float = 1.2        # smallest search window (m, rad half widths)
     min_window_th: float = 0.35
-    max_window_xy: float = 6.0        # largest search window (branch and bound beyond 1.2 m / 0.35 rad)
-    max_window_th: float = 0.6
+    max_window_xy: float = 20.0       # largest search window (branch and bound beyond 1.2 m / 0.35 rad)
+    max_window_th: float = 1.0
     step_th: float = 0.015
     coarse_res: float = 0.08          # coarse score grid cell (m)
     coarse_sigma: float = 0.12
