@@ -629,17 +629,15 @@ class LandmarkSLAM:
         c, p = self.cfg, self.params
         P = poses[self.m_pose[q]]
         try:
-            if c.sensor == "range" and self.depth:
-                tri = intersect_depths(P[:, :2], P[:, 2], self.m_r[q] - p.range_offset)
-                sigma = p.range_sigma
-                if tri.rms > 4 * sigma * max(1.0, np.sqrt(len(q)) / 10):
-                    return None  # inconsistent (drifted poses or outliers): wait
-            elif c.sensor == "range":
-                xy = P[:, :2]
-                sv = np.linalg.svd(xy - xy.mean(axis=0), compute_uv=False)
-                if sv[0] <= 0 or sv[1] / sv[0] < c.init.min_spread:
-                    return None  # poses almost on a line: the mirror image fits as well
-                tri = trilaterate(xy, np.maximum((self.m_r[q] - p.range_offset) / p.range_scale, 0.0))
+            if c.sensor == "range":
+                if self.depth:
+                    tri = intersect_depths(P[:, :2], P[:, 2], self.m_r[q] - p.range_offset)
+                else:
+                    xy = P[:, :2]
+                    sv = np.linalg.svd(xy - xy.mean(axis=0), compute_uv=False)
+                    if sv[0] <= 0 or sv[1] / sv[0] < c.init.min_spread:
+                        return None  # poses almost on a line: the mirror image fits as well
+                    tri = trilaterate(xy, np.maximum(self._distances(q), 0.0))
                 sigma = p.range_sigma
                 if tri.rms > 4 * sigma * max(1.0, np.sqrt(len(q)) / 10):
                     return None  # inconsistent (drifted poses or outliers): wait
@@ -1085,8 +1083,7 @@ class LandmarkSLAM:
                     pt = intersect_depths(P[:, :2], P[:, 2], self.m_r[q] - p.range_offset,
                                           weights=w).point
                 elif self.cfg.sensor == "range":
-                    pt = trilaterate(P[:, :2], np.maximum((self.m_r[q] - p.range_offset) / p.range_scale, 0.0),
-                                     weights=w, max_rms=1e6).point
+                    pt = trilaterate(P[:, :2], np.maximum(self._distances(q), 0.0), weights=w, max_rms=1e6).point
                 else:
                     pt = intersect_rays(P[:, :2], P[:, 2] + self.m_b[q], weights=w).point
                 g = self.tuned[0].responsibilities(self._component_residuals(q, poses, pt)[0])
