@@ -12,7 +12,10 @@ on the real CARMEN logs, next to the relations error where the log has relations
 
 Rows per log: the SLAM trajectory; the same with its second half turned by 2 and by 5 degrees
 about its middle pose (a loop left open: doubled walls); raw odometry; the GMapping-corrected
-log's own poses where the data has one (a reference map; its own scans). The score must rank
+log's own poses where the data has one (a reference map on its own, sparser scan set), and ours
+on that same scan set (a floor of the log's own: what a reference SLAM leaves contradicted by
+people, doors, see-through surfaces). The corrected scans are found in the raw log by their
+ranges, so each keeps its raw time stamp (MIT CSAIL's corrected log prints 6 digits). The score must rank
 them as the relations do. Three scores per row: the default (each end point's own beam
 uncertainty, end points the scans of their own time contradict not tested), the same before that
 own-time test (``ConsistencyConfig(own_time_test=False)``) and the former fixed 0.2 m surface
@@ -39,17 +42,38 @@ from slam.laser2d import odometry_at_scans           # noqa: E402
 from slam.se2 import compose, relative_pose          # noqa: E402
 from slam.trajectory import read_trajectory          # noqa: E402
 
-# name: (log, odometry source, relations, GMapping-corrected log with usable timestamps)
+# name: (log, odometry source, relations, GMapping-corrected log)
 LOGS = {
     "intel": ("intel_lab/intel.clf.bz2", "flaser", "intel_lab/intel.relations", "intel_lab/intel-corrected.log.gz"),
     "fr079": ("fr079/fr079.clf.bz2", "flaser", "fr079/fr079.relations", "fr079/freiburg-079-corrected.log.gz"),
-    "mit": ("mit_csail/mit-csail.clf.bz2", "flaser", None, None),   # corrected log: 6-digit stamps
+    "mit": ("mit_csail/mit-csail.clf.bz2", "flaser", None, "mit_csail/csail-corrected.log.gz"),
     "clinic": ("fr_clinic/fr-clinic_robotlaser.clf.bz2", "flaser", None, None),
     "fr101": ("fr101/freiburg-101-corrected.log.gz", "odom", None, "fr101/freiburg-101-corrected.log.gz"),
 }
 TURNS_DEG = (2.0, 5.0)
+BLOCK_S = ConsistencyConfig().gap   # the score's "far apart in time" block (s)
 PREVIOUS = ConsistencyConfig(own_time_test=False)   # the score before the own-time test
 FORMER = ConsistencyConfig(surface_margin=0.2, own_time_test=False)   # ... and before the beam uncertainty
+
+
+def raw_indices(raw: list, corrected: list) -> tuple[np.ndarray, np.ndarray]:
+    """(indices into ``raw``, indices into ``corrected``) of the corrected log's scans found in the
+    raw log by their ranges (same beam count, equal to the log's 0.01 m print precision)."""
+    where: dict = {}
+    for i, s in enumerate(raw):
+        where.setdefault((s.ranges.size, np.round(s.ranges, 2).tobytes()), i)
+    pairs = [(where[k], j) for j, s in enumerate(corrected)
+             if (k := (s.ranges.size, np.round(s.ranges, 2).tobytes())) in where]
+    if not pairs:
+        raise ValueError("no scan of the corrected log is found in the raw log")
+    return np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+
+
+def per_block(report, t0: float, gap: float) -> dict[int, tuple[int, int]]:
+    """{block: (tested, contradicting)} of the end points, by their scan's time in ``gap``-second blocks."""
+    b = ((report.times - t0) // gap).astype(int)
+    return {int(k): (int((report.tested_mask & (b == k)).sum()), int((report.contradicts & (b == k)).sum()))
+            for k in np.unique(b)}
 
 
 def turn_second_half(poses: np.ndarray, deg: float) -> np.ndarray:
@@ -104,7 +128,12 @@ def main() -> None:
         cases.append(("raw odometry", log.scans, odo, stamps))
         if corrected:
             clog = read_carmen(data_root() / corrected)
-            cases.append(("GMapping log (its scans)", clog.scans, np.array([s.pose for s in clog.scans]), None))
+            ri, ci = raw_indices(log.scans, clog.scans)
+            sub = [log.scans[i] for i in ri]
+            print(f"{name}: {len(ri)} of {len(clog.scans)} corrected scans found in the raw log", file=sys.stderr)
+            cases.append(("GMapping log (its scans)", sub, np.array([clog.scans[j].pose for j in ci]), None))
+            cases.append(("SLAM on GMapping's scans", sub, slam[ri], None))
+        blocks: dict = {}
         for label, scans, poses, st in cases:
             t0 = time.perf_counter()
             r = inconsistency_report(scans, poses)
@@ -115,6 +144,8 @@ def main() -> None:
             if rel is not None and st is not None:
                 e = relations_error((st, robot_poses(poses, mount)), rel)
                 err = (e["trans_mean_m"], e["rot_mean_deg"])
+            if "GMapping" in label:
+                blocks[label] = per_block(r, log.scans[0].time, BLOCK_S)
             rows.append((name, label, r.inconsistency, before.inconsistency, former, r.tested, before.tested,
                          r.end_points, r.scans_used, err, dt))
             print(f"{name} {label}: {r.inconsistency:.4f} (before the own-time test {before.inconsistency:.4f}, "
@@ -126,6 +157,14 @@ def main() -> None:
                      f"{name} (sensor-slam laser), before the own-time test")
             if args.plots is not None and label == f"SLAM, 2nd half +{TURNS_DEG[-1]:g} deg":
                 plot(r, args.plots / f"{name}_turned_consistency.png", f"{name}, {label[6:]}")
+        if len(blocks) == 2:
+            g, o = blocks["GMapping log (its scans)"], blocks["SLAM on GMapping's scans"]
+            print(f"\n{name}, GMapping's scans, per {BLOCK_S:g} s block: tested / contradicting / rate, "
+                  "GMapping's poses | ours")
+            for k in sorted(set(g) | set(o)):
+                a, b = g.get(k, (0, 0)), o.get(k, (0, 0))
+                print(f"  {k:3d} ({k * BLOCK_S:5.0f} s)  {a[0]:7d} {a[1]:6d} {a[1] / max(a[0], 1):.3f} | "
+                      f"{b[0]:7d} {b[1]:6d} {b[1] / max(b[0], 1):.3f}")
     print(f"\nload average {os.getloadavg()[0]:.2f} (2 cores)")
     print("| log | poses | map_inconsistency | before the own-time test | former (0.2 m margin) | tested end points "
           "(before) | of end points | scans used | relations error m / deg | seconds |")
