@@ -7,7 +7,7 @@ on the real CARMEN logs, next to the relations error where the log has relations
     .venv/bin/python -m slam laser --log data/mit_csail/mit-csail.clf.bz2 --trajectory out/consistency/mit.txt
     .venv/bin/python -m slam laser --log data/fr_clinic/fr-clinic_robotlaser.clf.bz2 --trajectory out/consistency/clinic.txt
     .venv/bin/python -m slam laser --log data/fr101/freiburg-101-corrected.log.gz --odometry odom --trajectory out/consistency/fr101.txt
-    # 2. the table (+ PNGs of the contradicting end points)
+    # 2. the table (+ PNGs of the contradicting end points; --breakdown 250,20: where they are)
     .venv/bin/python benchmarks/map_consistency.py --trajectories out/consistency --plots out/consistency
 
 Rows per log: the SLAM trajectory; the same with its second half turned by 2 and by 5 degrees
@@ -34,7 +34,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from slam.consistency import ConsistencyConfig, inconsistency_report   # noqa: E402
+from slam.consistency import ConsistencyConfig, breakdown, inconsistency_report   # noqa: E402
 from slam.datasets import data_root                 # noqa: E402
 from slam.datasets.carmen import laser_mount, laser_poses, read_carmen, read_relations, robot_poses   # noqa: E402
 from slam.evaluate import relations_error            # noqa: E402
@@ -101,11 +101,27 @@ def plot(report, path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def print_breakdown(name: str, report, scan_times: np.ndarray, spec: str, regions: int = 15) -> None:
+    every, cell = spec.split(",")
+    by_scans, by_region = breakdown(report, scan_times, int(every), float(cell))
+    print(f"\n{name}: contradictions per {every} scans (of the contradicted end point)\n"
+          "| scans | tested | contradicting | rate | share |\n|---|---|---|---|---|")
+    for b in by_scans:
+        print(f"| {b['first']}-{b['last']} | {b['tested']} | {b['contradicting']} | {b['rate']:.3f} | {b['share']:.3f} |")
+    print(f"\n{name}: the {regions} regions of {cell} m with the most contradictions (lower-left corner)\n"
+          "| x, y m | tested | contradicting | rate | share |\n|---|---|---|---|---|")
+    for b in by_region[:regions]:
+        print(f"| {b['x']:.0f}, {b['y']:.0f} | {b['tested']} | {b['contradicting']} | {b['rate']:.3f} | {b['share']:.3f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--trajectories", type=Path, required=True, help="folder with <name>.txt TUM files")
     ap.add_argument("--plots", type=Path, default=None, help="write <name>_consistency.png here")
     ap.add_argument("--only", default=",".join(LOGS), help="comma-separated subset of " + ",".join(LOGS))
+    ap.add_argument("--breakdown", default=None, metavar="SCANS,METRES",
+                    help="also print where the SLAM row's contradictions are: per SCANS scans and per METRES m "
+                         "square region (slam.consistency.breakdown), e.g. 250,20")
     args = ap.parse_args()
     rows = []
     for name in args.only.split(","):
@@ -150,6 +166,8 @@ def main() -> None:
                          r.end_points, r.scans_used, err, dt))
             print(f"{name} {label}: {r.inconsistency:.4f} (before the own-time test {before.inconsistency:.4f}, "
                   f"former {former:.4f}; {dt:.1f} s)", file=sys.stderr)
+            if args.breakdown and label == "SLAM":
+                print_breakdown(name, r, np.array([s.time for s in scans]), args.breakdown)
             if args.plots is not None and label == "SLAM":
                 args.plots.mkdir(parents=True, exist_ok=True)
                 plot(r, args.plots / f"{name}_consistency.png", f"{name} (sensor-slam laser)")

@@ -247,3 +247,32 @@ def map_inconsistency(scans: list[LaserScan], poses, config: ConsistencyConfig |
     """Share of tested beam end points that fall in cells which scans far apart in time saw as
     free (see the module docstring); ~0 for a consistent map, larger with doubled walls."""
     return inconsistency_report(scans, poses, config, progress).inconsistency
+
+
+def breakdown(report: ConsistencyReport, scan_times, scans_per_bin: int = 250,
+              cell: float = 20.0) -> tuple[list[dict], list[dict]]:
+    """Where the contradictions are: (per bin of ``scans_per_bin`` consecutive scans, of the scan
+    each end point belongs to; per square region of ``cell`` m of the map, most contradictions
+    first), each a dict of tested / contradicting end points, rate = contradicting / tested and
+    share = contradicting / all contradicting. ``scan_times``: the time of every scan (the
+    report's ``times`` are those of the used scans)."""
+    t = as_finite("scan_times", scan_times, ndim=1, nonempty=True)
+    if scans_per_bin < 1:
+        raise ValueError(f"scans_per_bin: must be >= 1, got {scans_per_bin}")
+    positive_scalar("cell", cell)
+    scan = np.clip(np.searchsorted(t, report.times - 1e-9), 0, t.size - 1)
+    total = max(report.contradicting, 1)
+
+    def row(mask: np.ndarray, **key) -> dict:
+        nt, nc = int(report.tested_mask[mask].sum()), int(report.contradicts[mask].sum())
+        return {**key, "tested": nt, "contradicting": nc, "rate": nc / nt if nt else float("nan"),
+                "share": nc / total}
+
+    by_scans = [row((scan >= a) & (scan < a + scans_per_bin), first=a, last=min(a + scans_per_bin, t.size) - 1)
+                for a in range(0, t.size, scans_per_bin)]
+    ij = np.floor(report.points / cell).astype(np.int64)
+    keys, inv = np.unique(ij, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    by_region = [row(inv == k, x=float(keys[k, 0] * cell), y=float(keys[k, 1] * cell)) for k in range(len(keys))]
+    by_region.sort(key=lambda r: -r["contradicting"])
+    return by_scans, by_region

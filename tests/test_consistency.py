@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from slam.cli import main
-from slam.consistency import (ConsistencyConfig, beam_width, end_point_sigmas, inconsistency_report, map_inconsistency,
-                              select_scans)
+from slam.consistency import (ConsistencyConfig, beam_width, breakdown, end_point_sigmas, inconsistency_report,
+                              map_inconsistency, select_scans)
 from slam.datasets.carmen import read_carmen
 from slam.demos import simulated_scans
 from slam.se2 import compose, relative_pose
@@ -124,3 +124,27 @@ def test_see_through_surface_is_no_map_fault(sim):
     assert map_inconsistency(glass, _rotate_second_half(true, 2.0)) > 5 * seen_through
     r = inconsistency_report(glass, true)
     assert r.times.shape == (r.end_points,) and r.times.min() >= scans[0].time
+
+
+def test_breakdown_finds_the_scans_and_the_place_of_a_displaced_pass(sim):
+    """``breakdown``: bins and regions add up to the report's counts; with one eighth of the scans
+    displaced by 0.5 m their bin has the highest rate, several times the median bin's (the pass
+    they overlap shows too: contradictions are mutual), and the regions come most first."""
+    scans, true = sim
+    s = len(scans) // 8
+    poses = true.copy()
+    poses[4 * s:5 * s, :2] += np.array([0.4, 0.3])
+    r = inconsistency_report(scans, poses)
+    t = np.array([x.time for x in scans])
+    by_scans, by_region = breakdown(r, t, scans_per_bin=s, cell=2.0)
+    for rows in (by_scans, by_region):
+        assert sum(b["tested"] for b in rows) == r.tested and sum(b["contradicting"] for b in rows) == r.contradicting
+        assert abs(sum(b["share"] for b in rows) - 1.0) < 1e-9
+    assert by_scans[0]["first"] == 0 and by_scans[-1]["last"] == len(scans) - 1
+    rates = np.array([b["rate"] for b in by_scans[:8]])
+    assert rates.argmax() == 4 and rates[4] > 5 * np.median(rates)
+    assert all(a["contradicting"] >= b["contradicting"] for a, b in zip(by_region, by_region[1:]))
+    with pytest.raises(ValueError, match="scans_per_bin"):
+        breakdown(r, t, scans_per_bin=0)
+    with pytest.raises(ValueError, match="scan_times"):
+        breakdown(r, t * np.nan)
