@@ -35,7 +35,7 @@ from slam.frontend2d import (FrontEndChain, FrontEndConfig, LocalMap, OdometryNo
 from slam.loops2d import ClosureVerifier, LoopConfig, LoopSearch, relative_bound, select_candidates
 from slam.optimize import optimize
 from slam.posegraph import LoopClosure, edge_noise
-from slam.se2 import compose, relative_pose
+from slam.se2 import compose, expmap, logmap, relative_pose
 
 X = gtsam.symbol_shorthand.X
 
@@ -106,12 +106,15 @@ def _pose2(p: np.ndarray) -> gtsam.Pose2:
 
 def odometry_at_scans(scans: list[LaserScan], odom_times: np.ndarray | None = None,
                       odom_poses: np.ndarray | None = None, mode: str = "flaser",
-                      mount: np.ndarray | None = None) -> np.ndarray:
+                      mount: np.ndarray | None = None, stalls: bool = True) -> np.ndarray:
     """(N, 3) odometry pose of the laser at every scan: the laser line's own pose fields, or the
     ODOM lines (the robot's) linearly interpolated at the scan times, composed with the laser's
-    ``mount`` on the robot (``mode="odom"``, for corrected logs; ``slam.datasets.carmen.laser_mount``)."""
+    ``mount`` on the robot (``mode="odom"``, for corrected logs; ``slam.datasets.carmen.laser_mount``).
+    ``stalls``: the laser lines' or ODOM lines' samples that stalled and caught up
+    (``stale_odometry``) are re-timed (``retime_stale``)."""
     if mode == "flaser":
-        return np.array([s.pose for s in scans]).reshape(-1, 3)
+        poses = np.array([s.pose for s in scans]).reshape(-1, 3)
+        return retime_stale(np.array([s.time for s in scans]), poses) if stalls else poses
     if mode != "odom":
         raise ValueError(f"odometry: must be 'flaser' or 'odom', got {mode!r}")
     if odom_times is None or odom_poses is None or len(odom_times) < 2:
@@ -125,12 +128,76 @@ def odometry_at_scans(scans: list[LaserScan], odom_times: np.ndarray | None = No
     odom_times, odom_poses = odom_times[keep], odom_poses[keep]
     if len(odom_times) < 2:
         raise ValueError("odometry='odom' needs at least two time-ordered ODOM lines in the log")
+    if stalls:
+        odom_poses = retime_stale(odom_times, odom_poses)
     t = np.array([s.time for s in scans])
     _check_scan_times(t, odom_times, scans)
-    th = np.unwrap(odom_poses[:, 2])
-    out = np.stack([np.interp(t, odom_times, odom_poses[:, 0]), np.interp(t, odom_times, odom_poses[:, 1]),
-                    wrap_angle(np.interp(t, odom_times, th))], axis=1)
+    out = interpolate_poses(odom_times, odom_poses, t)
     return out if mount is None else laser_poses(out, mount)
+
+
+def interpolate_poses(times: np.ndarray, poses: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(M, 3) poses at the times ``t``: x, y and the unwrapped heading of the (N, 3) ``poses``
+    linearly interpolated in their increasing ``times`` (held at the ends)."""
+    th = np.unwrap(poses[:, 2])
+    return np.stack([np.interp(t, times, poses[:, 0]), np.interp(t, times, poses[:, 1]),
+                     wrap_angle(np.interp(t, times, th))], axis=1)
+
+
+def stale_odometry(times: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """(N,) bool: odometry samples whose value is older than their time stamp says.
+
+    A stall: the translation (or the heading) repeats exactly from one sample to the next while
+    time goes on. It is a fault, not a standstill, when the first step after it catches up: its
+    implied speed |step| / dt (translational, or angular after a heading stall) is above every
+    speed of the log's other steps, a motion the robot never shows (MIT CSAIL: 0.83 m in one
+    0.21 s step after three stalled ones, 4 m/s, where the robot otherwise drives at most 2.6
+    m/s). A robot starting from rest moves slowly in its first step: real standstills stay.
+    Stale are the stalled samples and the last one before them (it already lags: MIT CSAIL's
+    steps into a stall are 0.004-0.1 m where the robot drives 0.2 m); the samples before and the
+    catch-up bracket them, and their total is right (``retime_stale``). Steps with dt <= 0 have
+    no implied speed and are never a catch-up."""
+    t = np.asarray(times, dtype=float)
+    p = np.asarray(poses, dtype=float).reshape(-1, 3)
+    stale = np.zeros(len(p), dtype=bool)
+    if len(p) < 3:
+        return stale
+    rel = relative_pose(p[:-1], p[1:])
+    dt = np.diff(t)
+    timed = dt > 0
+    for amount, stalled in ((np.hypot(rel[:, 0], rel[:, 1]), np.all(p[1:, :2] == p[:-1, :2], axis=1)),
+                            (np.abs(rel[:, 2]), p[1:, 2] == p[:-1, 2])):
+        speed = amount / np.where(timed, dt, 1.0)            # step j: sample j -> j + 1
+        after = np.r_[False, stalled[:-1]] & ~stalled        # the first moving step after a stall
+        normal = timed & ~after
+        if not normal.any():
+            continue
+        for c in np.flatnonzero(after & timed & (speed > speed[normal].max())):
+            a = c - 1                                        # the stall: steps a .. c-1
+            while a > 0 and stalled[a - 1]:
+                a -= 1
+            stale[max(a, 1):c + 1] = True                    # samples a .. c hold one value
+    return stale
+
+
+def retime_stale(times: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """(N, 3) ``poses`` with the ``stale_odometry`` samples re-timed: each at its time stamp on the
+    constant-velocity motion between the fresh samples around it, L (+) Exp(tau Log(L^-1 (+) R)),
+    tau = (t - t_L) / (t_R - t_L) (by the index where the stamps do not increase): the total of the
+    stall and its catch-up spread over their scans. Unchanged where nothing is stale."""
+    p = np.asarray(poses, dtype=float).reshape(-1, 3)
+    stale = stale_odometry(times, p)
+    if not stale.any():
+        return p
+    t = np.asarray(times, dtype=float)
+    clock = t if np.all(np.diff(t) > 0) else np.arange(len(t), dtype=float)
+    idx = np.arange(len(p))
+    left = np.maximum.accumulate(np.where(stale, 0, idx))[stale]
+    right = np.minimum.accumulate(np.where(stale, len(p) - 1, idx)[::-1])[::-1][stale]
+    tau = (clock[stale] - clock[left]) / (clock[right] - clock[left])
+    out = p.copy()
+    out[stale] = compose(p[left], expmap(tau[:, None] * logmap(relative_pose(p[left], p[right]))))
+    return out
 
 
 def _check_scan_times(t: np.ndarray, odom_times: np.ndarray, scans: list[LaserScan]) -> None:

@@ -44,3 +44,15 @@ def logmap(d: np.ndarray) -> np.ndarray:
     small = np.abs(th) < 1e-9
     t = np.where(small, 1.0, ht / np.tan(np.where(small, 1.0, ht)))
     return np.stack([t * d[:, 0] + ht * d[:, 1], -ht * d[:, 0] + t * d[:, 1], th], axis=1)
+
+
+def expmap(v: np.ndarray) -> np.ndarray:
+    """Relative poses (N, 3) of tangents (v_x, v_y, omega): gtsam's Pose2.Expmap, vectorised (the
+    pose after one unit of time at constant body velocity; inverse of ``logmap``)."""
+    v = np.atleast_2d(v)
+    w = v[:, 2]
+    small = np.abs(w) < 1e-9
+    ws = np.where(small, 1.0, w)
+    s = np.where(small, 1.0 - w ** 2 / 6.0, np.sin(ws) / ws)          # sin w / w
+    c = np.where(small, 0.5 * w, (1.0 - np.cos(ws)) / ws)              # (1 - cos w) / w
+    return np.stack([s * v[:, 0] - c * v[:, 1], c * v[:, 0] + s * v[:, 1], wrap_angle(w)], axis=1)

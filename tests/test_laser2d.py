@@ -12,7 +12,7 @@ from slam.datasets.carmen import laser_poses, read_carmen, read_relations
 from slam.evaluate import relations_error
 from slam.laser2d import LaserConfig, LaserSLAM, odometry_at_scans, run_laser_slam
 from slam.posegraph import LoopClosure
-from slam.se2 import compose, relative_pose
+from slam.se2 import compose, logmap, relative_pose
 
 
 def test_intel_subset_accuracy(shared_data):
@@ -108,6 +108,75 @@ def test_odometry_from_odom_lines_refuses_stamps_that_carry_no_time():
     robot = odometry_at_scans(scans_at(t), ot, op, "odom")
     np.testing.assert_allclose(odometry_at_scans(scans_at(t), ot, op, "odom", np.array([0.22, 0.0, 0.0])),
                                laser_poses(robot, np.array([0.22, 0.0, 0.0])), atol=1e-12)
+
+
+def _drive(n: int = 60, dt: float = 0.2, v: float = 1.0, w: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+    """Times and poses of a robot on an arc at v m/s, w rad/s, one sample every dt s."""
+    t = 100.0 + dt * np.arange(n)
+    th = w * (t - t[0])
+    return t, np.stack([v / w * np.sin(th), v / w * (1.0 - np.cos(th)), th], axis=1)
+
+
+def test_stalled_odometry_that_catches_up_is_retimed():
+    """Samples 20-23 repeat sample 19 (the odometry stalled), sample 24 catches up: 5 x 0.2 m in one
+    0.2 s step, 5 m/s where the robot drives 1 m/s. Those samples are re-timed between 18 and 24
+    (constant speed: back on the true path); a real standstill (the robot stops, then starts
+    slowly) and a log without stalls stay as logged."""
+    from slam.laser2d import retime_stale, stale_odometry
+    from slam.se2 import expmap
+    t, truth = _drive()
+    logged = truth.copy()
+    logged[20:24] = truth[19]
+    stale = stale_odometry(t, logged)
+    np.testing.assert_array_equal(np.flatnonzero(stale), [19, 20, 21, 22, 23])
+    fixed = retime_stale(t, logged)
+    np.testing.assert_allclose(fixed, truth, atol=1e-9)    # constant velocity: back on the true arc
+    v = np.array([[0.3, -0.2, 1.1], [0.5, 0.1, 1e-12], [-0.4, 0.2, -2.9]])
+    np.testing.assert_allclose(expmap(v), [[p.x(), p.y(), p.theta()] for p in map(gtsam.Pose2.Expmap, v)], atol=1e-12)
+    np.testing.assert_allclose(logmap(expmap(v)), v, atol=1e-12)
+    np.testing.assert_array_equal(fixed[~stale], logged[~stale])
+    step = np.hypot(*relative_pose(fixed[:-1], fixed[1:])[:, :2].T)
+    np.testing.assert_allclose(step, 0.2, atol=1e-3)      # no 1 m jump, no zero steps
+    # the heading alone stalls (translation goes on): its catch-up is found the same way
+    head = truth.copy()
+    head[40:43, 2] = truth[39, 2]
+    np.testing.assert_array_equal(np.flatnonzero(stale_odometry(t, head)), [39, 40, 41, 42])
+    # a real standstill: the robot stops at sample 30, stands for 5 samples, starts at 0.1 m/s
+    still = np.concatenate([truth[:31], np.repeat(truth[30:31], 5, axis=0),
+                            compose(truth[30], np.c_[0.02 * np.arange(1, 25), np.zeros((24, 2))])])
+    ts = 100.0 + 0.2 * np.arange(len(still))
+    assert not stale_odometry(ts, still).any()
+    np.testing.assert_array_equal(retime_stale(ts, still), still)
+    assert not stale_odometry(t, truth).any()
+    # a step whose time stamps do not increase carries no speed: it is no catch-up
+    t_bad = t.copy()
+    t_bad[24] = t_bad[23]
+    assert not stale_odometry(t_bad, logged).any()
+    # the pipeline's odometry and the ODOM-line path re-time by default
+    from slam.datasets.carmen import LaserScan
+    scans = [LaserScan(stamp=f"{x:.6f}", time=x, ranges=np.ones(3), angles=np.zeros(3), max_range=80.0,
+                       pose=p, odom=p) for x, p in zip(t, logged)]
+    np.testing.assert_allclose(odometry_at_scans(scans), fixed)
+    np.testing.assert_array_equal(odometry_at_scans(scans, stalls=False), logged)
+    np.testing.assert_allclose(odometry_at_scans(scans, t, logged, "odom"), fixed, atol=1e-9)
+
+
+def test_mit_csail_stall_at_scans_321_to_325_is_retimed(shared_data):
+    """The real log (lines 324-329): the FLASER pose stands still at scans 321-324 and moves
+    0.855 m / 0.867 rad at scan 325 (one 0.21 s step); re-timed, scans 320-325 move 0.16 m each
+    (the 0.96 m of the interval over its six steps, at one velocity) and the log is as written after."""
+    log = read_carmen(shared_data("mit_csail", "mit-csail.clf.bz2"), max_scans=400)
+    raw = np.array([s.pose for s in log.scans])
+    assert log.scans[321].line == 325 and np.all(raw[321:325] == raw[320])
+    odo = odometry_at_scans(log.scans)
+    changed = np.flatnonzero(np.any(odo != raw, axis=1))
+    np.testing.assert_array_equal(changed, [320, 321, 322, 323, 324])
+    step = logmap(relative_pose(odo[319:325], odo[320:326]))
+    dt = np.diff([s.time for s in log.scans[319:326]])
+    np.testing.assert_allclose(step / dt[:, None], np.tile(step[0] / dt[0], (6, 1)), atol=1e-9)  # one velocity
+    np.testing.assert_allclose(np.hypot(step[:, 0], step[:, 1]), 0.165, atol=0.01)
+    np.testing.assert_allclose(step[:, 2], 0.175, atol=0.01)
+    np.testing.assert_array_equal(odo[326:], raw[326:])
 
 
 def test_cli_json_trajectory_and_map(shared_data, tmp_path, capsys):
