@@ -64,6 +64,9 @@ class LaserConfig:
     odometry: str = "flaser"          # "flaser": pose fields of the laser lines; "odom": ODOM lines
     honest_covariances: bool = False  # also record every match's sandwich covariance (LaserResult.chain,
                                       # for slam.relations_nees; ~0.3 ms a scan, the pipeline does not use it)
+    retime_stalls: bool = False       # odometry that stalled and caught up re-timed (``retime_stale``; off:
+                                      # MIT CSAIL's local jumps go, but its map then hinges on scan 1156's
+                                      # recovery trigger, BENCHMARKS.md "Odometry that stalls")
     progress: bool = True
 
 
@@ -106,12 +109,12 @@ def _pose2(p: np.ndarray) -> gtsam.Pose2:
 
 def odometry_at_scans(scans: list[LaserScan], odom_times: np.ndarray | None = None,
                       odom_poses: np.ndarray | None = None, mode: str = "flaser",
-                      mount: np.ndarray | None = None, stalls: bool = True) -> np.ndarray:
+                      mount: np.ndarray | None = None, stalls: bool = False) -> np.ndarray:
     """(N, 3) odometry pose of the laser at every scan: the laser line's own pose fields, or the
     ODOM lines (the robot's) linearly interpolated at the scan times, composed with the laser's
     ``mount`` on the robot (``mode="odom"``, for corrected logs; ``slam.datasets.carmen.laser_mount``).
     ``stalls``: the laser lines' or ODOM lines' samples that stalled and caught up
-    (``stale_odometry``) are re-timed (``retime_stale``)."""
+    (``stale_odometry``) are re-timed (``retime_stale``; ``LaserConfig.retime_stalls``)."""
     if mode == "flaser":
         poses = np.array([s.pose for s in scans]).reshape(-1, 3)
         return retime_stale(np.array([s.time for s in scans]), poses) if stalls else poses
@@ -464,7 +467,7 @@ class LaserSLAM:
     def _odometry(self, scans: list[LaserScan], odometry: np.ndarray | None) -> np.ndarray:
         if not scans:
             raise ValueError("scans: the log holds no laser scan")
-        odo = odometry_at_scans(scans) if odometry is None else np.asarray(odometry, dtype=float)
+        odo = odometry_at_scans(scans, stalls=self.cfg.retime_stalls) if odometry is None else np.asarray(odometry, dtype=float)
         if odo.shape != (len(scans), 3):
             raise ValueError(f"odometry: expected shape {(len(scans), 3)}, got {odo.shape}")
         return odo

@@ -152,13 +152,15 @@ def test_stalled_odometry_that_catches_up_is_retimed():
     t_bad = t.copy()
     t_bad[24] = t_bad[23]
     assert not stale_odometry(t_bad, logged).any()
-    # the pipeline's odometry and the ODOM-line path re-time by default
+    # the laser lines' and the ODOM lines' odometry re-time with ``stalls`` (the pipeline's default: off)
     from slam.datasets.carmen import LaserScan
     scans = [LaserScan(stamp=f"{x:.6f}", time=x, ranges=np.ones(3), angles=np.zeros(3), max_range=80.0,
                        pose=p, odom=p) for x, p in zip(t, logged)]
-    np.testing.assert_allclose(odometry_at_scans(scans), fixed)
-    np.testing.assert_array_equal(odometry_at_scans(scans, stalls=False), logged)
-    np.testing.assert_allclose(odometry_at_scans(scans, t, logged, "odom"), fixed, atol=1e-9)
+    np.testing.assert_allclose(odometry_at_scans(scans, stalls=True), fixed)
+    np.testing.assert_array_equal(odometry_at_scans(scans), logged)
+    np.testing.assert_allclose(odometry_at_scans(scans, t, logged, "odom", stalls=True), fixed, atol=1e-9)
+    assert not LaserConfig().retime_stalls
+    np.testing.assert_allclose(LaserSLAM(LaserConfig(retime_stalls=True))._odometry(scans, None), fixed)
 
 
 def test_mit_csail_stall_at_scans_321_to_325_is_retimed(shared_data):
@@ -168,7 +170,7 @@ def test_mit_csail_stall_at_scans_321_to_325_is_retimed(shared_data):
     log = read_carmen(shared_data("mit_csail", "mit-csail.clf.bz2"), max_scans=400)
     raw = np.array([s.pose for s in log.scans])
     assert log.scans[321].line == 325 and np.all(raw[321:325] == raw[320])
-    odo = odometry_at_scans(log.scans)
+    odo = odometry_at_scans(log.scans, stalls=True)
     changed = np.flatnonzero(np.any(odo != raw, axis=1))
     np.testing.assert_array_equal(changed, [320, 321, 322, 323, 324])
     step = logmap(relative_pose(odo[319:325], odo[320:326]))

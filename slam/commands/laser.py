@@ -52,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
     odo = None
     if args.odometry == "odom":
         odo = odometry_at_scans(log.scans, np.array([o.time for o in log.odometry]),
-                                np.array([o.pose for o in log.odometry]).reshape(-1, 3), "odom", mount)
+                                np.array([o.pose for o in log.odometry]).reshape(-1, 3), "odom", mount,
+                                stalls=cfg.retime_stalls)
     res = run_laser_slam(log.scans, cfg, odometry=odo, mount=mount)
     out = {"log": str(args.log), "scans": len(log.scans), "keyframes": len(res.keyframes),
            "loop_closures": res.accepted_closures, "loop_closure_candidates": len(res.loop_closures),
