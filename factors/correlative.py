@@ -30,7 +30,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from factors.scan import ScoreGrid, _pose_tuple, check_search_args
+from factors.scan import ScoreGrid, _pose_tuple, cells_inside, check_search_args, shifted_cells
+from factors.validate import as_finite
 
 
 class MultiResolutionGrid:
@@ -59,21 +60,16 @@ class MultiResolutionGrid:
         self.flat = [np.ascontiguousarray(t).ravel() for t in tables]
 
 
-def _lattice_cells(grid: ScoreGrid, pts: np.ndarray, cx: float, cy: float, ths: np.ndarray,
-                   lim: int) -> np.ndarray:
-    """Flat table index (T, n) of every point's cell at each theta, clipped as in
+def _lattice_cells(grid: ScoreGrid, pts: np.ndarray, cx: float, cy: float,
+                   ths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column (T, n) of every point's cell at each theta, as in
     :func:`factors.scan.lattice_scores` (same arithmetic, so the same cells)."""
     inv = 1.0 / grid.res
-    base = np.empty((ths.size, pts.shape[0]), dtype=np.intp)
     c = np.array([np.cos(th) for th in ths])[:, None]
     s = np.array([np.sin(th) for th in ths])[:, None]
     wx = c * pts[:, 0] - s * pts[:, 1] + cx
     wy = s * pts[:, 0] + c * pts[:, 1] + cy
-    j = np.clip(np.floor((wx - grid.origin[0]) * inv).astype(np.intp), lim, grid.w - 1 - lim)
-    i = np.clip(np.floor((wy - grid.origin[1]) * inv).astype(np.intp), lim, grid.h - 1 - lim)
-    np.multiply(i, grid.w, out=base)
-    base += j
-    return base
+    return np.floor((wy - grid.origin[1]) * inv).astype(np.intp), np.floor((wx - grid.origin[0]) * inv).astype(np.intp)
 
 
 class _Search:
@@ -81,19 +77,33 @@ class _Search:
 
     CHUNK = 1 << 21   # gathered cells per numpy call (bounds memory)
 
-    def __init__(self, mrgrid: MultiResolutionGrid, base: np.ndarray, lim: int) -> None:
-        self.flat, self.base, self.lim, self.w = mrgrid.flat, base, lim, mrgrid.grid.w
+    def __init__(self, mrgrid: MultiResolutionGrid, cells: tuple[np.ndarray, np.ndarray], lim: int, box=None) -> None:
+        self.flat, self.lim, self.w, self.grid = mrgrid.flat, lim, mrgrid.grid.w, mrgrid.grid
+        self.i, self.j = cells
+        self.inside = cells_inside(self.grid, self.i, self.j, lim)
+        self.box = box      # (t_lo, t_hi, y_lo, y_hi, x_lo, x_hi) lattice indices left out, or None
         self.nodes = 0
 
+    def cells(self, t: np.ndarray, oy: np.ndarray, ox: np.ndarray) -> np.ndarray:
+        """Flat index (nodes, n) of cell (i + oy, j + ox) of every point, clamped to the table
+        (:func:`factors.scan.shifted_cells`; a max-pooled table's border cell bounds every cell
+        beyond it, since the table's border is the floor score)."""
+        return shifted_cells(self.grid, self.i[t], self.j[t], oy, ox, self.inside)
+
     def bounds(self, lev: int, t: np.ndarray, oy: np.ndarray, ox: np.ndarray) -> np.ndarray:
-        """sum_k M_lev[c_k(theta_t) + (oy, ox)] for every node (eq. 15), vectorised."""
+        """sum_k M_lev[c_k(theta_t) + (oy, ox)] for every node (eq. 15), vectorised; -inf for a
+        node whose shifts all lie in the left-out box (a maximum over the rest is still bounded
+        by the node's bound, so partly left-out nodes keep theirs)."""
         out = np.empty(t.size)
-        step = max(1, self.CHUNK // self.base.shape[1])
-        off = oy * self.w + ox
+        step = max(1, self.CHUNK // self.i.shape[1])
         for a in range(0, t.size, step):
             b = a + step
-            out[a:b] = self.flat[lev][self.base[t[a:b]] + off[a:b, None]].sum(axis=1)
+            out[a:b] = self.flat[lev][self.cells(t[a:b], oy[a:b], ox[a:b])].sum(axis=1)
         self.nodes += t.size
+        if self.box is not None:
+            t0, t1, y0, y1, x0, x1 = self.box
+            w = (1 << lev) - 1
+            out[(t >= t0) & (t <= t1) & (oy >= y0) & (oy + w <= y1) & (ox >= x0) & (ox + w <= x1)] = -np.inf
         return out
 
     def children(self, lev: int, t, oy, ox):
@@ -116,8 +126,26 @@ class _Search:
         return float(v[k]), (int(tt[0]), int(yy[0]), int(xx[0]))
 
 
+def _left_out(exclude, cx: float, cy: float, ths: np.ndarray, res: float):
+    """Lattice index box (t_lo, t_hi, y_lo, y_hi, x_lo, x_hi) of the poses within ``exclude`` =
+    (pose, half_xy, half_th): |x - pose_x|, |y - pose_y| <= half_xy and |theta - pose_theta| <= half_th."""
+    if exclude is None:
+        return None
+    if len(exclude) != 3:
+        raise ValueError(f"exclude: expected (pose, half_xy, half_th), got {exclude!r}")
+    px, py, pth = _pose_tuple(as_finite("exclude pose", exclude[0], ndim=1))
+    hxy = float(as_finite("exclude half_xy", exclude[1], nonnegative=True, ndim=0))
+    hth = float(as_finite("exclude half_th", exclude[2], nonnegative=True, ndim=0))
+    inside = np.flatnonzero(np.abs(np.angle(np.exp(1j * (ths - pth)))) <= hth)
+    if not inside.size:
+        return None
+    return (int(inside[0]), int(inside[-1]),
+            int(np.ceil((py - hxy - cy) / res - 1e-9)), int(np.floor((py + hxy - cy) / res + 1e-9)),
+            int(np.ceil((px - hxy - cx) / res - 1e-9)), int(np.floor((px + hxy - cx) / res + 1e-9)))
+
+
 def search_with_stats(mrgrid: MultiResolutionGrid, points, center, *, window_xy: float, window_th: float,
-                      step_th: float, min_score: float = -np.inf) -> tuple[np.ndarray, float, dict]:
+                      step_th: float, min_score: float = -np.inf, exclude=None) -> tuple[np.ndarray, float, dict]:
     """:func:`branch_and_bound_search` plus counters: ``nodes`` (bounds evaluated, leaves
     included) and ``lattice`` (poses of the exhaustive lattice)."""
     if not isinstance(mrgrid, MultiResolutionGrid):
@@ -134,8 +162,8 @@ def search_with_stats(mrgrid: MultiResolutionGrid, points, center, *, window_xy:
     if 2 * lim > min(g.h, g.w) - 1:
         raise ValueError(f"window_xy: {window_xy} m = {lim} cells does not fit the score grid "
                          f"({g.h} x {g.w} cells); build the ScoreGrid with pad >= {lim}")
-    base = _lattice_cells(g, pts, cx, cy, ths, lim)
-    search = _Search(mrgrid, base, lim)
+    cells = _lattice_cells(g, pts, cx, cy, ths)
+    search = _Search(mrgrid, cells, lim, _left_out(exclude, cx, cy, ths, g.res))
     top = mrgrid.levels - 1
     while top > 0 and (1 << (top - 1)) > 2 * lim:   # a level wider than the window only loosens bounds
         top -= 1
@@ -174,15 +202,18 @@ def search_with_stats(mrgrid: MultiResolutionGrid, points, center, *, window_xy:
 
 
 def branch_and_bound_search(mrgrid: MultiResolutionGrid, points, center, *, window_xy: float,
-                            window_th: float, step_th: float,
-                            min_score: float = -np.inf) -> tuple[np.ndarray, float]:
+                            window_th: float, step_th: float, min_score: float = -np.inf,
+                            exclude=None) -> tuple[np.ndarray, float]:
     """Best pose (3,) and its score sum_k log p(d_k) on the lattice of
     :func:`factors.scan.correlative_search` (one-cell x/y steps within +-``window_xy`` m,
     ``step_th`` rotations within +-``window_th`` rad about ``center``), found by branch and bound.
 
     The score is the exhaustive search's maximum (same lattice, same cells). If no pose scores
     above ``min_score`` the result is (``center``, -inf); a higher ``min_score`` prunes more.
+    ``exclude`` = (pose, half_xy, half_th): the lattice poses within that box about ``pose`` are
+    left out, so the result is the best pose outside a neighbourhood of ``pose`` (the runner-up
+    place of a match); (``center``, -inf) if the box covers the whole window.
     """
     pose, score, _ = search_with_stats(mrgrid, points, center, window_xy=window_xy, window_th=window_th,
-                                       step_th=step_th, min_score=min_score)
+                                       step_th=step_th, min_score=min_score, exclude=exclude)
     return pose, score

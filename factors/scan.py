@@ -428,12 +428,24 @@ def lattice_scores(grid: ScoreGrid, points: np.ndarray, center, *, window_xy: fl
         wy = s * pts[:, 0] + c * pts[:, 1] + cy
         j = np.floor((wx - grid.origin[0]) * inv).astype(np.intp)
         i = np.floor((wy - grid.origin[1]) * inv).astype(np.intp)
-        # keep shifted lookups inside the table (the padding holds the floor score)
-        j = np.clip(j, lim, grid.w - 1 - lim)
-        i = np.clip(i, lim, grid.h - 1 - lim)
-        base = i * grid.w + j                                   # (n,)
-        out[ti] = grid.flat[base[None, :] + off_flat[:, None]].sum(axis=1)
+        out[ti] = grid.flat[shifted_cells(grid, i, j, oy.ravel(), ox.ravel(), cells_inside(grid, i, j, lim))].sum(axis=1)
     return ths, ox.ravel() * grid.res, oy.ravel() * grid.res, out
+
+
+def cells_inside(grid: ScoreGrid, i: np.ndarray, j: np.ndarray, lim: int) -> bool:
+    """Every cell (i, j) shifted by up to ``lim`` cells stays inside the table."""
+    return bool(i.min() >= lim and j.min() >= lim and i.max() <= grid.h - 1 - lim and j.max() <= grid.w - 1 - lim)
+
+
+def shifted_cells(grid: ScoreGrid, i: np.ndarray, j: np.ndarray, oy: np.ndarray, ox: np.ndarray,
+                  inside: bool) -> np.ndarray:
+    """Flat table index (M, n) of cell (i + oy[m], j + ox[m]) of every point n (i, j: (n,) or
+    (M, n)), clamped to the table: its border rows and columns hold the floor score, which is the
+    score of every cell beyond it, so the lookup is exact for points anywhere. ``inside``
+    (``cells_inside``, the usual case): no clamp needed, one add per entry."""
+    if inside:
+        return (i * grid.w + j) + (oy * grid.w + ox)[:, None]
+    return np.clip(i + oy[:, None], 0, grid.h - 1) * grid.w + np.clip(j + ox[:, None], 0, grid.w - 1)
 
 
 def correlative_search(grid: ScoreGrid, points: np.ndarray, center, *, window_xy: float, window_th: float,

@@ -352,7 +352,8 @@ class LaserSLAM:
         if not self.cfg.loop_closing or k < c.min_gap or k % c.every:
             return []
         self._bound = self.uncertainty(k)
-        cands = select_candidates(np.array(self.kf_pose), self._bound, k, c)
+        cands = select_candidates(np.array(self.kf_pose), self._bound, k, c,
+                                  lambda p, q: self.loop_search.covers(p, q, self.kf_pose, self.kf_points, k))
         pts = self.kf_match_points[k]
         return self.loop_search.search(k, pts, cands, self.kf_pose, self.kf_points,
                                        self.local_map.info_scale(pts.shape[0]))

@@ -9,9 +9,12 @@
    tree from k and pointer jumping give all of them at once (numpy, no loop over keyframes).
    One path instead of all of them: an upper bound on the marginal (information only adds).
 2. ``select_candidates``: the older keyframes whose position can be within ``overlap_radius``
-   of k at ``k_sigma`` standard deviations of that bound, nearest first; the search window of
-   each is ``k_sigma`` standard deviations (position: largest eigenvalue; heading), at least
-   the 1.2 m / 0.35 rad of the exhaustive search, at most 6 m / 0.6 rad.
+   of k at ``k_sigma`` standard deviations of that bound: the nearest submaps; with ``max_tries``
+   above ``candidates`` (off by default) then the other places of that region (most probable
+   first, each outside what the picks' submaps saw): after a long loop the true partner is tried
+   even when a parallel corridor is nearer in the estimate. The search window of each is ``k_sigma`` standard deviations
+   (position: largest eigenvalue; heading), at least the 1.2 m / 0.35 rad of the exhaustive
+   search, at most 20 m / 1 rad.
 3. ``LoopSearch.search``: correlative search of k's scan in the submap of the candidate over
    that window (exhaustive ``factors.scan.correlative_search`` up to the lattice of a 1.2 m /
    0.35 rad window, beyond it the multi-resolution branch and bound of
@@ -22,7 +25,14 @@
    opposite direction, or a hall entered from another side, sees much the submap never saw;
    those beams are evidence neither for nor against the match (scored over all beams, such
    revisits fell below 0.75 and the loops after them stayed open: MIT CSAIL's doubled hall).
-4. ``ClosureVerifier``: innovation gate against the bound (chi-square, ``k_sigma`` probability),
+   Place uniqueness (``unique``, off by default): the best match of the window outside the
+   match's own k-sigma region (branch and bound with that box left out, refined) must be clearly
+   less probable, by posterior =
+   tempered log-likelihood + log density of the bound's Gaussian (``log_posterior``):
+   2 (log post_best - log post_runner-up) > chi-square(3) at ``k_sigma`` (14.2), the gate's.
+4. ``ClosureVerifier``: (``unique``) matches of one try in several submaps at places the cycle
+   test says are different (``unique_place``): the most probable only if clearly more probable
+   than every other (the same test), else none; then an innovation gate against the bound (chi-square, ``k_sigma`` probability),
    then closures that would move the map by more than their own uncertainty wait until a second
    closure confirms them: pairwise cycle consistency
    (z_a^-1 (+) T_ia^-1 T_ib (+) z_b against T_ka^-1 T_kb). One closure alone, e.g. in a
@@ -50,6 +60,8 @@ from slam.se2 import compose, logmap, relative_pose
 from slam.frontend2d import FrontEndConfig, sandwich_covariance, surface_runs, transform
 
 _J = np.array([[0.0, -1.0], [1.0, 0.0]])
+CACHED_SUBMAPS = 401              # submaps kept for later tries (fields, score grids, branch-and-bound
+CACHE_BYTES = 8 << 30             # tables), the oldest dropped first, and at most this memory
 
 
 
@@ -59,6 +71,12 @@ class LoopConfig:
     every: int = 2                    # try closing every k-th keyframe
     candidates: int = 2               # the nearest candidate submaps per try ...
     most_uncertain: bool = False      # ... plus the one of the most uncertain relative pose
+    max_tries: int = 2                # ... then the other places of the k-sigma region, most probable
+                                      # first, up to this many submaps per try (<= candidates: the nearest only; 6 with
+                                      # ``unique``: fr-clinic 148 closures, map_inconsistency 0.278, BENCHMARKS.md)
+    unique: bool = False              # accept a match only if no other place of the region (runner-up
+                                      # of its window, other submaps of the try) is nearly as probable
+                                      # (on: MIT CSAIL map_inconsistency 0.073 -> 0.213, BENCHMARKS.md)
     submap: int = 4                   # submap = candidate keyframe +- this many keyframes
     k_sigma: float = 3.0              # candidate region and search window, in standard deviations
     overlap_radius: float = 4.0       # scans of keyframes this close overlap enough to match (m)
@@ -165,12 +183,20 @@ class Candidate:
     j: int               # submap centre keyframe
     window_xy: float
     window_th: float
+    prior: np.ndarray | None = None   # (3, 3) bound of k relative to j, k's body frame (None: flat)
 
 
-def select_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopConfig) -> list[Candidate]:
+def select_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopConfig,
+                      covers=None) -> list[Candidate]:
     """Older keyframes inside the k-sigma region (see the module docstring): the ``cfg.candidates``
     nearest submap centres in the estimate (plus, if ``cfg.most_uncertain``, the one of the most
-    uncertain relative pose); window = k sigma, clipped to [min_window, max_window]."""
+    uncertain relative pose), then the other places of the region, up to ``cfg.max_tries``
+    submaps: in the order of their prior Mahalanobis distance (gap beyond ``overlap_radius`` /
+    sigma along the line of sight), each wider than the smallest window (k sigma >
+    ``min_window_xy``: where the estimate is trusted the nearest are the places), farther than
+    ``overlap_radius`` from every pick and not ``covers(pick, centre)`` (the pick's submap saw
+    the centre's position: a wide-window search there already holds that place). Window = k
+    sigma, clipped to [min_window, max_window]; prior = the bound at the centre (k's body frame)."""
     last = k - cfg.min_gap
     if last < 0:
         return []
@@ -183,7 +209,7 @@ def select_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: Loop
     inside = (eff <= cfg.k_sigma * np.sqrt(np.maximum(var_u, 1e-12))) & bound.reached[j]
     if not inside.any():
         return []
-    j, dist = j[inside], dist[inside]
+    j, dist, m2 = j[inside], dist[inside], eff[inside] ** 2 / np.maximum(var_u[inside], 1e-12)
     lam = np.linalg.eigvalsh(bound.pos[j])[:, -1]
     centres = np.minimum(np.round(j / cfg.submap).astype(int) * cfg.submap, last)
     picks: list[int] = []
@@ -195,12 +221,22 @@ def select_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: Loop
     far = int(centres[int(np.argmax(lam))])                 # + the most uncertain: the big loop
     if cfg.most_uncertain and far not in picks:
         picks.append(far)
+    wide = cfg.k_sigma * np.sqrt(np.maximum(lam, 0.0)) > cfg.min_window_xy
+    for idx in np.argsort(m2, kind="stable") if cfg.max_tries > cfg.candidates else []:   # the other places
+        if len(picks) >= cfg.max_tries:
+            break
+        jc = int(centres[idx])
+        if not wide[idx] or jc in picks or np.hypot(*(poses[picks, :2] - poses[jc, :2]).T).min() <= cfg.overlap_radius:
+            continue
+        if covers is None or not any(covers(p, jc) for p in picks):
+            picks.append(jc)
     out = []
     for jc in picks:
         sxy = math.sqrt(max(float(np.linalg.eigvalsh(bound.pos[jc])[-1]), 0.0))
         sth = math.sqrt(max(float(bound.heading[jc]), 0.0))
         out.append(Candidate(jc, float(np.clip(cfg.k_sigma * sxy, cfg.min_window_xy, cfg.max_window_xy)),
-                             float(np.clip(cfg.k_sigma * sth, cfg.min_window_th, cfg.max_window_th))))
+                             float(np.clip(cfg.k_sigma * sth, cfg.min_window_th, cfg.max_window_th)),
+                             _with_floor(bound.body(jc, float(poses[k, 2])), cfg.floor)))
     return out
 
 
@@ -248,30 +284,52 @@ class LoopSearch:
         self.cfg, self.fe = cfg, fe
         self.fine = EndPointResidual.make(fe.sigma, fe.z_hit, fe.max_dist, 1e3, fe.alpha)
         self.coarse = EndPointResidual.make(cfg.coarse_sigma, fe.z_hit, fe.max_dist, 1e3, 1.0)
-        self._submaps: dict[int, tuple[DistanceField, ScoreGrid]] = {}
-        self._multires: dict[int, object] = {}
+        self._submaps: dict[int, tuple[DistanceField, ScoreGrid, SubmapView]] = {}
+        self._bytes: dict[int, int] = {}              # memory of each cached submap (+ its tables)
+        self._multires: dict[int, MultiResolutionGrid] = {}
+        self._views: dict[int, SubmapView] = {}     # what submap j saw, for ``covers``
         # exhaustive search while the lattice is at most that of a 1.2 m / 0.35 rad window
         self._exhaustive_budget = (2 * 1.2 / cfg.coarse_res + 1) ** 2 * (2 * 0.35 / cfg.step_th + 1)
-        self.stats = {"loop_s": 0.0, "loop_tries": 0, "loop_ambiguous": 0, "loop_weak": 0}
-        self.trace: list | None = None   # (k, j, inlier fraction, quality, seen share) per try, if a list
+        self.stats = {"loop_s": 0.0, "loop_tries": 0, "loop_ambiguous": 0, "loop_weak": 0, "loop_not_unique": 0}
+        self.gate = k_sigma_gate(cfg.k_sigma)
+        self.trace: list | None = None   # (k, j, inlier fraction, quality, seen share, runner-up margin
+                                         # 2 (log posterior best - runner-up), nan: none) per try, if a list
+
+    def _members(self, j: int, kf_pose: list[np.ndarray], newest: int) -> tuple[int, int, np.ndarray]:
+        """Keyframes lo..hi-1 of submap j and their poses in j's frame."""
+        c = self.cfg
+        lo, hi = max(0, j - c.submap), max(j + 1, min(newest - c.min_gap // 2, j + c.submap + 1))
+        return lo, hi, relative_pose(np.broadcast_to(kf_pose[j], (hi - lo, 3)), np.array(kf_pose[lo:hi]))
+
+    def view(self, j: int, kf_pose: list[np.ndarray], kf_points: list[np.ndarray], newest: int) -> SubmapView:
+        """What the keyframes of submap j saw (cached, as the submaps)."""
+        if j not in self._views:
+            if len(self._views) > 400:
+                self._views.pop(next(iter(self._views)))
+            lo, hi, rel = self._members(j, kf_pose, newest)
+            self._views[j] = SubmapView.of(rel, kf_points[lo:hi])
+        return self._views[j]
+
+    def covers(self, p: int, q: int, kf_pose: list[np.ndarray], kf_points: list[np.ndarray], newest: int) -> bool:
+        """Keyframe q's position (estimate) lies where the keyframes of submap p looked."""
+        pt = relative_pose(kf_pose[p], kf_pose[q])[0][:2]
+        return bool(self.view(p, kf_pose, kf_points, newest).seen(pt[None], 0.0)[0])
 
     def submap(self, j: int, kf_pose: list[np.ndarray], kf_points: list[np.ndarray], newest: int):
         """Likelihood field (fine) and score grid (coarse) of keyframes j +- submap, in j's frame."""
         if j in self._submaps:
             return self._submaps[j]
         c, fe = self.cfg, self.fe
-        lo, hi = max(0, j - c.submap), max(j + 1, min(newest - c.min_gap // 2, j + c.submap + 1))
-        rel = relative_pose(np.broadcast_to(kf_pose[j], (hi - lo, 3)), np.array(kf_pose[lo:hi]))
+        lo, hi, rel = self._members(j, kf_pose, newest)
         pts = np.concatenate([transform(rel[i - lo], kf_points[i]) for i in range(lo, hi)])
         fine = DistanceField.from_points(pts, fe.resolution, margin=fe.max_dist, max_dist=fe.max_dist)
         pad = int(np.ceil(c.max_window_xy / c.coarse_res)) + 2
         coarse_field = DistanceField.from_points(pts, c.coarse_res, margin=fe.max_dist, max_dist=fe.max_dist)
         grid = ScoreGrid(coarse_field, self.coarse.model, pad=pad)
-        view = SubmapView.of(rel, kf_points[lo:hi])
-        if len(self._submaps) > 400:
-            _, old_grid, _ = self._submaps.pop(next(iter(self._submaps)))
-            self._multires.pop(id(old_grid), None)
+        view = self.view(j, kf_pose, kf_points, newest)
         self._submaps[j] = (fine, grid, view)
+        self._bytes[j] = sum(a.nbytes for a in (*vars(fine).values(), grid.table) if isinstance(a, np.ndarray))
+        self._evict()
         return fine, grid, view
 
     def _coarse(self, cand: Candidate, grid: ScoreGrid, pts: np.ndarray, guess: np.ndarray) -> np.ndarray:
@@ -283,12 +341,45 @@ class LoopSearch:
             return correlative_search(grid, pts, guess, window_xy=cand.window_xy, window_th=cand.window_th,
                                       step_th=c.step_th, top=3)[0]
         self.stats["loop_bnb"] = self.stats.get("loop_bnb", 0) + 1
-        mr = self._multires.get(id(grid))
-        if mr is None:
-            levels = max(1, int(np.ceil(np.log2(2 * c.max_window_xy / c.coarse_res + 1))))
-            mr = self._multires[id(grid)] = MultiResolutionGrid(grid, levels)
-        pose, _ = branch_and_bound_search(mr, pts, guess, window_xy=cand.window_xy, window_th=cand.window_th, step_th=c.step_th)
+        pose, _ = branch_and_bound_search(self._multires_of(cand.j, grid), pts, guess, window_xy=cand.window_xy,
+                                          window_th=cand.window_th, step_th=c.step_th)
         return pose[None]
+
+    def _multires_of(self, j: int, grid: ScoreGrid) -> MultiResolutionGrid:
+        """Max-pooled tables of submap j's score grid (cached with the submap)."""
+        if j not in self._multires:
+            levels = max(1, int(np.ceil(np.log2(2 * self.cfg.max_window_xy / self.cfg.coarse_res + 1))))
+            self._multires[j] = MultiResolutionGrid(grid, levels)
+            self._bytes[j] += sum(t.nbytes for t in self._multires[j].flat[1:])
+            self._evict()
+        return self._multires[j]
+
+    def _evict(self) -> None:
+        """Drop the oldest submaps (and their tables) beyond ``CACHED_SUBMAPS`` or ``CACHE_BYTES``."""
+        while len(self._submaps) > 1 and (len(self._submaps) > CACHED_SUBMAPS or sum(self._bytes.values()) > CACHE_BYTES):
+            old = next(iter(self._submaps))
+            self._submaps.pop(old)
+            self._multires.pop(old, None)
+            self._bytes.pop(old)
+
+    def runner_up(self, cand: Candidate, grid: ScoreGrid, pts: np.ndarray, guess: np.ndarray,
+                  core: ScanToMap, best, cov: np.ndarray) -> object | None:
+        """The best match of the window outside the best's own k-sigma region (``cov``, its body-
+        frame covariance; a box of k sigma of its largest position and its heading std, at least
+        the ``cov_window`` of the ridge test): branch and bound with that box left out, refined by
+        LM; None if the box covers the window or LM ends inside the best's k-sigma ellipsoid
+        (chi-square gate: the same mode, not another place)."""
+        c = self.cfg
+        half_xy = max(c.k_sigma * math.sqrt(float(np.linalg.eigvalsh(cov[:2, :2])[-1])), c.cov_window_xy)
+        half_th = max(c.k_sigma * math.sqrt(float(cov[2, 2])), c.cov_window_th)
+        pose, score = branch_and_bound_search(self._multires_of(cand.j, grid), pts, guess, window_xy=cand.window_xy,
+                                              window_th=cand.window_th, step_th=c.step_th,
+                                              exclude=(best.pose, half_xy, half_th))
+        if score == -np.inf:
+            return None
+        second = refine(core, pose, iterations=20)
+        d = logmap(relative_pose(best.pose, second.pose))[0]
+        return None if float(d @ np.linalg.solve(cov, d)) <= self.gate else second
 
     def closure_covariance(self, core: ScanToMap, best, info_scale: float, lat: np.ndarray) -> np.ndarray:
         """(3, 3) body-frame covariance of a loop match (floors are added where it is used):
@@ -313,8 +404,9 @@ class LoopSearch:
             core = ScanToMap(fine, pts, self.fine)
             best = min((refine(core, p, iterations=20) for p in poses), key=lambda m: m.nll)
             quality, seen_share = overlap_quality(core, view, best.pose, self.fe.max_dist)
+            trace = [k, cand.j, best.inlier_fraction, quality, seen_share, math.nan]
             if self.trace is not None:
-                self.trace.append((k, cand.j, best.inlier_fraction, quality, seen_share))
+                self.trace.append(trace)
             if (quality if c.overlap_quality else best.inlier_fraction) < c.min_inliers:
                 self.stats["loop_weak"] += 1
                 continue
@@ -325,10 +417,18 @@ class LoopSearch:
                 self.stats["loop_ambiguous"] += 1
                 continue
             cov = self.closure_covariance(core, best, info_scale, lat)
+            log_post = log_posterior(best, guess, cand.prior, info_scale)
+            if c.unique:                  # another place of the window nearly as probable?
+                second = self.runner_up(cand, grid, coarse_pts, guess, core, best, _with_floor(cov, c.floor))
+                if second is not None:
+                    trace[5] = 2.0 * (log_post - log_posterior(second, guess, cand.prior, info_scale))
+                    if trace[5] <= self.gate:
+                        self.stats["loop_not_unique"] += 1
+                        continue
             # a false match lands anywhere in the window: uniform density there, in whitened units
             volume = (2 * cand.window_xy) ** 2 * 2 * cand.window_th
             lc = LoopClosure(cand.j, k, best.pose, cov, quality=quality,
-                             outlier_density=_whitened_density(cov, c.floor, volume))
+                             outlier_density=_whitened_density(cov, c.floor, volume), log_posterior=log_post)
             if c.smoother_lattice_cov == "all" or (c.smoother_lattice_cov == "opposite" and abs(best.pose[2]) > math.pi / 2):
                 lc.smoother_covariance = cov + 0.5 * (lat + lat.T)     # what the smoother believes
                 lc.smoother_outlier_density = _whitened_density(lc.smoother_covariance, c.floor, volume)
@@ -349,6 +449,23 @@ def overlap_quality(core: ScanToMap, view: SubmapView, pose: np.ndarray, margin:
     d, _ = core.field.interpolate(w, check=False)
     gamma = core.residual.model.logpdf_and_grad(d)[2]
     return float(gamma[seen].mean()), float(seen.mean())
+
+
+def log_posterior(match, guess: np.ndarray, prior: np.ndarray | None, info_scale: float) -> float:
+    """Log posterior (up to a constant) of a loop match: its log-likelihood tempered as its
+    covariance is (-nll / info_scale, nll already tempered by alpha) + the log density of the
+    prior N(guess, prior) at the match, r = log(z^-1 guess): -0.5 r^T P^-1 r - 0.5 log det(2 pi P)."""
+    out = -match.nll / info_scale
+    if prior is not None:
+        P = 0.5 * (prior + prior.T) + 1e-12 * np.eye(3)
+        r = logmap(relative_pose(match.pose, guess))[0]
+        out -= 0.5 * float(r @ np.linalg.solve(P, r)) + 0.5 * float(np.linalg.slogdet(2.0 * math.pi * P)[1])
+    return out
+
+
+def k_sigma_gate(k_sigma: float, dof: int = 3) -> float:
+    """chi-square(dof) quantile at the probability of +-k_sigma of a Gaussian (3: 14.16 for dof 3)."""
+    return float(chi2.ppf(math.erf(k_sigma / math.sqrt(2.0)), dof))
 
 
 def _whitened_density(cov: np.ndarray, floor, volume: float) -> float:
@@ -373,10 +490,10 @@ class ClosureVerifier:
 
     def __init__(self, cfg: LoopConfig) -> None:
         self.cfg = cfg
-        self.gate = float(chi2.ppf(math.erf(cfg.k_sigma / math.sqrt(2.0)), 3))
+        self.gate = k_sigma_gate(cfg.k_sigma)
         self.pending: list[LoopClosure] = []
         self.moves_map = False      # a confirmed closure disagrees with the estimate: smooth now
-        self.stats = {"gated_out": 0, "pending_dropped": 0, "confirmed_pairs": 0}
+        self.stats = {"gated_out": 0, "pending_dropped": 0, "confirmed_pairs": 0, "ambiguous_places": 0}
 
     def verify(self, found: list[LoopClosure], kf_pose: list[np.ndarray], bound: RelativeBound,
                segment_bound) -> list[LoopClosure]:
@@ -385,6 +502,8 @@ class ClosureVerifier:
         c = self.cfg
         accepted: list[LoopClosure] = []
         fresh = []
+        if c.unique:
+            found = self.unique_place(found, kf_pose, segment_bound)
         for lc in found:
             est = relative_pose(kf_pose[lc.i], kf_pose[lc.j])[0]
             r = logmap(relative_pose(lc.relative, est))[0]
@@ -421,6 +540,19 @@ class ClosureVerifier:
                 seen.add(id(lc))
                 out.append(lc)
         return out
+
+    def unique_place(self, found: list[LoopClosure], kf_pose, segment_bound) -> list[LoopClosure]:
+        """Matches of one keyframe (one try) at mutually inconsistent places (the pairwise cycle
+        test fails): the most probable one (``log_posterior``) and those consistent with it if every
+        other place is clearly less probable (2 delta log posterior > gate), else none."""
+        if len(found) < 2:
+            return found
+        best = max(found, key=lambda lc: lc.log_posterior)
+        rivals = [lc for lc in found if lc is not best and not self._consistent(best, lc, kf_pose, segment_bound)]
+        if any(2.0 * (best.log_posterior - lc.log_posterior) <= self.gate for lc in rivals):
+            self.stats["ambiguous_places"] += 1
+            return []
+        return [lc for lc in found if not any(lc is r for r in rivals)]
 
     def _consistent(self, a: LoopClosure, b: LoopClosure, kf_pose, segment_bound) -> bool:
         """Cycle i_a -> k_a -> k_b -> i_b -> i_a: z_a^-1 (+) T_ia^-1 T_ib (+) z_b vs T_ka^-1 T_kb."""

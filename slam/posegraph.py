@@ -24,6 +24,7 @@ class LoopClosure:
     smoother_covariance: np.ndarray | None = None   # the smoother's, if not ``covariance`` (which
                                                     # the verification uses)
     smoother_outlier_density: float = math.nan      # ... and its outlier density
+    log_posterior: float = math.nan  # match log-likelihood (tempered) + log prior density: places compared
 
     @property
     def noise_covariance(self) -> np.ndarray:

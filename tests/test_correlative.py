@@ -137,3 +137,34 @@ def test_bad_input():
         branch_and_bound_search(mr, pts, (0, 0, 0), min_score=np.nan, **win)
     with pytest.raises(ValueError, match="window_xy: .* does not fit"):
         branch_and_bound_search(mr, pts, (0, 0, 0), window_xy=100.0, window_th=0.1, step_th=0.02)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_excluded_neighbourhood_gives_the_runner_up_of_the_lattice(seed):
+    """``exclude`` = (best pose, half_xy, half_th): the result is the exhaustive lattice's best
+    pose outside that box (the runner-up place), with its exact score; a box covering the whole
+    window gives (center, -inf)."""
+    rng = np.random.default_rng(10 + seed)
+    walls = _random_walls(rng)
+    grid = _grid(walls, 0.1, 1.5)
+    scan = walls[rng.choice(len(walls), 80)] + rng.normal(0, 0.03, (80, 2))
+    true = np.array([0.2, -0.1, 0.1])
+    pts = _to_robot(scan - true[:2], true[2])
+    center = true + np.array([0.1, 0.1, -0.04])
+    win = dict(window_xy=1.5, window_th=0.25, step_th=0.01)
+    mr = MultiResolutionGrid(grid, 6)
+    best, _ = branch_and_bound_search(mr, pts, center, **win)
+    box = (best, 0.35, 0.06)
+    pose, score = branch_and_bound_search(mr, pts, center, exclude=box, **win)
+    ths, dx, dy, sc = lattice_scores(grid, pts, center, **win)
+    x, y = center[0] + dx, center[1] + dy
+    inside = ((np.abs(ths - best[2]) <= 0.06 + 1e-9)[:, None]
+              & ((np.abs(x - best[0]) <= 0.35 + 1e-9) & (np.abs(y - best[1]) <= 0.35 + 1e-9))[None, :])
+    want = sc[~inside].max()
+    assert abs(score - want) <= 1e-9 * max(1.0, abs(want))
+    assert abs(pose[0] - best[0]) > 0.35 - 1e-6 or abs(pose[1] - best[1]) > 0.35 - 1e-6 or abs(pose[2] - best[2]) > 0.06 - 1e-6
+    assert score < sc.max()
+    whole = branch_and_bound_search(mr, pts, center, exclude=(center, 2.0, 1.0), **win)
+    assert whole[1] == -np.inf and np.allclose(whole[0], center)
+    with pytest.raises(ValueError, match="exclude"):
+        branch_and_bound_search(mr, pts, center, exclude=(center, -1.0, 0.1), **win)

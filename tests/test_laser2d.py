@@ -591,3 +591,111 @@ def test_relative_covariance_is_the_between_factor_covariance():
     v.insert(0, a)
     v.insert(1, a.compose(z))
     np.testing.assert_allclose(relative_covariance(checked_marginals(g, v), v, 0, 1), sigma, rtol=1e-6, atol=1e-12)
+
+
+def _niche_corridor(y0: float, niches, half_length: float = 15.0) -> np.ndarray:
+    """A closed corridor along x at y0 (walls at y0 +- 1, ends at +-half_length) with 1 m wide,
+    1 m deep niches in its upper wall at the given x; wall points every 2.5 cm."""
+    def seg(a, b):
+        n = int(np.ceil(np.hypot(b[0] - a[0], b[1] - a[1]) / 0.025)) + 1
+        return np.linspace(a, b, n)
+    L = half_length
+    parts, x = [seg((-L, y0 - 1), (L, y0 - 1)), seg((-L, y0 - 1), (-L, y0 + 1)), seg((L, y0 - 1), (L, y0 + 1))], -L
+    for c in sorted(niches):
+        parts += [seg((x, y0 + 1), (c - 0.5, y0 + 1)), seg((c - 0.5, y0 + 1), (c - 0.5, y0 + 2)),
+                  seg((c - 0.5, y0 + 2), (c + 0.5, y0 + 2)), seg((c + 0.5, y0 + 2), (c + 0.5, y0 + 1))]
+        x = c + 0.5
+    return np.concatenate(parts + [seg((x, y0 + 1), (L, y0 + 1))])
+
+
+def _seen_from(pose: np.ndarray, walls: np.ndarray, reach: float = 20.0) -> np.ndarray:
+    near = walls[np.hypot(*(walls - pose[:2]).T) < reach]
+    return relative_pose(np.broadcast_to(pose, (len(near), 3)), np.c_[near, np.zeros(len(near))])[:, :2]
+
+
+def _two_corridors(niches_b):
+    """Keyframes 0-39 along corridor A (y = 0, niches at x = -11, -4, 2.5, 9), 40-79 along a
+    parallel corridor B 20 m away (y = 20, ``niches_b``), 80-109 in a hall far away; keyframe 110 is truly
+    in A at x = 2, but the estimate after a long loop puts it 3.5 m from B, 16.5 m from A, with a
+    7 m / 0.1 rad bound on every relative pose."""
+    from slam.loops2d import RelativeBound
+    a, b = _niche_corridor(0.0, (-11.0, -4.0, 2.5, 9.0)), _niche_corridor(20.0, niches_b)
+    xs = np.linspace(-12.0, 12.0, 40)
+    kf_pose = [np.array([x, 0.0, 0.0]) for x in xs] + [np.array([x, 20.0, 0.0]) for x in xs]
+    kf_points = [_seen_from(p, a) for p in kf_pose[:40]] + [_seen_from(p, b) for p in kf_pose[40:]]
+    far = [np.array([x, 200.0, 0.0]) for x in np.linspace(-12, 12, 30)]
+    room = np.concatenate([np.c_[t, np.full_like(t, 3.0)] for t in [np.linspace(-15, 15, 1200)]] +
+                          [np.c_[np.linspace(-15, 15, 1200), np.full(1200, -3.0)]])
+    kf_pose += far
+    kf_points += [_seen_from(p, room + [0.0, 200.0]) for p in far]
+    truth = np.array([2.0, 0.0, 0.0])
+    scan = _seen_from(truth, a)[::8]
+    kf_pose.append(np.array([2.0, 16.5, 0.05]))
+    kf_points.append(scan)
+    n = len(kf_pose)
+    bound = RelativeBound(pos=np.tile(np.eye(2) * 7.0 ** 2, (n, 1, 1)), cross=np.zeros((n, 2)),
+                          heading=np.full(n, 0.1 ** 2), reached=np.ones(n, bool))
+    return kf_pose, kf_points, scan, bound, truth
+
+
+def _loop_closures_of_one_try(niches_b, cfg=None):
+    """Candidates, search and the verifier's place test for keyframe 110 of ``_two_corridors``."""
+    from slam.frontend2d import FrontEndConfig
+    from slam.loops2d import ClosureVerifier, LoopConfig, LoopSearch, select_candidates
+    cfg = cfg or LoopConfig(max_tries=6, unique=True)      # candidates from the whole region, places compared
+    kf_pose, kf_points, scan, bound, truth = _two_corridors(niches_b)
+    k = len(kf_pose) - 1
+    search = LoopSearch(cfg, FrontEndConfig())
+    cands = select_candidates(np.array(kf_pose), bound, k, cfg, lambda p, q: search.covers(p, q, kf_pose, kf_points, k))
+    found = search.search(k, scan, cands, kf_pose, kf_points, info_scale=max(1.0, len(scan) / 180))
+    seg = lambda i, j: np.diag([0.5 ** 2, 0.5 ** 2, 0.05 ** 2])   # A and B are well apart in the graph
+    kept = ClosureVerifier(cfg).unique_place(found, kf_pose, seg)
+    return cands, found, kept, kf_pose, truth
+
+
+def test_closure_to_a_parallel_corridor_nearer_in_the_estimate_is_ambiguous():
+    """Two identical parallel corridors; after a long loop the estimate puts the robot (truly in
+    A) near B. The nearest submaps are B's and match perfectly; the candidates from the whole
+    k-sigma region also try A, which explains the scan as well: two places of the region match,
+    so no closure of this try survives (before: a closure to B)."""
+    cands, found, kept, _, _ = _loop_closures_of_one_try((-11.0, -4.0, 2.5, 9.0))
+    assert any(c.j < 40 for c in cands) and any(40 <= c.j < 80 for c in cands)   # both corridors tried
+    assert {lc.i < 40 for lc in found} == {True, False}                        # both match
+    assert kept == []
+    from slam.loops2d import LoopConfig                                         # the nearest only:
+    cands, found, kept, _, _ = _loop_closures_of_one_try((-11.0, -4.0, 2.5, 9.0), LoopConfig(max_tries=2, unique=False))
+    assert cands and all(40 <= c.j <= 80 for c in cands) and kept and all(lc.i >= 40 for lc in kept)   # B: false
+
+
+def test_closure_to_the_one_matching_place_of_the_region_is_kept():
+    """The same, but B's niches lie elsewhere: B's submaps still reach the quality threshold
+    (walls), yet A explains the scan far better than B despite B's nearer prior: only A's
+    closure is kept, at the true pose."""
+    cands, found, kept, kf_pose, truth = _loop_closures_of_one_try((-8.0, 0.0, 6.0, 12.0))
+    assert kept and all(lc.i < 40 for lc in kept)
+    for lc in kept:
+        np.testing.assert_allclose(compose(kf_pose[lc.i], lc.relative)[0], truth, atol=0.05)
+
+
+def test_match_in_a_corridor_with_periodic_doors_is_not_unique():
+    """A corridor with a niche every 3 m and a wide window (2 m sigma, 6 m): the scan matches
+    as well one period away, so the match is rejected as not unique (runner-up of the window
+    outside the best's neighbourhood, by posterior); with irregular niches it is kept."""
+    from slam.frontend2d import FrontEndConfig
+    from slam.loops2d import Candidate, LoopConfig, LoopSearch
+    truth, out = np.array([0.5, 0.0, 0.0]), {}
+    for name, niches in (("periodic", np.arange(-39.0, 40.0, 3.0)), ("irregular", (-13.0, -6.5, -1.0, 3.0, 11.0))):
+        walls = _niche_corridor(0.0, niches, half_length=40.0)
+        kf_pose = [np.array([x, 0.0, 0.0]) for x in np.linspace(-5.0, 5.0, 40)] * 2
+        kf_points = [_seen_from(p, walls) for p in kf_pose]
+        scan = _seen_from(truth, walls, reach=8.0)[::4]
+        kf_pose[-1], kf_points[-1] = np.array([1.5, 0.2, 0.02]), scan
+        search = LoopSearch(LoopConfig(unique=True), FrontEndConfig())
+        prior = np.diag([2.0 ** 2, 2.0 ** 2, 0.1 ** 2])
+        found = search.search(79, scan, [Candidate(20, 6.0, 0.35, prior)], kf_pose, kf_points,
+                              info_scale=max(1.0, len(scan) / 180))
+        out[name] = (found, search.stats["loop_not_unique"])
+    assert out["periodic"] == ([], 1)
+    (lc,), rejected = out["irregular"]
+    assert rejected == 0
+    np.testing.assert_allclose(compose(kf_pose[20], lc.relative)[0], truth, atol=0.05)
