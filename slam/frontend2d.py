@@ -40,7 +40,14 @@ from factors.scan import EndPointResidual, ScanToMap, ScoreGrid, correlative_sea
 from slam.datasets.carmen import LaserScan
 from slam.se2 import compose, logmap, relative_pose
 
-_GATE_3SIGMA = float(chi2.ppf(math.erf(3.0 / math.sqrt(2.0)), 3))   # chi-square(3) at the 3-sigma probability
+
+
+def k_sigma_gate(k_sigma: float, dof: int = 3) -> float:
+    """chi-square(dof) quantile at the probability of +-k_sigma of a Gaussian (3: 14.16 for dof 3)."""
+    return float(chi2.ppf(math.erf(k_sigma / math.sqrt(2.0)), dof))
+
+
+_GATE_3SIGMA = k_sigma_gate(3.0)   # chi-square(3) at the 3-sigma probability
 
 
 @dataclass

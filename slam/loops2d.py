@@ -50,14 +50,13 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import sparse
 from scipy.sparse.csgraph import breadth_first_order
-from scipy.stats import chi2
 
 from factors.correlative import MultiResolutionGrid, branch_and_bound_search
 from factors.fields import DistanceField
 from factors.scan import EndPointResidual, ScanToMap, ScoreGrid, correlative_search, lattice_covariance, refine
 from slam.posegraph import LoopClosure
 from slam.se2 import compose, logmap, relative_pose
-from slam.frontend2d import FrontEndConfig, sandwich_covariance, surface_runs, transform
+from slam.frontend2d import FrontEndConfig, k_sigma_gate, sandwich_covariance, surface_runs, transform
 
 _J = np.array([[0.0, -1.0], [1.0, 0.0]])
 CACHED_SUBMAPS = 401              # submaps kept for later tries (fields, score grids, branch-and-bound
@@ -461,11 +460,6 @@ def log_posterior(match, guess: np.ndarray, prior: np.ndarray | None, info_scale
         r = logmap(relative_pose(match.pose, guess))[0]
         out -= 0.5 * float(r @ np.linalg.solve(P, r)) + 0.5 * float(np.linalg.slogdet(2.0 * math.pi * P)[1])
     return out
-
-
-def k_sigma_gate(k_sigma: float, dof: int = 3) -> float:
-    """chi-square(dof) quantile at the probability of +-k_sigma of a Gaussian (3: 14.16 for dof 3)."""
-    return float(chi2.ppf(math.erf(k_sigma / math.sqrt(2.0)), dof))
 
 
 def _whitened_density(cov: np.ndarray, floor, volume: float) -> float:
