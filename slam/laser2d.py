@@ -135,16 +135,10 @@ def odometry_at_scans(scans: list[LaserScan], odom_times: np.ndarray | None = No
         odom_poses = retime_stale(odom_times, odom_poses)
     t = np.array([s.time for s in scans])
     _check_scan_times(t, odom_times, scans)
-    out = interpolate_poses(odom_times, odom_poses, t)
+    th = np.unwrap(odom_poses[:, 2])      # linear in x, y and the unwrapped heading, held at the ends
+    out = np.stack([np.interp(t, odom_times, odom_poses[:, 0]), np.interp(t, odom_times, odom_poses[:, 1]),
+                    wrap_angle(np.interp(t, odom_times, th))], axis=1)
     return out if mount is None else laser_poses(out, mount)
-
-
-def interpolate_poses(times: np.ndarray, poses: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(M, 3) poses at the times ``t``: x, y and the unwrapped heading of the (N, 3) ``poses``
-    linearly interpolated in their increasing ``times`` (held at the ends)."""
-    th = np.unwrap(poses[:, 2])
-    return np.stack([np.interp(t, times, poses[:, 0]), np.interp(t, times, poses[:, 1]),
-                     wrap_angle(np.interp(t, times, th))], axis=1)
 
 
 def stale_odometry(times: np.ndarray, poses: np.ndarray) -> np.ndarray:
