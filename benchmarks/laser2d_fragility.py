@@ -53,7 +53,7 @@ def main(argv=None) -> int:
         print(f"--from-scans: every s must lie in 1..{len(log.scans) - 1}, got {starts}", file=sys.stderr)
         return 2
     mount = laser_mount(log.scans, log.params)
-    base = odo if odo is not None else odometry_at_scans(log.scans)
+    base = odo if odo is not None else odometry_at_scans(log.scans, stalls=LaserConfig().retime_stalls)   # as run_laser_slam
     rows = []
     for s in [None] + starts:
         o = base if s is None else nudged(base, s, args.shift)
