@@ -80,6 +80,8 @@ class FrontEndConfig:
                                       # pose; the match edge stays in the graph, widened)
     static_map: str = "off"           # local map of the static end points only (``static_points``:
                                       # "majority" or "confirmed"; "off": every end point)
+    surface_map: bool = False         # local map of the surfaces between neighbouring end points
+                                      # (``surface_points``), not of the end points alone
 
     @property
     def local_radius(self) -> float:
@@ -140,6 +142,29 @@ def surface_runs(pts: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
     return np.r_[0, np.cumsum(~joined)]
 
 
+def surface_points(pts: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
+    """End points (n, 2, beam order, sensor frame) with the segments between neighbours of one
+    surface (``surface_runs``) filled in at no more than ``cfg.resolution`` spacing: the
+    likelihood field of a polyline map, not of a point map. Far along a wall at grazing
+    incidence neighbouring end points lie r dphi / cos(a) apart (0.6 m at 10 m, 80 deg); a
+    point map's field dips at each point and rises between them, and a scan's end points falling
+    between the map's are pulled towards them (a heading bias that builds along a corridor)."""
+    if pts.shape[0] < 2:
+        return pts
+    lab = surface_runs(pts, cfg)
+    same = lab[1:] == lab[:-1]
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    n = np.where(same, np.ceil(seg / cfg.resolution).astype(np.int64) - 1, 0).clip(min=0)
+    total = int(n.sum())
+    if total == 0:
+        return pts
+    i = np.repeat(np.arange(n.size), n)
+    k = np.arange(total) - np.repeat(np.cumsum(n) - n, n) + 1
+    t = (k / (n[i] + 1.0))[:, None]
+    fill = pts[i] + t * (pts[i + 1] - pts[i])
+    return np.concatenate([pts, fill])
+
+
 def moved_enough(pose: np.ndarray, last: np.ndarray | None, cfg: FrontEndConfig) -> bool:
     return last is None or bool(np.hypot(*(pose[:2] - last[:2])) > cfg.kf_distance
                                 or abs(wrap_angle(pose[2] - last[2])) > cfg.kf_angle)
@@ -166,11 +191,14 @@ class LocalMap:
         t0 = time.perf_counter()
         c = self.cfg
         k0 = max(0, len(kf_poses) - c.local_keyframes)
-        world = [transform(kf_poses[k], kf_points[k]) for k in range(k0, len(kf_poses))]
+        local = kf_points[k0:]
         if c.static_map != "off":
-            keep = static_points(kf_poses[k0:], kf_points[k0:], 3.0 * c.sigma, c.static_map)
+            keep = static_points(kf_poses[k0:], local, 3.0 * c.sigma, c.static_map)
             if sum(int(m.sum()) for m in keep) >= 10:
-                world = [w[m] for w, m in zip(world, keep)]
+                local = [p[m] for p, m in zip(local, keep)]
+        if c.surface_map:
+            local = [surface_points(p, c) for p in local]
+        world = [transform(pose, p) for pose, p in zip(kf_poses[k0:], local)]
         pts = np.concatenate(world)
         near = np.hypot(pts[:, 0] - around[0], pts[:, 1] - around[1]) < c.local_radius
         if near.sum() >= 10:
