@@ -380,10 +380,12 @@ class ScoreGrid:
     """
 
     def __init__(self, field: DistanceField, model: EndPointModel, pad: int = 0) -> None:
-        lp = model.logpdf_and_grad(field.distance.ravel())[0].reshape(field.shape)
         self.floor = float(model.logpdf_and_grad(np.array([field.max_dist]))[0][0])
         self.pad = pad
-        self.table = np.pad(lp, pad + 1, constant_values=self.floor)
+        self.table = np.full((field.shape[0] + 2 * (pad + 1), field.shape[1] + 2 * (pad + 1)), self.floor)
+        near = field.distance < field.max_dist      # the rest of the field is clamped: the floor
+        inner = self.table[pad + 1:pad + 1 + field.shape[0], pad + 1:pad + 1 + field.shape[1]]
+        inner[near] = model.logpdf_and_grad(field.distance[near])[0]
         self.res = field.resolution
         self.origin = field.origin - (pad + 1) * field.resolution
         self.h, self.w = self.table.shape
@@ -422,14 +424,18 @@ def lattice_scores(grid: ScoreGrid, points: np.ndarray, center, *, window_xy: fl
     inv = 1.0 / grid.res
     lim = ncell * step_cells
     out = np.empty((ths.size, off_flat.size))
-    for ti, th in enumerate(ths):
-        c, s = np.cos(th), np.sin(th)
-        wx = c * pts[:, 0] - s * pts[:, 1] + cx
-        wy = s * pts[:, 0] + c * pts[:, 1] + cy
-        j = np.floor((wx - grid.origin[0]) * inv).astype(np.intp)
-        i = np.floor((wy - grid.origin[1]) * inv).astype(np.intp)
-        out[ti] = grid.flat[shifted_cells(grid, i, j, oy.ravel(), ox.ravel(), cells_inside(grid, i, j, lim))].sum(axis=1)
+    c, s = np.cos(ths)[:, None], np.sin(ths)[:, None]
+    jj = np.floor((c * pts[:, 0] - s * pts[:, 1] + cx - grid.origin[0]) * inv).astype(np.intp)   # (T, n)
+    ii = np.floor((s * pts[:, 0] + c * pts[:, 1] + cy - grid.origin[1]) * inv).astype(np.intp)
+    chunk = max(1, _LATTICE_CHUNK // max(1, off_flat.size * pts.shape[0]))   # thetas per gather
+    for t0 in range(0, ths.size, chunk):
+        i, j = ii[t0:t0 + chunk], jj[t0:t0 + chunk]
+        out[t0:t0 + chunk] = grid.flat[shifted_cells(grid, i[:, None, :], j[:, None, :], oy.ravel(), ox.ravel(),
+                                                     cells_inside(grid, i, j, lim))].sum(axis=-1)
     return ths, ox.ravel() * grid.res, oy.ravel() * grid.res, out
+
+
+_LATTICE_CHUNK = 1 << 16        # entries (thetas x offsets x points) gathered at once by lattice_scores
 
 
 def cells_inside(grid: ScoreGrid, i: np.ndarray, j: np.ndarray, lim: int) -> bool:
@@ -440,7 +446,7 @@ def cells_inside(grid: ScoreGrid, i: np.ndarray, j: np.ndarray, lim: int) -> boo
 def shifted_cells(grid: ScoreGrid, i: np.ndarray, j: np.ndarray, oy: np.ndarray, ox: np.ndarray,
                   inside: bool) -> np.ndarray:
     """Flat table index (M, n) of cell (i + oy[m], j + ox[m]) of every point n (i, j: (n,) or
-    (M, n)), clamped to the table: its border rows and columns hold the floor score, which is the
+    (M, n); (T, 1, n) for T rotations at once: (T, M, n)), clamped to the table: its border rows and columns hold the floor score, which is the
     score of every cell beyond it, so the lookup is exact for points anywhere. ``inside``
     (``cells_inside``, the usual case): no clamp needed, one add per entry."""
     if inside:

@@ -22,7 +22,10 @@ fr-clinic's no better, BENCHMARKS.md) the local map holds only the end points th
 and do not see through (``static_points``: moving objects out). Optionally
 (``FrontEndConfig.degenerate_odometry``, off: fr-clinic's score no better, BENCHMARKS.md) a match that
 even the recovery search leaves with fewer than ``recover_below`` of its beams agreeing with the map
-is degenerate and the scan takes the odometry's prediction.
+is degenerate and the scan takes the odometry's prediction. At every keyframe candidate
+(``FrontEndConfig.recover_keyframes``, off: being measured) the recovery search runs whatever LM's inlier fraction, and
+the lower negative log posterior of LM's optimum and the search's is kept: the scans that enter the
+graph do not depend on which side of ``recover_below`` a wrong LM optimum ends.
 """
 from __future__ import annotations
 
@@ -68,6 +71,11 @@ class FrontEndConfig:
                                       # scan goes on from the odometry's prediction, no match edge
                                       # information (``LocalMap.match``; off: fr-clinic's scan-5101
                                       # turn goes, but 60 closures, not 158, BENCHMARKS.md)
+    recover_keyframes: bool = False   # the recovery search also at every keyframe candidate (the
+                                      # prediction or LM's pose moved ``kf_distance`` / ``kf_angle``
+                                      # from the last keyframe), whatever LM's inlier fraction: the
+                                      # best posterior of LM and the search is kept (``LocalMap.match``;
+                                      # BENCHMARKS.md "A recovery trigger without a cliff")
     recover_window_xy: float = 0.3    # (m, half width)
     recover_window_th: float = 0.4    # (rad, half width)
     surface_incidence: float = 0.1745 # end points of one surface up to this grazing angle (rad,
@@ -217,8 +225,8 @@ class LocalMap:
         pose error of this match is, for the propagated uncertainty (loop search, gates)."""
         return sandwich_covariance(ScanToMap(self.field, pts, self.residual), pose, surface_runs(pts, self.cfg))
 
-    def match(self, pts: np.ndarray, guess: np.ndarray,
-              prior: GaussianUniform | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    def match(self, pts: np.ndarray, guess: np.ndarray, prior: GaussianUniform | None = None,
+              last_kf: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """(pose, covariance): LM on the tempered NLL from ``guess``; a correlative search around
         it when the match is poor (fast turn, slip). Covariance = (J^T J)^-1 * info_scale.
 
@@ -232,20 +240,42 @@ class LocalMap:
         keeps the candidate of highest posterior, NLL(x) - log p_odo(Logmap(guess^-1 (+) x)), not
         of highest likelihood alone: where the scan likelihood is flat or multi-modal (corridor,
         sparse beams) an ML search picks a wrong optimum; with the odometry's Gaussian-uniform
-        noise a slip far outside its Gaussian costs only the uniform part."""
+        noise a slip far outside its Gaussian costs only the uniform part.
+
+        ``recover_keyframes``: the search runs at every keyframe candidate too (``last_kf``: the
+        last keyframe's pose; ``should_search``), so the scans that enter the graph take the
+        posterior optimum over the search window whatever LM's inlier fraction: no threshold on
+        it decides whether a wrong LM optimum is kept there (MIT CSAIL scan 1156: 0.498 / 0.518)."""
         t0 = time.perf_counter()
         core = ScanToMap(self.field, pts, self.residual)
         m = refine(core, guess, iterations=15)
         if m.inlier_fraction < self.cfg.recover_below:
             m = self._recover(core, pts, guess, m, prior)
+        elif self.should_search(m, guess, last_kf, prior):
+            m = self._recover(core, pts, guess, m, prior, skip_basin=True)
         self.stats["match_s"] += time.perf_counter() - t0
         if self.cfg.degenerate_odometry and m.inlier_fraction < self.cfg.recover_below:
             self.stats["degenerate"] += 1
             return guess.copy(), None
         return m.pose, m.covariance * self.info_scale(pts.shape[0])
 
+    def should_search(self, m, guess: np.ndarray, last_kf: np.ndarray | None,
+                      prior: GaussianUniform | None) -> bool:
+        """The recovery search runs although LM's match ``m`` is not poor (``recover_keyframes``):
+        the scan is a keyframe candidate, its prediction ``guess`` or LM's pose moved enough from
+        ``last_kf`` (``moved_enough``), and the odometry noise ``prior`` is known. Without it the
+        search maximises the scan likelihood alone, and along a corridor that slides by the window
+        for a nat or two (tests/test_recovery_trigger.py; the simulated room 1.5 m off)."""
+        c = self.cfg
+        return c.recover_keyframes and last_kf is not None and prior is not None and (
+            moved_enough(guess, last_kf, c) or moved_enough(m.pose, last_kf, c))
+
     def _recover(self, core: ScanToMap, pts: np.ndarray, guess: np.ndarray, m,
-                 prior: GaussianUniform | None = None):
+                 prior: GaussianUniform | None = None, skip_basin: bool = False):
+        """Correlative search (coarse model, +-``recover_window_xy``, +-``recover_window_th``)
+        around ``guess``; its top lattice poses refined by LM, the lowest negative log posterior
+        of those and of LM's ``m`` kept. ``skip_basin`` (the keyframe candidates' searches): a
+        lattice pose within one lattice step of ``m`` lies in LM's own basin and is not refined."""
         c = self.cfg
 
         def cost(r) -> float:   # negative log posterior (up to a constant)
@@ -254,14 +284,18 @@ class LocalMap:
             return r.nll - float(prior.logpdf(logmap(relative_pose(guess, r.pose))[0][None])[0])
 
         self.stats["recoveries"] += 1
+        step_xy, step_th = 2 * c.resolution, 0.01     # the lattice's steps (m, rad)
         if self._grid is None:
             pad = int(np.ceil(c.recover_window_xy / c.resolution)) + 2
             self._grid = ScoreGrid(self.field, self.coarse.model, pad=pad)
         cands, _ = correlative_search(self._grid, pts[:: max(1, pts.shape[0] // 60)], guess,
                                       window_xy=c.recover_window_xy, window_th=c.recover_window_th,
-                                      step_th=0.01, step_cells=2, top=3)
+                                      step_th=step_th, step_cells=2, top=3)
         best = cost(m)
         for cand in cands:
+            if (skip_basin and np.hypot(*(cand[:2] - m.pose[:2])) <= step_xy
+                    and abs(wrap_angle(cand[2] - m.pose[2])) <= step_th):
+                continue                       # LM's own optimum: same basin
             m2 = refine(core, cand, iterations=20)
             c2 = cost(m2)
             if c2 < best:

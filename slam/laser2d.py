@@ -66,7 +66,9 @@ class LaserConfig:
                                       # for slam.relations_nees; ~0.3 ms a scan, the pipeline does not use it)
     retime_stalls: bool = False       # odometry that stalled and caught up re-timed (``retime_stale``; off:
                                       # MIT CSAIL's local jumps go, but its map then hinges on scan 1156's
-                                      # recovery trigger, BENCHMARKS.md "Odometry that stalls")
+                                      # recovery trigger, BENCHMARKS.md "Odometry that stalls"; with
+                                      # ``FrontEndConfig.recover_keyframes`` it does not: "A recovery trigger
+                                      # without a cliff")
     progress: bool = True
 
 
@@ -258,7 +260,7 @@ class LaserSLAM:
         for i in self._progress(len(scans)):
             pose = self.predict(pose, odo, i)
             pts = scan_end_points(scans[i], self.cfg.front_end)
-            pose, cov = self.match(pts, pose)
+            pose, cov = self.match(pts, pose, last_kf)
             if self.is_keyframe(pose, last_kf, pts):
                 k = self.add_keyframe(i, pose, scans[i], pts, cov)
                 found = self.search_loops(k)
@@ -273,12 +275,14 @@ class LaserSLAM:
     def predict(self, pose: np.ndarray, odo: np.ndarray, i: int) -> np.ndarray:
         return pose if i == 0 else compose(pose, relative_pose(odo[i - 1], odo[i]))[0]
 
-    def match(self, pts: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """(pose, covariance of the graph edge); records both covariances of the scan's match."""
+    def match(self, pts: np.ndarray, guess: np.ndarray,
+              last_kf: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """(pose, covariance of the graph edge); records both covariances of the scan's match.
+        ``last_kf``: the last keyframe's pose (``FrontEndConfig.recover_keyframes``)."""
         if not self.local_map.ready or pts.shape[0] < 10:
             pose, cov, honest = guess, None, None
         else:
-            pose, cov = self.local_map.match(pts, guess, self.odometry_noise.model)
+            pose, cov = self.local_map.match(pts, guess, self.odometry_noise.model, last_kf)
             honest = self.local_map.honest_covariance(pts, pose) if self.cfg.honest_covariances and cov is not None else None
         self.scan_cov.append(cov)
         self.scan_honest.append(honest)
