@@ -11,7 +11,7 @@ One step per line of :meth:`LaserSLAM.run` (the model: kiss-icp's ``register_fra
                            propagated covariance; search window sized from it (slam.loops2d)
             verify         chi-square gate + pairwise cycle consistency of closures
             smooth         gtsam LM (slam.optimize), every closure with the Gaussian-uniform
-                           mixture of factors.noise, graduated (inlier scale 30 -> 1)
+                           mixture of factors.noise, graduated (inlier scale 30 -> 1; from a long loop's residual, graduated_scales)
     at the end:       smooth
     scan poses = optimised keyframe (+) matched offset of the scan from its keyframe
 
@@ -20,6 +20,7 @@ Values-copy trap). Demos and plots: slam/demos.py.
 """
 from __future__ import annotations
 
+import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -31,7 +32,7 @@ from factors.detection import wrap_angle
 from factors.noise import GaussianUniform
 from slam.datasets.carmen import LaserScan, laser_mount, laser_poses, robot_poses
 from slam.frontend2d import (FrontEndChain, FrontEndConfig, LocalMap, OdometryNoise, moved_enough, scan_end_points,
-                             transform)
+                             k_sigma_gate, transform)
 from slam.loops2d import ClosureVerifier, LoopConfig, LoopSearch, relative_bound, select_candidates
 from slam.optimize import optimize
 from slam.posegraph import LoopClosure, edge_noise
@@ -46,6 +47,10 @@ class SmootherConfig:
     iterations: int = 10
     final_iterations: int = 100
     graduated: tuple[float, ...] = (30.0, 10.0, 3.0)   # inlier scales before 1 (graduated non-convexity)
+    from_residual: bool = True        # ... preceded, where the largest new closure residual is beyond the
+                                      # first scale's gate, by scales from that residual down (``graduated_scales``;
+                                      # off: fr-clinic under 1 cm nudges median 0.273 (max 0.446) instead of
+                                      # 0.18 (max 0.269), MIT CSAIL max 0.157 instead of 0.097, BENCHMARKS.md)
 
 
 @dataclass
@@ -247,7 +252,7 @@ class LaserSLAM:
         self._noise_cache: dict = {}
         self._odo: np.ndarray | None = None
         self.opt_iterations = 0
-        self.stats = {"optimise_s": 0.0, "optimise_calls": 0, "odometry_factors": 0}
+        self.stats = {"optimise_s": 0.0, "optimise_calls": 0, "odometry_factors": 0, "graduated_from_residual": 0}
 
     # ------------------------------------------------------------------ the loop
     def run(self, scans: list[LaserScan], odometry: np.ndarray | None = None,
@@ -446,7 +451,8 @@ class LaserSLAM:
         sc = self.cfg.smoother
         new = self.closures[self._n_optimised_closures:]
         rmax = max((self._whitened(lc, self.values) for lc in new), default=0.0)
-        scales = [s for s in sc.graduated if final or s < rmax] + [1.0]
+        scales = graduated_scales(rmax, sc.graduated, final, k_sigma_gate(self.cfg.loops.k_sigma) if sc.from_residual else None)
+        self.stats["graduated_from_residual"] += scales[0] > max(sc.graduated, default=1.0)
         self._n_optimised_closures = len(self.closures)
         vals = self.values
         for s in scales:
@@ -502,6 +508,27 @@ class LaserSLAM:
                              stack(self.scan_cov), stack(self.scan_honest),
                              self.chain_covariances(honest=False), step_honest, odo,
                              np.asarray(self.cfg.front_end.floor, dtype=float))
+
+
+def graduated_scales(rmax: float, fixed: tuple[float, ...], final: bool, gate: float | None = None) -> list[float]:
+    """Inlier scales of one smoothing, largest first, ending at 1 (graduated non-convexity, Yang et
+    al. 2020, "Graduated non-convexity for robust spatial perception"): the ``fixed`` ones below the
+    largest new closure's whitened residual ``rmax`` (all of them when ``final``). With ``gate``
+    (chi-square at k sigma, ``frontend2d.k_sigma_gate``): where rmax lies beyond the first scale's
+    gate (rmax / fixed[0] > sqrt(gate)), the schedule starts at s0 = rmax / sqrt(gate), at which that
+    closure is an inlier at k sigma, and goes down by the fixed schedule's ratio (fixed[0] /
+    fixed[1]) until it meets fixed[0]: a consistent set of closures that asks for a 15 m correction
+    (a long loop) would be outliers at 30 from the first stage on and could never pull the map
+    (fr-clinic's return under a 1 cm odometry nudge, BENCHMARKS.md)."""
+    scales = [s for s in fixed if final or s < rmax]
+    if gate is not None and fixed and rmax > fixed[0] * math.sqrt(gate):
+        ratio = fixed[0] / (fixed[1] if len(fixed) > 1 else 1.0)
+        s, top = rmax / math.sqrt(gate), []
+        while s > fixed[0] * 1.0001:
+            top.append(s)
+            s /= ratio
+        scales = top + list(fixed)
+    return scales + [1.0]
 
 
 def run_laser_slam(scans: list[LaserScan], config: LaserConfig | None = None,

@@ -36,7 +36,11 @@
    then closures that would move the map by more than their own uncertainty wait until a second
    closure confirms them: pairwise cycle consistency
    (z_a^-1 (+) T_ia^-1 T_ib (+) z_b against T_ka^-1 T_kb). One closure alone, e.g. in a
-   symmetric corridor, never bends the map.
+   symmetric corridor, never bends the map. A match outside the innovation gate is not
+   dropped at once (``confirm_gated``): the gate trusts the bound, which trusts every accepted
+   closure; two gated matches of different keyframes that pass the same cycle test confirm each
+   other (``ClosureVerifier.contest``): one closure that agreed with a wrong estimate must not gate
+   out every true match after it.
 In the smoother every closure carries the Gaussian-uniform mixture of ``factors.noise``, on its
 ``LoopClosure.noise_covariance`` (the verification's, unless ``smoother_lattice_cov`` gives the
 smoother its own).
@@ -104,6 +108,10 @@ class LoopConfig:
     w_inlier: float = 0.8             # prior probability of a verified closure (mixture weight)
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # closure sigma floor (m, m, rad)
     confirm_within: int = 60          # a pending closure waits this many keyframes for a partner
+    confirm_gated: bool = False       # a match outside the innovation gate waits (as long) too, and two
+                                      # such of different keyframes that pass the pairwise cycle test are
+                                      # accepted (a closure in the estimate is what is wrong; on: fr-clinic
+                                      # nudged at 3000 0.35 -> 0.16, but MIT CSAIL 0.068 -> 0.338, BENCHMARKS.md)
 
     def __post_init__(self) -> None:
         if self.smoother_lattice_cov not in ("off", "all", "opposite"):
@@ -486,8 +494,10 @@ class ClosureVerifier:
         self.cfg = cfg
         self.gate = k_sigma_gate(cfg.k_sigma)
         self.pending: list[LoopClosure] = []
+        self.contested: list[LoopClosure] = []   # gated out, waiting for a consistent partner (confirm_gated)
         self.moves_map = False      # a confirmed closure disagrees with the estimate: smooth now
-        self.stats = {"gated_out": 0, "pending_dropped": 0, "confirmed_pairs": 0, "ambiguous_places": 0}
+        self.stats = {"gated_out": 0, "pending_dropped": 0, "confirmed_pairs": 0, "ambiguous_places": 0,
+                      "gated_confirmed": 0}
 
     def verify(self, found: list[LoopClosure], kf_pose: list[np.ndarray], bound: RelativeBound,
                segment_bound) -> list[LoopClosure]:
@@ -496,6 +506,8 @@ class ClosureVerifier:
         c = self.cfg
         accepted: list[LoopClosure] = []
         fresh = []
+        if found:                   # gated matches too old to be confirmed (before they are tried)
+            self.contested = [p for p in self.contested if max(lc.j for lc in found) - p.j <= c.confirm_within]
         if c.unique:
             found = self.unique_place(found, kf_pose, segment_bound)
         for lc in found:
@@ -506,6 +518,8 @@ class ClosureVerifier:
             lc.mahalanobis = float(math.sqrt(r @ np.linalg.solve(S, r)))
             if lc.mahalanobis ** 2 > self.gate:
                 self.stats["gated_out"] += 1
+                if c.confirm_gated:
+                    accepted += self.contest(lc, kf_pose, segment_bound)
                 continue
             if r @ np.linalg.solve(S_z, r) <= self.gate:   # agrees with the map already
                 accepted.append(lc)
@@ -534,6 +548,24 @@ class ClosureVerifier:
                 seen.add(id(lc))
                 out.append(lc)
         return out
+
+    def contest(self, lc: LoopClosure, kf_pose, segment_bound) -> list[LoopClosure]:
+        """A match the innovation gate rejected (``confirm_gated``): the gate trusts the bound, and
+        the bound trusts every accepted closure; one wrong closure that agreed with the estimate
+        (accepted without a partner) narrows it so that every true match after it is gated out
+        (fr-clinic's return, BENCHMARKS.md). So a gated match is kept ``confirm_within`` keyframes;
+        a later gated match of another keyframe that passes the pairwise cycle test with it
+        (``_consistent``: two scans, two places, one rigid correction) confirms both: they are
+        accepted and the map is smoothed at once (the mixture of every closure then decides
+        between them and the closure they contradict). Returns the accepted pair or []."""
+        partner = next((p for p in self.contested if p.j != lc.j and self._consistent(lc, p, kf_pose, segment_bound)), None)
+        if partner is None:
+            self.contested.append(lc)
+            return []
+        self.contested.remove(partner)
+        self.stats["gated_confirmed"] += 1
+        self.moves_map = True
+        return [partner, lc]
 
     def unique_place(self, found: list[LoopClosure], kf_pose, segment_bound) -> list[LoopClosure]:
         """Matches of one keyframe (one try) at mutually inconsistent places (the pairwise cycle

@@ -337,6 +337,105 @@ def test_wrong_closure_is_rejected_by_pairwise_consistency():
     assert not any(p.j in (70, 72) for p in v.pending)            # never confirmed: dropped
 
 
+def test_gated_matches_that_confirm_each_other_are_accepted():
+    """A wrong closure accepted earlier narrowed the bound (0.1 m / 0.01 rad) while the estimate
+    after keyframe 60 is 2 m off: every true match is then outside the innovation gate. Without
+    ``confirm_gated`` all of them are lost; with it the second of two mutually consistent gated
+    matches of different keyframes accepts both (and asks for smoothing); a single gated match,
+    a pair of one keyframe (one scan), and an inconsistent pair stay out, and they expire."""
+    from slam.loops2d import ClosureVerifier, LoopConfig, RelativeBound
+    n = 200
+    truth = np.c_[np.linspace(0, 40, n), np.zeros(n), np.zeros(n)]
+    est = truth.copy()
+    est[60:, 1] += 2.0                                             # 2 m off across the corridor
+    b = RelativeBound(pos=np.tile(np.eye(2) * 0.1 ** 2, (n, 1, 1)), cross=np.zeros((n, 2)),
+                      heading=np.full(n, 0.01 ** 2), reached=np.ones(n, bool))
+    seg = lambda a, c: np.diag([1e-4, 1e-4, 1e-6])
+    cov = np.diag([1e-4, 1e-4, 1e-5])
+
+    def closure(i, j, off=0.0):
+        z = relative_pose(truth[i], truth[j])[0] + [0.0, off, 0.0]
+        return LoopClosure(i, j, z, cov, outlier_density=1e-3)
+    off = ClosureVerifier(LoopConfig(confirm_gated=False))
+    assert off.verify([closure(10, 70)], list(est), b, seg) == []
+    assert off.verify([closure(12, 72)], list(est), b, seg) == []
+    assert off.stats["gated_out"] == 2 and off.contested == []
+    v = ClosureVerifier(LoopConfig(confirm_gated=True))
+    assert v.verify([closure(10, 70)], list(est), b, seg) == [] and not v.moves_map   # alone: waits
+    assert v.verify([closure(14, 70)], list(est), b, seg) == []    # same keyframe: no confirmation
+    got = v.verify([closure(12, 72)], list(est), b, seg)
+    assert sorted((c.i, c.j) for c in got) == [(10, 70), (12, 72)] and v.moves_map
+    assert v.stats["gated_confirmed"] == 1 and v.stats["gated_out"] == 3
+    v = ClosureVerifier(LoopConfig(confirm_gated=True))
+    assert v.verify([closure(10, 70)], list(est), b, seg) == []
+    assert v.verify([closure(12, 72, off=-1.0)], list(est), b, seg) == []   # gated, inconsistent pair
+    assert len(v.contested) == 2
+    v.verify([closure(20, 74 + v.cfg.confirm_within)], list(est), b, seg)
+    assert [c.j for c in v.contested] == [74 + v.cfg.confirm_within]        # the old ones expired
+
+
+def test_graduated_scales_start_from_the_largest_new_residual():
+    """The fixed schedule below the residual (all of it at the end); with the gate, a residual
+    beyond the first scale's gate prepends scales from rmax / sqrt(gate) down by the same ratio."""
+    from slam.laser2d import graduated_scales
+    fixed, gate = (30.0, 10.0, 3.0), 14.16
+    assert graduated_scales(5.0, fixed, False, gate) == [3.0, 1.0]
+    assert graduated_scales(5.0, fixed, True, gate) == [30.0, 10.0, 3.0, 1.0]
+    assert graduated_scales(100.0, fixed, False, gate) == [30.0, 10.0, 3.0, 1.0]     # 100 / 30 < 3.76
+    assert graduated_scales(750.0, fixed, False, None) == [30.0, 10.0, 3.0, 1.0]
+    got = graduated_scales(750.0, fixed, False, gate)
+    np.testing.assert_allclose(got[:2], [750.0 / np.sqrt(gate), 750.0 / np.sqrt(gate) / 3.0])
+    assert got[2:] == [30.0, 10.0, 3.0, 1.0]
+
+
+def _loop_graph(from_residual: bool, bias: float, step_sigma=(0.05, 0.02), wrong: float = 0.0):
+    """A circle of 80 keyframes (radius 8 m) whose steps carry ``bias`` rad of heading drift each,
+    closed by 16 closures of keyframes 72-79 onto 0-9 (true relative poses, 2 cm / 0.005 rad,
+    20 m / 1 rad window), or by two closures ``wrong`` m off; smoothed once. Returns the closures'
+    responsibilities and the last pose's distance to the truth."""
+    from slam.laser2d import SmootherConfig, X, _pose2
+    from slam.loops2d import _whitened_density
+    n, R = 80, 8.0
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    truth = np.c_[R * np.cos(a), R * np.sin(a), a + np.pi / 2]
+    s = LaserSLAM(LaserConfig(progress=False, smoother=SmootherConfig(from_residual=from_residual)))
+    step = gtsam.noiseModel.Gaussian.Covariance(np.diag([step_sigma[0] ** 2, step_sigma[0] ** 2, step_sigma[1] ** 2]))
+    pose = truth[0].copy()
+    s.graph.add(gtsam.PriorFactorPose2(X(0), _pose2(pose), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)))
+    s.values.insert(X(0), _pose2(pose))
+    s.kf_pose.append(pose.copy())
+    for k in range(1, n):
+        z = relative_pose(truth[k - 1], truth[k])[0] + [0.0, 0.0, bias]
+        pose = compose(pose, z)[0]
+        s.graph.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), _pose2(z), step))
+        s.values.insert(X(k), _pose2(pose))
+        s.kf_pose.append(pose.copy())
+    cov = np.diag([0.02 ** 2, 0.02 ** 2, 0.005 ** 2])
+    dens = _whitened_density(cov, s.cfg.loops.floor, 40.0 ** 2 * 2.0)
+    pairs = [(j - 72 + d, j) for j in range(72, 80) for d in (0, 2)] if not wrong else [(0, 79), (2, 79)]
+    for i, j in pairs:
+        z = relative_pose(truth[i], truth[j])[0] + [wrong, 0.0, 0.0]
+        s.closures.append(LoopClosure(i, j, z, cov, outlier_density=dens))
+    s.smooth()
+    return [lc.gamma for lc in s.closures], float(np.hypot(*(s.kf_pose[-1][:2] - truth[-1][:2])))
+
+
+def test_graduated_start_lets_a_consistent_long_loop_pull():
+    """5.5 m of loop error against 2 cm closures: with the fixed schedule (30 first) every closure
+    is an outlier from the first stage on and the loop stays open; started from the residual the
+    16 consistent closures pull the loop shut (as at 3.5 m, where both schedules close it). Two
+    closures 5 m off against a stiff chain are still rejected and leave the map as it was."""
+    gamma, end = _loop_graph(False, 0.01)
+    assert max(gamma) < 0.01 and end > 5.0
+    gamma, end = _loop_graph(True, 0.01)
+    assert min(gamma) > 0.9 and end < 0.05
+    for fr in (False, True):
+        gamma, end = _loop_graph(fr, 0.006)
+        assert min(gamma) > 0.9 and end < 0.05
+    gamma, end = _loop_graph(True, 0.0, step_sigma=(0.005, 0.001), wrong=5.0)
+    assert max(gamma) < 0.01 and end < 0.05
+
+
 def test_closure_noise_is_the_gaussian_uniform_density():
     """The closure's noise model is factors.noise.GaussianUniform on the full covariance's
     whitened residual: error = -log p + const, IRLS weight = inlier responsibility."""
