@@ -76,6 +76,9 @@ class FrontEndConfig:
                                       # from the last keyframe), whatever LM's inlier fraction: the
                                       # best posterior of LM and the search is kept (``LocalMap.match``;
                                       # BENCHMARKS.md "A recovery trigger without a cliff")
+    recover_gate: bool = False        # a keyframe candidate's search replaces LM's optimum only if its
+                                      # posterior is higher by the chi-square(3) 3-sigma gate (2 x gap >
+                                      # 14.16; off: measured on MIT CSAIL / fr-clinic only, BENCHMARKS.md)
     recover_window_xy: float = 0.3    # (m, half width)
     recover_window_th: float = 0.4    # (rad, half width)
     surface_incidence: float = 0.1745 # end points of one surface up to this grazing angle (rad,
@@ -292,13 +295,14 @@ class LocalMap:
                                       window_xy=c.recover_window_xy, window_th=c.recover_window_th,
                                       step_th=step_th, step_cells=2, top=3)
         best = cost(m)
+        margin = 0.5 * _GATE_3SIGMA if skip_basin and c.recover_gate else 0.0   # nats (recover_gate)
         for cand in cands:
             if (skip_basin and np.hypot(*(cand[:2] - m.pose[:2])) <= step_xy
                     and abs(wrap_angle(cand[2] - m.pose[2])) <= step_th):
                 continue                       # LM's own optimum: same basin
             m2 = refine(core, cand, iterations=20)
             c2 = cost(m2)
-            if c2 < best:
+            if c2 < best - margin:
                 m, best = m2, c2
         return m
 

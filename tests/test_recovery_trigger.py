@@ -107,3 +107,32 @@ def test_score_grid_is_the_model_log_density_of_every_cell():
     np.testing.assert_array_equal(g.table[4:-4, 4:-4], full)
     assert (g.table[:4] == g.floor).all() and (g.table[:, -4:] == g.floor).all()
     assert g.floor == model.logpdf_and_grad(np.array([lm.field.max_dist]))[0][0]
+
+
+def test_recover_gate_replaces_lm_only_beyond_the_3_sigma_posterior_gap():
+    """``recover_gate``: a keyframe search's optimum replaces LM's only if 2 x (its posterior gap)
+    exceeds chi-square(3) at 3 sigma (14.16): an LM pose 6 cm off (gap 4.5 nats) is kept, 8 cm off
+    (8.4 nats) replaced; without the gate both are; the rotunda's 0.34 rad error (gap > 30) is
+    recovered either way."""
+    from slam.frontend2d import k_sigma_gate
+    from slam.se2 import logmap, relative_pose
+    pts = _rotunda(181)
+    for off, kept in ((0.06, True), (0.08, False)):
+        g = np.array([off, 0.0, 0.0])
+        out = {}
+        for gate in (False, True):
+            lm = _local_map(recover_keyframes=True, recover_gate=gate)
+            core = ScanToMap(lm.field, pts, lm.residual)
+            m = refine(core, g, iterations=0)                       # LM stopped at the guess
+            out[gate] = lm._recover(core, pts, g, m, PRIOR, skip_basin=True)
+        cost = lambda r: r.nll - float(PRIOR.logpdf(logmap(relative_pose(g, r.pose))[0][None])[0])
+        gap = cost(m) - cost(out[False])
+        assert np.hypot(*out[False].pose[:2]) < 0.01                 # no gate: the optimum
+        assert (2 * gap <= k_sigma_gate(3.0)) == kept
+        if kept:
+            np.testing.assert_array_equal(out[True].pose, g)
+        else:
+            np.testing.assert_array_equal(out[True].pose, out[False].pose)
+    lm = _local_map(recover_keyframes=True, recover_gate=True)
+    pose, _ = lm.match(pts, GUESS, PRIOR, last_kf=np.array([-0.1, 0.0, 0.0]))
+    assert abs(pose[2]) < 0.01
