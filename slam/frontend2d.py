@@ -23,7 +23,7 @@ and do not see through (``static_points``: moving objects out). Optionally
 (``FrontEndConfig.degenerate_odometry``, off: fr-clinic's score no better, BENCHMARKS.md) a match that
 even the recovery search leaves with fewer than ``recover_below`` of its beams agreeing with the map
 is degenerate and the scan takes the odometry's prediction. At every keyframe candidate
-(``FrontEndConfig.recover_keyframes``, off: being measured) the recovery search runs whatever LM's inlier fraction, and
+(``FrontEndConfig.recover_keyframes``, off: MIT CSAIL better, fr-clinic worse, BENCHMARKS.md) the recovery search runs whatever LM's inlier fraction, and
 the lower negative log posterior of LM's optimum and the search's is kept: the scans that enter the
 graph do not depend on which side of ``recover_below`` a wrong LM optimum ends.
 """
@@ -78,7 +78,8 @@ class FrontEndConfig:
                                       # BENCHMARKS.md "A recovery trigger without a cliff")
     recover_gate: bool = False        # a keyframe candidate's search replaces LM's optimum only if its
                                       # posterior is higher by the chi-square(3) 3-sigma gate (2 x gap >
-                                      # 14.16; off: measured on MIT CSAIL / fr-clinic only, BENCHMARKS.md)
+                                      # 14.16; off: with recover_keyframes + retime_stalls MIT CSAIL 0.041,
+                                      # fr-clinic median 0.24 against 0.18, BENCHMARKS.md "Both of today's rules")
     recover_window_xy: float = 0.3    # (m, half width)
     recover_window_th: float = 0.4    # (rad, half width)
     surface_incidence: float = 0.1745 # end points of one surface up to this grazing angle (rad,
@@ -92,7 +93,8 @@ class FrontEndConfig:
     static_map: str = "off"           # local map of the static end points only (``static_points``:
                                       # "majority" or "confirmed"; "off": every end point)
     surface_map: bool = False         # local map of the surfaces between neighbouring end points
-                                      # (``surface_points``), not of the end points alone
+                                      # (``surface_points``), not of the end points alone (off: fr-clinic
+                                      # 5 closures, 0.52, BENCHMARKS.md "A polyline local map")
 
     @property
     def local_radius(self) -> float:
@@ -268,7 +270,7 @@ class LocalMap:
         the scan is a keyframe candidate, its prediction ``guess`` or LM's pose moved enough from
         ``last_kf`` (``moved_enough``), and the odometry noise ``prior`` is known. Without it the
         search maximises the scan likelihood alone, and along a corridor that slides by the window
-        for a nat or two (tests/test_recovery_trigger.py; the simulated room 1.5 m off)."""
+        for a nat or two (tests/test_recovery_trigger.py; the simulated room 1.2 m off after 50 scans)."""
         c = self.cfg
         return c.recover_keyframes and last_kf is not None and prior is not None and (
             moved_enough(guess, last_kf, c) or moved_enough(m.pose, last_kf, c))

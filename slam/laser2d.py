@@ -32,7 +32,7 @@ from factors.detection import wrap_angle
 from factors.noise import GaussianUniform
 from slam.datasets.carmen import LaserScan, laser_mount, laser_poses, robot_poses
 from slam.frontend2d import (FrontEndChain, FrontEndConfig, LocalMap, OdometryNoise, moved_enough, scan_end_points,
-                             k_sigma_gate, transform)
+                             transform)
 from slam.loops2d import ClosureVerifier, LoopConfig, LoopSearch, relative_bound, select_candidates
 from slam.optimize import optimize
 from slam.posegraph import LoopClosure, edge_noise
@@ -72,8 +72,8 @@ class LaserConfig:
     retime_stalls: bool = False       # odometry that stalled and caught up re-timed (``retime_stale``; off:
                                       # MIT CSAIL's local jumps go, but its map then hinges on scan 1156's
                                       # recovery trigger, BENCHMARKS.md "Odometry that stalls"; with
-                                      # ``FrontEndConfig.recover_keyframes`` it does not: "A recovery trigger
-                                      # without a cliff")
+                                      # ``FrontEndConfig.recover_keyframes`` it does not, MIT CSAIL 0.037, but
+                                      # fr-clinic ~0.30: "Both of today's rules together")
     progress: bool = True
 
 
@@ -451,7 +451,7 @@ class LaserSLAM:
         sc = self.cfg.smoother
         new = self.closures[self._n_optimised_closures:]
         rmax = max((self._whitened(lc, self.values) for lc in new), default=0.0)
-        scales = graduated_scales(rmax, sc.graduated, final, k_sigma_gate(self.cfg.loops.k_sigma) if sc.from_residual else None)
+        scales = graduated_scales(rmax, sc.graduated, final, self.verifier.gate if sc.from_residual else None)
         self.stats["graduated_from_residual"] += scales[0] > max(sc.graduated, default=1.0)
         self._n_optimised_closures = len(self.closures)
         vals = self.values
