@@ -81,7 +81,7 @@ class _Search:
         self.flat, self.lim, self.w, self.grid = mrgrid.flat, lim, mrgrid.grid.w, mrgrid.grid
         self.i, self.j = cells
         self.inside = cells_inside(self.grid, self.i, self.j, lim)
-        self.box = box      # (t_lo, t_hi, y_lo, y_hi, x_lo, x_hi) lattice indices left out, or None
+        self.box = box      # [(t_lo, t_hi, y_lo, y_hi, x_lo, x_hi), ...] lattice index boxes left out, or None
         self.nodes = 0
 
     def cells(self, t: np.ndarray, oy: np.ndarray, ox: np.ndarray) -> np.ndarray:
@@ -100,8 +100,7 @@ class _Search:
             b = a + step
             out[a:b] = self.flat[lev][self.cells(t[a:b], oy[a:b], ox[a:b])].sum(axis=1)
         self.nodes += t.size
-        if self.box is not None:
-            t0, t1, y0, y1, x0, x1 = self.box
+        for t0, t1, y0, y1, x0, x1 in self.box or ():
             w = (1 << lev) - 1
             out[(t >= t0) & (t <= t1) & (oy >= y0) & (oy + w <= y1) & (ox >= x0) & (ox + w <= x1)] = -np.inf
         return out
@@ -127,10 +126,18 @@ class _Search:
 
 
 def _left_out(exclude, cx: float, cy: float, ths: np.ndarray, res: float):
-    """Lattice index box (t_lo, t_hi, y_lo, y_hi, x_lo, x_hi) of the poses within ``exclude`` =
-    (pose, half_xy, half_th): |x - pose_x|, |y - pose_y| <= half_xy and |theta - pose_theta| <= half_th."""
+    """Lattice index boxes [(t_lo, t_hi, y_lo, y_hi, x_lo, x_hi), ...] of the poses within ``exclude`` =
+    (pose, half_xy, half_th): |x - pose_x|, |y - pose_y| <= half_xy and |theta - pose_theta| <= half_th;
+    or a list of such triples (every box left out: the k-th best place after k - 1 others)."""
     if exclude is None:
         return None
+    triples = exclude if isinstance(exclude, list) else [exclude]
+    boxes = [b for b in (_left_out_box(e, cx, cy, ths, res) for e in triples) if b is not None]
+    return boxes or None
+
+
+def _left_out_box(exclude, cx: float, cy: float, ths: np.ndarray, res: float):
+    """One box of :func:`_left_out` (None if no theta of the lattice lies within it)."""
     if len(exclude) != 3:
         raise ValueError(f"exclude: expected (pose, half_xy, half_th), got {exclude!r}")
     px, py, pth = _pose_tuple(as_finite("exclude pose", exclude[0], ndim=1))
@@ -212,7 +219,8 @@ def branch_and_bound_search(mrgrid: MultiResolutionGrid, points, center, *, wind
     above ``min_score`` the result is (``center``, -inf); a higher ``min_score`` prunes more.
     ``exclude`` = (pose, half_xy, half_th): the lattice poses within that box about ``pose`` are
     left out, so the result is the best pose outside a neighbourhood of ``pose`` (the runner-up
-    place of a match); (``center``, -inf) if the box covers the whole window.
+    place of a match); a list of such triples leaves every box out (the k-th distinct place);
+    (``center``, -inf) if the boxes cover the whole window.
     """
     pose, score, _ = search_with_stats(mrgrid, points, center, window_xy=window_xy, window_th=window_th,
                                        step_th=step_th, min_score=min_score, exclude=exclude)

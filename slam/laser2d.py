@@ -362,7 +362,8 @@ class LaserSLAM:
                                        self.local_map.info_scale(pts.shape[0]))
 
     def verify(self, found: list[LoopClosure]) -> None:
-        if not found:
+        alts, self.loop_search.found_hypotheses = self.loop_search.found_hypotheses, []
+        if not found and not alts:
             return
         cache: dict[int, object] = {}
 
@@ -372,6 +373,8 @@ class LaserSLAM:
             return cache[b].body(a, self.kf_pose[b][2])
 
         self.closures += self.verifier.verify(found, self.kf_pose, self._bound, segment)
+        if alts:        # wide-window hypotheses (LoopConfig.hypotheses): the largest consistent set
+            self.closures += self.verifier.hypotheses(alts, self.kf_pose, self._bound, segment, self.closures)
 
     def smooth_if_due(self, k: int) -> np.ndarray:
         """Smooth every ``smoother.every`` keyframes with new closures, and at once when a confirmed

@@ -40,7 +40,11 @@
    dropped at once (``confirm_gated``): the gate trusts the bound, which trusts every accepted
    closure; two gated matches of different keyframes that pass the same cycle test confirm each
    other (``ClosureVerifier.contest``): one closure that agreed with a wrong estimate must not gate
-   out every true match after it.
+   out every true match after it. Wide-window hypotheses (``hypotheses``, off by default): a
+   branch-and-bound window's next distinct optima (``LoopSearch.alternatives``) that pass the quality
+   and ridge tests wait in a pool; the largest pairwise-consistent set of the pool and the pending
+   matches, consistent with the recent accepted closures, is accepted when it spans two keyframes
+   and outnumbers its rivals (``ClosureVerifier.hypotheses``; PCM, Mangelson et al. ICRA 2018).
 In the smoother every closure carries the Gaussian-uniform mixture of ``factors.noise``, on its
 ``LoopClosure.noise_covariance`` (the verification's, unless ``smoother_lattice_cov`` gives the
 smoother its own).
@@ -112,6 +116,11 @@ class LoopConfig:
                                       # such of different keyframes that pass the pairwise cycle test are
                                       # accepted (a closure in the estimate is what is wrong; on: fr-clinic
                                       # nudged at 3000 0.35 -> 0.16, but MIT CSAIL 0.068 -> 0.338, BENCHMARKS.md)
+    hypotheses: int = 0               # wide (branch-and-bound) windows: this many more distinct optima per try
+                                      # (each outside the others' k-sigma boxes), refined, quality + ridge tested,
+                                      # kept as hypotheses; accepted as the largest mutually consistent set that
+                                      # agrees with the recent accepted closures and outnumbers its rivals
+                                      # (``ClosureVerifier.hypotheses``, PCM); 0: off
 
     def __post_init__(self) -> None:
         if self.smoother_lattice_cov not in ("off", "all", "opposite"):
@@ -299,6 +308,7 @@ class LoopSearch:
         self._exhaustive_budget = (2 * 1.2 / cfg.coarse_res + 1) ** 2 * (2 * 0.35 / cfg.step_th + 1)
         self.stats = {"loop_s": 0.0, "loop_tries": 0, "loop_ambiguous": 0, "loop_weak": 0, "loop_not_unique": 0}
         self.gate = k_sigma_gate(cfg.k_sigma)
+        self.found_hypotheses: list[LoopClosure] = []   # ``alternatives`` of the tries since taken
         self.trace: list | None = None   # (k, j, inlier fraction, quality, seen share, runner-up margin
                                          # 2 (log posterior best - runner-up), nan: none) per try, if a list
 
@@ -388,6 +398,60 @@ class LoopSearch:
         d = logmap(relative_pose(best.pose, second.pose))[0]
         return None if float(d @ np.linalg.solve(cov, d)) <= self.gate else second
 
+    def wide(self, cand: Candidate) -> bool:
+        """The window of ``cand`` is searched by branch and bound (its lattice beyond the exhaustive budget)."""
+        c = self.cfg
+        return (2 * cand.window_xy / c.coarse_res + 1) ** 2 * (2 * cand.window_th / c.step_th + 1) > self._exhaustive_budget
+
+    def alternatives(self, k: int, cand: Candidate, grid: ScoreGrid, pts: np.ndarray, coarse_pts: np.ndarray,
+                     guess: np.ndarray, core: ScanToMap, view: "SubmapView", best, info_scale: float) -> list[LoopClosure]:
+        """The next ``hypotheses`` distinct optima of a wide window after ``best`` (``cfg.hypotheses``): branch
+        and bound with the k-sigma boxes of every optimum so far left out (the box of ``runner_up``), each
+        refined by LM and kept if it passes the quality and ridge tests of ``search``. In a corridor the
+        window's single best lattice cell may be a look-alike place while the true one is the second or
+        third; these are the try's hypotheses (``ClosureVerifier.hypotheses`` decides among them)."""
+        c = self.cfg
+        out, taken, modes = [], [], []
+        prev = best
+        for _ in range(c.hypotheses):
+            cov = _with_floor(prev.covariance * info_scale, c.floor)
+            half_xy = max(c.k_sigma * math.sqrt(float(np.linalg.eigvalsh(cov[:2, :2])[-1])), c.cov_window_xy)
+            half_th = max(c.k_sigma * math.sqrt(float(cov[2, 2])), c.cov_window_th)
+            taken.append((prev.pose, half_xy, half_th))
+            modes.append((prev.pose, cov))
+            pose, score = branch_and_bound_search(self._multires_of(cand.j, grid), coarse_pts, guess,
+                                                  window_xy=cand.window_xy, window_th=cand.window_th,
+                                                  step_th=c.step_th, exclude=list(taken))
+            if score == -np.inf:
+                break
+            self.stats["loop_hypotheses_tried"] = self.stats.get("loop_hypotheses_tried", 0) + 1
+            prev = refine(core, pose, iterations=20)
+            if any(_within(m, C, prev.pose, self.gate) for m, C in modes):   # LM fell back into a mode
+                continue
+            lc = self._hypothesis(k, cand, grid, coarse_pts, guess, core, view, prev, info_scale)
+            if lc is not None:
+                out.append(lc)
+        return out
+
+    def _hypothesis(self, k: int, cand: Candidate, grid: ScoreGrid, coarse_pts: np.ndarray, guess: np.ndarray,
+                    core: ScanToMap, view: "SubmapView", match, info_scale: float) -> LoopClosure | None:
+        """``match`` as a closure if it passes the quality (``overlap_quality`` >= ``min_inliers``) and ridge
+        (lattice posterior std <= ``max_sigma``, Olson 2009) tests, else None."""
+        c = self.cfg
+        quality, _ = overlap_quality(core, view, match.pose, self.fe.max_dist)
+        if (quality if c.overlap_quality else match.inlier_fraction) < c.min_inliers:
+            return None
+        lat = lattice_covariance(grid, coarse_pts, match.pose, window_xy=c.cov_window_xy,
+                                 window_th=c.cov_window_th, step_th=0.5 * c.step_th)
+        if math.sqrt(float(np.linalg.eigvalsh(lat[:2, :2]).max())) > c.max_sigma:
+            return None
+        cov = self.closure_covariance(core, match, info_scale, lat)
+        volume = (2 * cand.window_xy) ** 2 * 2 * cand.window_th
+        self.stats["loop_hypotheses"] = self.stats.get("loop_hypotheses", 0) + 1
+        return LoopClosure(cand.j, k, match.pose, cov, quality=quality,
+                           outlier_density=_whitened_density(cov, c.floor, volume),
+                           log_posterior=log_posterior(match, guess, cand.prior, info_scale))
+
     def closure_covariance(self, core: ScanToMap, best, info_scale: float, lat: np.ndarray) -> np.ndarray:
         """(3, 3) body-frame covariance of a loop match (floors are added where it is used):
         ``sandwich_cov``: the cluster-robust sandwich over the matched beams grouped by surface
@@ -410,6 +474,8 @@ class LoopSearch:
             poses = self._coarse(cand, grid, coarse_pts, guess)
             core = ScanToMap(fine, pts, self.fine)
             best = min((refine(core, p, iterations=20) for p in poses), key=lambda m: m.nll)
+            if c.hypotheses and self.wide(cand):
+                self.found_hypotheses += self.alternatives(k, cand, grid, pts, coarse_pts, guess, core, view, best, info_scale)
             quality, seen_share = overlap_quality(core, view, best.pose, self.fe.max_dist)
             trace = [k, cand.j, best.inlier_fraction, quality, seen_share, math.nan]
             if self.trace is not None:
@@ -470,6 +536,12 @@ def log_posterior(match, guess: np.ndarray, prior: np.ndarray | None, info_scale
     return out
 
 
+def _within(mode: np.ndarray, cov: np.ndarray, pose: np.ndarray, gate: float) -> bool:
+    """``pose`` lies inside the chi-square ``gate`` ellipsoid of ``cov`` about ``mode`` (the same mode)."""
+    d = logmap(relative_pose(mode, pose))[0]
+    return float(d @ np.linalg.solve(cov, d)) <= gate
+
+
 def _whitened_density(cov: np.ndarray, floor, volume: float) -> float:
     """Density of a false match (uniform over the search window's ``volume``) in the whitened units
     of the closure noise (``cov`` + floor)."""
@@ -495,9 +567,11 @@ class ClosureVerifier:
         self.gate = k_sigma_gate(cfg.k_sigma)
         self.pending: list[LoopClosure] = []
         self.contested: list[LoopClosure] = []   # gated out, waiting for a consistent partner (confirm_gated)
+        self.pool: list[LoopClosure] = []        # wide-window hypotheses waiting (``hypotheses``)
+        self._pairs: dict[tuple[int, int], bool] = {}   # pairwise cycle test of pool / pending / accepted
         self.moves_map = False      # a confirmed closure disagrees with the estimate: smooth now
         self.stats = {"gated_out": 0, "pending_dropped": 0, "confirmed_pairs": 0, "ambiguous_places": 0,
-                      "gated_confirmed": 0}
+                      "gated_confirmed": 0, "hypotheses_gated": 0, "hypothesis_sets": 0, "hypotheses_accepted": 0}
 
     def verify(self, found: list[LoopClosure], kf_pose: list[np.ndarray], bound: RelativeBound,
                segment_bound) -> list[LoopClosure]:
@@ -567,6 +641,72 @@ class ClosureVerifier:
         self.moves_map = True
         return [partner, lc]
 
+    def hypotheses(self, new: list[LoopClosure], kf_pose: list[np.ndarray], bound: RelativeBound, segment_bound,
+                   closures: list[LoopClosure]) -> list[LoopClosure]:
+        """Accepted closures among the wide-window hypotheses (``LoopSearch.alternatives``, ``hypotheses``).
+
+        Each new hypothesis inside the innovation gate joins the pool (for ``confirm_within`` keyframes);
+        the pool and the pending matches are the nodes, the pairwise cycle test (``_consistent``) the
+        edges. Nodes inconsistent with an accepted closure of the last ``confirm_within`` keyframes
+        are left out (the map is evidence too: two aliases that agree with each other but not with
+        the map lose, PCM, Mangelson et al. 2018). The largest mutually consistent set (maximum clique,
+        counted in distinct keyframes, ties by summed ``log_posterior``) is accepted if it spans two
+        keyframes or more, holds a hypothesis and outnumbers the largest consistent set of its rivals
+        (the nodes inconsistent with it): the true place is the one several tries agree on; an alias
+        of one try has no partner, the aliases of several tries scatter. No new constant: the gate is
+        ``k_sigma_gate``, the window ``confirm_within``."""
+        c = self.cfg
+        for lc in new:
+            if self._gated(lc, kf_pose, bound):
+                self.stats["hypotheses_gated"] += 1
+            else:
+                self.pool.append(lc)
+        if not new:
+            return []
+        newest = max(lc.j for lc in new)
+        self.pool = [h for h in self.pool if newest - h.j <= c.confirm_within]
+        ok = lambda a, b: self._pair(a, b, kf_pose, segment_bound)
+        recent = [lc for lc in closures if lc.accepted and newest - lc.j <= c.confirm_within]
+        nodes = [n for n in self.pool + self.pending if all(ok(n, a) for a in recent)]
+        best = _max_clique(nodes, ok)
+        if len({n.j for n in best}) < 2 or not any(any(n is h for h in self.pool) for n in best):
+            self._prune()
+            return []
+        rivals = [n for n in nodes if not any(n is b for b in best) and not all(ok(n, b) for b in best)]
+        if len({n.j for n in _max_clique(rivals, ok)}) >= len({n.j for n in best}):
+            self._prune()
+            return []
+        self.stats["hypothesis_sets"] += 1
+        self.stats["hypotheses_accepted"] += sum(any(n is h for h in self.pool) for n in best)
+        self.moves_map = True
+        won = {n.j for n in best}
+        self.pool = [h for h in self.pool if h.j not in won and not any(h is b for b in best)]
+        self.pending = [p for p in self.pending if not any(p is b for b in best)]
+        self._prune()
+        return best
+
+    def _gated(self, lc: LoopClosure, kf_pose, bound: RelativeBound) -> bool:
+        """Innovation gate of ``verify`` (sets ``lc.mahalanobis``): True if ``lc`` lies outside it."""
+        est = relative_pose(kf_pose[lc.i], kf_pose[lc.j])[0]
+        r = logmap(relative_pose(lc.relative, est))[0]
+        S = _with_floor(lc.covariance, self.cfg.floor) + bound.body(lc.i, kf_pose[lc.j][2])
+        lc.mahalanobis = float(math.sqrt(r @ np.linalg.solve(S, r)))
+        return lc.mahalanobis ** 2 > self.gate
+
+    def _pair(self, a: LoopClosure, b: LoopClosure, kf_pose, segment_bound) -> bool:
+        """``_consistent`` of a and b, tested once (at the estimate of then; symmetric)."""
+        key = (id(a), id(b)) if id(a) < id(b) else (id(b), id(a))
+        if key not in self._pairs:
+            self._pairs[key] = self._consistent(a, b, kf_pose, segment_bound)
+        return self._pairs[key]
+
+    def _prune(self) -> None:
+        """Forget the pair tests of closures no longer in the pool or pending (their ids may be reused)."""
+        if len(self._pairs) < 4096:
+            return
+        alive = {id(n) for n in self.pool + self.pending}
+        self._pairs = {k: v for k, v in self._pairs.items() if k[0] in alive and k[1] in alive}
+
     def unique_place(self, found: list[LoopClosure], kf_pose, segment_bound) -> list[LoopClosure]:
         """Matches of one keyframe (one try) at mutually inconsistent places (the pairwise cycle
         test fails): the most probable one (``log_posterior``) and those consistent with it if every
@@ -592,3 +732,27 @@ class ClosureVerifier:
         S = (_iso(_with_floor(a.covariance, self.cfg.floor)) + _iso(_with_floor(b.covariance, self.cfg.floor))
              + _iso(segment_bound(a.i, b.i)) + _iso(segment_bound(a.j, b.j)))
         return float(r @ np.linalg.solve(S, r)) <= self.gate
+
+
+def _max_clique(nodes: list, consistent) -> list:
+    """Largest set of ``nodes`` that are pairwise ``consistent`` (Bron-Kerbosch with pivoting), counted
+    in distinct keyframes (``.j``), ties broken by the summed ``log_posterior``: the maximum
+    consistent measurement set of PCM (Mangelson et al., ICRA 2018)."""
+    n = len(nodes)
+    adj = [{b for b in range(n) if b != a and consistent(nodes[a], nodes[b])} for a in range(n)]
+    key = lambda s: (len({nodes[i].j for i in s}), sum(nodes[i].log_posterior for i in s))
+    best: list[set] = [set()]
+
+    def expand(r: set, p: set, x: set) -> None:
+        if not p and not x:
+            if key(r) > key(best[0]) or not best[0]:
+                best[0] = r
+            return
+        u = max(p | x, key=lambda v: len(adj[v] & p))
+        for v in list(p - adj[u]):
+            expand(r | {v}, p & adj[v], x & adj[v])
+            p = p - {v}
+            x = x | {v}
+
+    expand(set(), set(range(n)), set())
+    return [nodes[i] for i in sorted(best[0])]

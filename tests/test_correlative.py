@@ -168,3 +168,32 @@ def test_excluded_neighbourhood_gives_the_runner_up_of_the_lattice(seed):
     assert whole[1] == -np.inf and np.allclose(whole[0], center)
     with pytest.raises(ValueError, match="exclude"):
         branch_and_bound_search(mr, pts, center, exclude=(center, -1.0, 0.1), **win)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_list_of_excluded_boxes_gives_the_best_pose_outside_all_of_them(seed):
+    """``exclude`` = [box, box, ...]: the exhaustive lattice's best pose outside every box (the
+    third distinct place after the best and the runner-up), with its exact score."""
+    rng = np.random.default_rng(20 + seed)
+    walls = _random_walls(rng)
+    grid = _grid(walls, 0.1, 1.5)
+    scan = walls[rng.choice(len(walls), 80)] + rng.normal(0, 0.03, (80, 2))
+    true = np.array([0.2, -0.1, 0.1])
+    pts = _to_robot(scan - true[:2], true[2])
+    center = true + np.array([0.1, 0.1, -0.04])
+    win = dict(window_xy=1.5, window_th=0.25, step_th=0.01)
+    mr = MultiResolutionGrid(grid, 6)
+    best, _ = branch_and_bound_search(mr, pts, center, **win)
+    second, _ = branch_and_bound_search(mr, pts, center, exclude=(best, 0.35, 0.06), **win)
+    boxes = [(best, 0.35, 0.06), (second, 0.35, 0.06)]
+    pose, score = branch_and_bound_search(mr, pts, center, exclude=boxes, **win)
+    ths, dx, dy, sc = lattice_scores(grid, pts, center, **win)
+    x, y = center[0] + dx, center[1] + dy
+    inside = np.zeros(sc.shape, bool)
+    for p, h, t in boxes:
+        inside |= ((np.abs(ths - p[2]) <= t + 1e-9)[:, None]
+                   & ((np.abs(x - p[0]) <= h + 1e-9) & (np.abs(y - p[1]) <= h + 1e-9))[None, :])
+    want = sc[~inside].max()
+    assert abs(score - want) <= 1e-9 * max(1.0, abs(want))
+    for p, h, t in boxes:
+        assert abs(pose[0] - p[0]) > h - 1e-6 or abs(pose[1] - p[1]) > h - 1e-6 or abs(pose[2] - p[2]) > t - 1e-6
