@@ -406,7 +406,10 @@ class LaserSLAM:
     def uncertainty(self, root: int):
         """Propagated covariance bound of keyframe ``root`` relative to every keyframe (slam.loops2d)."""
         n = len(self.kf_pose)
-        acc = [lc for lc in self.closures if lc.accepted]
+        # not the corridor closures (loops ``ridge_closures``): along the corridor they are as wide as
+        # their window, a path through one would widen every later window (MIT CSAIL: 21 -> 542
+        # branch-and-bound windows, BENCHMARKS.md); without them the path bound is still a bound
+        acc = [lc for lc in self.closures if lc.accepted and not lc.ridge]
         chain = np.c_[np.arange(n - 1), np.arange(1, n)]
         edges = np.concatenate([chain, np.array([[lc.i, lc.j] for lc in acc], dtype=int).reshape(-1, 2)])
         fl = np.diag(np.asarray(self.cfg.loops.floor) ** 2)

@@ -51,6 +51,7 @@ smoother its own).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -61,10 +62,11 @@ from scipy.sparse.csgraph import breadth_first_order
 
 from factors.correlative import MultiResolutionGrid, branch_and_bound_search
 from factors.fields import DistanceField
-from factors.scan import EndPointResidual, ScanToMap, ScoreGrid, correlative_search, lattice_covariance, refine
+from factors.scan import EndPointResidual, ScanToMap, ScoreGrid, correlative_search, lattice_covariance, refine, ridge_profile
 from slam.posegraph import LoopClosure
 from slam.se2 import compose, logmap, relative_pose
 from slam.frontend2d import FrontEndConfig, k_sigma_gate, sandwich_covariance, surface_runs, transform
+from slam.relations_nees import adjoint
 
 _J = np.array([[0.0, -1.0], [1.0, 0.0]])
 CACHED_SUBMAPS = 401              # submaps kept for later tries (fields, score grids, branch-and-bound
@@ -98,6 +100,13 @@ class LoopConfig:
     overlap_quality: bool = True      # ... over the beams ending where the submap looked (SubmapView;
                                       # False: over all beams, the rule before issue 9's MIT fix)
     max_sigma: float = 0.08           # reject a match whose lattice posterior std (m) exceeds this
+    ridge_closures: str = "off"       # a match failing that test only along one direction (across-ridge std
+                                      # <= max_sigma: a corridor) is kept as a partial closure, wide along the
+                                      # ridge (``LoopSearch.ridge_closure``): "profile" = the score's posterior
+                                      # along the ridge line over the window, "window" = the window's uniform /
+                                      # the prior bound there (no information); "off": dropped (BENCHMARKS.md)
+    ridge_confirm: str = "full"       # a corridor closure that would move the map waits for a partner: "full" =
+                                      # a full-rank closure, "any" = any closure, "none" = never moves the map
     cov_window_xy: float = 0.4        # lattice around the match for that test (m, rad)
     cov_window_th: float = 0.1
     lattice_cov: bool = False         # True: closure covariance = inverse GN Hessian + that lattice
@@ -123,6 +132,10 @@ class LoopConfig:
                                       # (``ClosureVerifier.hypotheses``, PCM); 0: off
 
     def __post_init__(self) -> None:
+        if self.ridge_closures not in ("off", "profile", "window"):
+            raise ValueError(f"ridge_closures: must be 'off', 'profile' or 'window', got {self.ridge_closures!r}")
+        if self.ridge_confirm not in ("full", "any", "none"):
+            raise ValueError(f"ridge_confirm: must be 'full', 'any' or 'none', got {self.ridge_confirm!r}")
         if self.smoother_lattice_cov not in ("off", "all", "opposite"):
             raise ValueError(f"smoother_lattice_cov: must be 'off', 'all' or 'opposite', got {self.smoother_lattice_cov!r}")
 
@@ -461,6 +474,33 @@ class LoopSearch:
             return sandwich_covariance(core, best.pose, surface_runs(core.points, self.fe))
         return best.covariance * info_scale + (0.5 * (lat + lat.T) if self.cfg.lattice_cov else 0.0)
 
+    def ridge_closure(self, cand: Candidate, grid: ScoreGrid, pts: np.ndarray, pose: np.ndarray, guess: np.ndarray,
+                      u_body: np.ndarray, lat_var: float, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(relative pose, covariance) of a corridor match: the lattice posterior (Olson 2009) of
+        ``pose`` is a ridge along ``u_body`` (its body frame), so the match knows the pose across
+        the ridge and the heading, not along it. Along it the 0.4 m lattice cannot say how wide the
+        ridge is; the variance there comes from the whole window (``ridge_closures``):
+        "profile": mean and variance of the score's posterior along the ridge line through the
+        window (``factors.scan.ridge_profile``), "window": the estimate's position there (no pull)
+        and the larger of the window's uniform variance (2 w)^2 / 12 and the prior bound along u;
+        both at least the lattice's ``lat_var``. The covariance loses its correlations with the
+        along direction: P cov P + var u u^T (P = I - u u^T in the (v_x, v_y, omega) tangent)."""
+        u = np.array([u_body[0], u_body[1], 0.0]) / float(np.linalg.norm(u_body))
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        u_grid = np.array([c * u[0] - s * u[1], s * u[0] + c * u[1]])          # the ridge in the submap frame
+        t_guess = float(u_grid @ (guess[:2] - pose[:2]))                        # the window is centred on the guess
+        w = cand.window_xy
+        if self.cfg.ridge_closures == "profile":
+            t, var = ridge_profile(grid, pts, pose, u_grid, lo=t_guess - w, hi=t_guess + w)
+        else:
+            prior = 0.0 if cand.prior is None else float(u @ cand.prior @ u)
+            t, var = t_guess, max((2.0 * w) ** 2 / 12.0, prior)
+        var = max(var, lat_var)
+        P = np.eye(3) - np.outer(u, u)
+        rel = pose.copy()
+        rel[:2] += t * u_grid
+        return rel, P @ cov @ P + var * np.outer(u, u)
+
     def search(self, k: int, pts: np.ndarray, cands: list[Candidate], kf_pose: list[np.ndarray],
                kf_points: list[np.ndarray], info_scale: float) -> list[LoopClosure]:
         c = self.cfg
@@ -486,10 +526,17 @@ class LoopSearch:
             # ambiguity: the score surface around the match is a ridge (corridor), Olson 2009
             lat = lattice_covariance(grid, coarse_pts, best.pose, window_xy=c.cov_window_xy,
                                      window_th=c.cov_window_th, step_th=0.5 * c.step_th)
-            if math.sqrt(float(np.linalg.eigvalsh(lat[:2, :2]).max())) > c.max_sigma:
+            lam, vec = np.linalg.eigh(0.5 * (lat[:2, :2] + lat[:2, :2].T))
+            ridge = math.sqrt(max(float(lam[-1]), 0.0)) > c.max_sigma
+            if ridge and (c.ridge_closures == "off" or math.sqrt(max(float(lam[0]), 0.0)) > c.max_sigma
+                          or cand.window_xy <= c.min_window_xy):    # the estimate trusted: across it knows
                 self.stats["loop_ambiguous"] += 1
                 continue
             cov = self.closure_covariance(core, best, info_scale, lat)
+            if ridge:                     # a corridor: tight across and in heading, wide along
+                self.stats["loop_ridge"] = self.stats.get("loop_ridge", 0) + 1
+                rel, cov = self.ridge_closure(cand, grid, coarse_pts, best.pose, guess, vec[:, -1], float(lam[-1]), cov)
+                best = dataclasses.replace(best, pose=rel)
             log_post = log_posterior(best, guess, cand.prior, info_scale)
             if c.unique:                  # another place of the window nearly as probable?
                 second = self.runner_up(cand, grid, coarse_pts, guess, core, best, _with_floor(cov, c.floor))
@@ -501,7 +548,8 @@ class LoopSearch:
             # a false match lands anywhere in the window: uniform density there, in whitened units
             volume = (2 * cand.window_xy) ** 2 * 2 * cand.window_th
             lc = LoopClosure(cand.j, k, best.pose, cov, quality=quality,
-                             outlier_density=_whitened_density(cov, c.floor, volume), log_posterior=log_post)
+                             outlier_density=_whitened_density(cov, c.floor, volume), log_posterior=log_post,
+                             ridge=ridge)
             if c.smoother_lattice_cov == "all" or (c.smoother_lattice_cov == "opposite" and abs(best.pose[2]) > math.pi / 2):
                 lc.smoother_covariance = cov + 0.5 * (lat + lat.T)     # what the smoother believes
                 lc.smoother_outlier_density = _whitened_density(lc.smoother_covariance, c.floor, volume)
@@ -559,6 +607,21 @@ def _iso(cov: np.ndarray) -> np.ndarray:
     return np.diag([lam, lam, cov[2, 2]])
 
 
+def cycle_covariance(za: np.ndarray, zb: np.ndarray, pred: np.ndarray, Sa: np.ndarray, Sb: np.ndarray,
+                     Si: np.ndarray, Sk: np.ndarray) -> np.ndarray:
+    """(3, 3) first-order covariance of the cycle residual r = Log(t_k^-1 pred), pred = z_a^-1 t_i z_b,
+    every factor with a right perturbation in its own body tangent (z_a: Sa, z_b: Sb, t_i = T_ia^-1 T_ib:
+    Si at i_b, t_k = T_ka^-1 T_kb: Sk at k_b): z_a Exp(x) -> pred Exp(-Ad(pred^-1) x), t_i Exp(x) ->
+    pred Exp(Ad(z_b^-1) x), z_b Exp(x) -> pred Exp(x), t_k Exp(x) -> Exp(-x) t_k^-1 pred (~ -x, the
+    residual near identity). The full-covariance form of the pairwise test (Olson 2009's pairwise
+    consistency; the isotropic bound ``_iso`` lets every pair through a closure that is wide along a
+    corridor)."""
+    A1 = adjoint(relative_pose(pred, np.zeros(3))[0])       # Ad(pred^-1)
+    A2 = adjoint(relative_pose(zb, np.zeros(3))[0])         # Ad(z_b^-1)
+    S = A1 @ Sa @ A1.T + A2 @ Si @ A2.T + Sb + Sk
+    return 0.5 * (S + S.T)
+
+
 class ClosureVerifier:
     """Gate against the estimate, then pairwise (cycle) consistency for closures that would move it."""
 
@@ -597,11 +660,13 @@ class ClosureVerifier:
                 continue
             if r @ np.linalg.solve(S_z, r) <= self.gate:   # agrees with the map already
                 accepted.append(lc)
+            elif lc.ridge and c.ridge_confirm == "none":   # a corridor closure never moves the map
+                self.stats["ridge_dropped"] = self.stats.get("ridge_dropped", 0) + 1
             else:
                 fresh.append(lc)
         for lc in fresh:
             partner = next((p for p in self.pending + accepted + [f for f in fresh if f is not lc]
-                            if self._consistent(lc, p, kf_pose, segment_bound)), None)
+                            if self._confirms(lc, p) and self._consistent(lc, p, kf_pose, segment_bound)), None)
             if partner is not None:
                 self.stats["confirmed_pairs"] += 1
                 self.moves_map = True
@@ -720,6 +785,12 @@ class ClosureVerifier:
             return []
         return [lc for lc in found if not any(lc is r for r in rivals)]
 
+    def _confirms(self, a: LoopClosure, b: LoopClosure) -> bool:
+        """May b confirm a (or a b)? ``ridge_confirm`` "full": not two corridor closures: they know the
+        same directions and share the corridor's aliasing (MIT CSAIL: pairs of consecutive corridor
+        matches 2-3 m across off, confirmed by each other, BENCHMARKS.md); "any": every pair."""
+        return not (a.ridge and b.ridge and self.cfg.ridge_confirm == "full")
+
     def _consistent(self, a: LoopClosure, b: LoopClosure, kf_pose, segment_bound) -> bool:
         """Cycle i_a -> k_a -> k_b -> i_b -> i_a: z_a^-1 (+) T_ia^-1 T_ib (+) z_b vs T_ka^-1 T_kb."""
         if a.i == b.i and a.j == b.j:
@@ -729,8 +800,13 @@ class ClosureVerifier:
         zi = relative_pose(a.relative, np.zeros(3))[0]                 # z_a^-1
         pred = compose(compose(zi, t_i), b.relative)[0]
         r = logmap(relative_pose(t_k, pred))[0]
-        S = (_iso(_with_floor(a.covariance, self.cfg.floor)) + _iso(_with_floor(b.covariance, self.cfg.floor))
-             + _iso(segment_bound(a.i, b.i)) + _iso(segment_bound(a.j, b.j)))
+        if a.ridge or b.ridge:        # a corridor closure: its wide direction only where it is wide
+            S = cycle_covariance(a.relative, b.relative, pred, _with_floor(a.covariance, self.cfg.floor),
+                                 _with_floor(b.covariance, self.cfg.floor), segment_bound(a.i, b.i),
+                                 segment_bound(a.j, b.j))
+        else:
+            S = (_iso(_with_floor(a.covariance, self.cfg.floor)) + _iso(_with_floor(b.covariance, self.cfg.floor))
+                 + _iso(segment_bound(a.i, b.i)) + _iso(segment_bound(a.j, b.j)))
         return float(r @ np.linalg.solve(S, r)) <= self.gate
 
 

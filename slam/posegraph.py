@@ -25,6 +25,8 @@ class LoopClosure:
                                                     # the verification uses)
     smoother_outlier_density: float = math.nan      # ... and its outlier density
     log_posterior: float = math.nan  # match log-likelihood (tempered) + log prior density: places compared
+    ridge: bool = False              # a corridor match: its covariance is wide along the corridor
+                                     # (slam.loops2d ``ridge_closures``): full-covariance cycle test
 
     @property
     def noise_covariance(self) -> np.ndarray:
