@@ -20,7 +20,10 @@
    0.35 rad window, beyond it the multi-resolution branch and bound of
    ``factors.correlative``, same optimum), refined by LM on the likelihood field;
    kept if its quality is high and its score surface is no ridge (lattice posterior std,
-   Olson 2009). Quality = mean inlier responsibility over the beams that end where the
+   Olson 2009); with ``ridge_closures`` a ridge only along one direction (a corridor) in a window
+   wider than the smallest is kept as a partial closure, its covariance as wide as the window
+   along the ridge (``LoopSearch.ridge_closure``), and pairs with such a closure take the
+   full-covariance cycle test (``cycle_covariance``). Quality = mean inlier responsibility over the beams that end where the
    submap's keyframes looked (``SubmapView``, ``overlap_quality``): a corridor revisited in the
    opposite direction, or a hall entered from another side, sees much the submap never saw;
    those beams are evidence neither for nor against the match (scored over all beams, such
@@ -102,11 +105,15 @@ class LoopConfig:
     max_sigma: float = 0.08           # reject a match whose lattice posterior std (m) exceeds this
     ridge_closures: str = "off"       # a match failing that test only along one direction (across-ridge std
                                       # <= max_sigma: a corridor) is kept as a partial closure, wide along the
-                                      # ridge (``LoopSearch.ridge_closure``): "profile" = the score's posterior
+                                      # ridge (``LoopSearch.ridge_closure``), only in windows wider than the
+                                      # smallest (the estimate not trusted): "profile" = the score's posterior
                                       # along the ridge line over the window, "window" = the window's uniform /
-                                      # the prior bound there (no information); "off": dropped (BENCHMARKS.md)
-    ridge_confirm: str = "full"       # a corridor closure that would move the map waits for a partner: "full" =
-                                      # a full-rank closure, "any" = any closure, "none" = never moves the map
+                                      # the prior bound there (no information); "off": dropped (on, "window":
+                                      # fr-clinic worse, MIT CSAIL = main as logged, BENCHMARKS.md)
+    ridge_confirm: str = "any"        # a corridor closure that would move the map waits for a partner: "any" =
+                                      # any consistent closure (as every closure), "full" = a full-rank one,
+                                      # "none" = it never moves the map (MIT CSAIL, before the window rule
+                                      # below: 0.30 / 0.49 / 0.38, BENCHMARKS.md)
     cov_window_xy: float = 0.4        # lattice around the match for that test (m, rad)
     cov_window_th: float = 0.1
     lattice_cov: bool = False         # True: closure covariance = inverse GN Hessian + that lattice
@@ -526,8 +533,9 @@ class LoopSearch:
             # ambiguity: the score surface around the match is a ridge (corridor), Olson 2009
             lat = lattice_covariance(grid, coarse_pts, best.pose, window_xy=c.cov_window_xy,
                                      window_th=c.cov_window_th, step_th=0.5 * c.step_th)
-            lam, vec = np.linalg.eigh(0.5 * (lat[:2, :2] + lat[:2, :2].T))
-            ridge = math.sqrt(max(float(lam[-1]), 0.0)) > c.max_sigma
+            ridge = math.sqrt(float(np.linalg.eigvalsh(lat[:2, :2]).max())) > c.max_sigma
+            if ridge:
+                lam, vec = np.linalg.eigh(0.5 * (lat[:2, :2] + lat[:2, :2].T))
             if ridge and (c.ridge_closures == "off" or math.sqrt(max(float(lam[0]), 0.0)) > c.max_sigma
                           or cand.window_xy <= c.min_window_xy):    # the estimate trusted: across it knows
                 self.stats["loop_ambiguous"] += 1

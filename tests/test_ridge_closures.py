@@ -56,7 +56,7 @@ def _corridor_search(mode: str, truth: np.ndarray, estimate: np.ndarray, window:
     kf_pose = [np.zeros(3)] * (n - 1) + [estimate]
     kf_points = [_scan_of(walls, np.zeros(3), 12.0)] * (n - 1)
     scan = _scan_of(walls, truth, 6.0)            # inside the submap over the whole window: no end in view
-    search = LoopSearch(LoopConfig(ridge_closures=mode), FrontEndConfig())
+    search = LoopSearch(LoopConfig(ridge_closures=mode, ridge_confirm="any"), FrontEndConfig())
     prior = np.diag([(window / 3) ** 2, (window / 3) ** 2, 0.1 ** 2])
     found = search.search(n - 1, scan, [Candidate(0, window, 0.35, prior)], kf_pose, kf_points + [scan], info_scale=1.0)
     return found, search
