@@ -63,7 +63,8 @@ def load(name: str, max_scans: int | None):
     odo = None
     if odo_mode == "odom":
         odo = odometry_at_scans(log.scans, np.array([o.time for o in log.odometry]),
-                                np.array([o.pose for o in log.odometry]), "odom", laser_mount(log.scans, log.params))
+                                np.array([o.pose for o in log.odometry]), "odom", laser_mount(log.scans, log.params),
+                                stalls=LaserConfig().retime_stalls)   # as the CLI
     rel = None
     if rel_file:
         rel = read_relations(dataset_path(*rel_file.split("/")))

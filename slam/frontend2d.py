@@ -23,7 +23,7 @@ and do not see through (``static_points``: moving objects out). Optionally
 (``FrontEndConfig.degenerate_odometry``, off: fr-clinic's score no better, BENCHMARKS.md) a match that
 even the recovery search leaves with fewer than ``recover_below`` of its beams agreeing with the map
 is degenerate and the scan takes the odometry's prediction. At every keyframe candidate
-(``FrontEndConfig.recover_keyframes``, off: MIT CSAIL better, fr-clinic worse, BENCHMARKS.md) the recovery search runs whatever LM's inlier fraction, and
+(``FrontEndConfig.recover_keyframes``, on: BENCHMARKS.md "Eight draws per log") the recovery search runs whatever LM's inlier fraction, and
 the lower negative log posterior of LM's optimum and the search's is kept: the scans that enter the
 graph do not depend on which side of ``recover_below`` a wrong LM optimum ends.
 """
@@ -71,15 +71,15 @@ class FrontEndConfig:
                                       # scan goes on from the odometry's prediction, no match edge
                                       # information (``LocalMap.match``; off: fr-clinic's scan-5101
                                       # turn goes, but 60 closures, not 158, BENCHMARKS.md)
-    recover_keyframes: bool = False   # the recovery search also at every keyframe candidate (the
+    recover_keyframes: bool = True    # the recovery search also at every keyframe candidate (the
                                       # prediction or LM's pose moved ``kf_distance`` / ``kf_angle``
                                       # from the last keyframe), whatever LM's inlier fraction: the
                                       # best posterior of LM and the search is kept (``LocalMap.match``;
-                                      # BENCHMARKS.md "A recovery trigger without a cliff")
-    recover_gate: bool = False        # a keyframe candidate's search replaces LM's optimum only if its
+                                      # BENCHMARKS.md "A recovery trigger without a cliff"; on since issue 9's
+                                      # 8-draw measurement, "Eight draws per log": MIT CSAIL median 0.071 -> 0.041)
+    recover_gate: bool = True         # a keyframe candidate's search replaces LM's optimum only if its
                                       # posterior is higher by the chi-square(3) 3-sigma gate (2 x gap >
-                                      # 14.16; off: with recover_keyframes + retime_stalls MIT CSAIL 0.041,
-                                      # fr-clinic median 0.24 against 0.18, BENCHMARKS.md "Both of today's rules")
+                                      # 14.16, ``k_sigma_gate``; without it fr-clinic's as-logged run 0.30)
     recover_window_xy: float = 0.3    # (m, half width)
     recover_window_th: float = 0.4    # (rad, half width)
     surface_incidence: float = 0.1745 # end points of one surface up to this grazing angle (rad,

@@ -69,11 +69,10 @@ class LaserConfig:
     odometry: str = "flaser"          # "flaser": pose fields of the laser lines; "odom": ODOM lines
     honest_covariances: bool = False  # also record every match's sandwich covariance (LaserResult.chain,
                                       # for slam.relations_nees; ~0.3 ms a scan, the pipeline does not use it)
-    retime_stalls: bool = False       # odometry that stalled and caught up re-timed (``retime_stale``; off:
-                                      # MIT CSAIL's local jumps go, but its map then hinges on scan 1156's
-                                      # recovery trigger, BENCHMARKS.md "Odometry that stalls"; with
-                                      # ``FrontEndConfig.recover_keyframes`` it does not, MIT CSAIL 0.037, but
-                                      # fr-clinic ~0.30: "Both of today's rules together")
+    retime_stalls: bool = True        # odometry that stalled and caught up re-timed (``retime_stale``; no
+                                      # constant: a catch-up faster than every other step of the log); with
+                                      # ``FrontEndConfig.recover_keyframes`` MIT CSAIL's map no longer hinges on
+                                      # one recovery threshold (BENCHMARKS.md "Eight draws per log")
     progress: bool = True
 
 

@@ -14,12 +14,12 @@ from slam.laser2d import LaserConfig  # noqa: E402
 
 def test_overrides_set_nested_and_top_level_fields_and_leave_the_rest():
     base = LaserConfig(progress=False)
-    cfg = with_overrides(base, ["front_end.recover_keyframes=True", "retime_stalls=True",
+    cfg = with_overrides(base, ["front_end.recover_keyframes=False", "retime_stalls=False",
                                 "loops.max_window_xy=12.5", "smoother.graduated=(10.0, 3.0)"])
-    assert cfg.front_end.recover_keyframes is True and cfg.retime_stalls is True
+    assert cfg.front_end.recover_keyframes is False and cfg.retime_stalls is False
     assert cfg.loops.max_window_xy == 12.5 and cfg.smoother.graduated == (10.0, 3.0)
     assert cfg.loops.k_sigma == base.loops.k_sigma and cfg.front_end.recover_gate == base.front_end.recover_gate
-    assert base.front_end.recover_keyframes is False and base.retime_stalls is False   # not mutated
+    assert base.front_end.recover_keyframes is True and base.retime_stalls is True   # not mutated
 
 
 @pytest.mark.parametrize("item, words", [("front_end.no_such=1", "FrontEndConfig has no field 'no_such'"),

@@ -152,15 +152,16 @@ def test_stalled_odometry_that_catches_up_is_retimed():
     t_bad = t.copy()
     t_bad[24] = t_bad[23]
     assert not stale_odometry(t_bad, logged).any()
-    # the laser lines' and the ODOM lines' odometry re-time with ``stalls`` (the pipeline's default: off)
+    # the laser lines' and the ODOM lines' odometry re-time with ``stalls`` (the pipeline's default: on)
     from slam.datasets.carmen import LaserScan
     scans = [LaserScan(stamp=f"{x:.6f}", time=x, ranges=np.ones(3), angles=np.zeros(3), max_range=80.0,
                        pose=p, odom=p) for x, p in zip(t, logged)]
     np.testing.assert_allclose(odometry_at_scans(scans, stalls=True), fixed)
     np.testing.assert_array_equal(odometry_at_scans(scans), logged)
     np.testing.assert_allclose(odometry_at_scans(scans, t, logged, "odom", stalls=True), fixed, atol=1e-9)
-    assert not LaserConfig().retime_stalls
-    np.testing.assert_allclose(LaserSLAM(LaserConfig(retime_stalls=True))._odometry(scans, None), fixed)
+    assert LaserConfig().retime_stalls
+    np.testing.assert_allclose(LaserSLAM(LaserConfig())._odometry(scans, None), fixed)
+    np.testing.assert_array_equal(LaserSLAM(LaserConfig(retime_stalls=False))._odometry(scans, None), logged)
 
 
 def test_mit_csail_stall_at_scans_321_to_325_is_retimed(shared_data):
