@@ -110,7 +110,8 @@ class LoopConfig:
                                       # along the ridge line over the window, "window" = the window's uniform /
                                       # the prior bound there (no information); "off": dropped (on, "window":
                                       # fr-clinic median 0.18 -> 0.32 under nudges, MIT CSAIL s=700 0.097 ->
-                                      # 0.345: corridor matches alias across, BENCHMARKS.md)
+                                      # 0.345: corridor matches alias across; with recover_keyframes on:
+                                      # fr-clinic 0.244 -> 0.303, MIT CSAIL 0.041 -> 0.038, BENCHMARKS.md)
     ridge_confirm: str = "any"        # a corridor closure that would move the map waits for a partner: "any" =
                                       # any consistent closure (as every closure), "full" = a full-rank one,
                                       # "none" = it never moves the map (MIT CSAIL, before the window rule
