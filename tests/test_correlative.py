@@ -139,20 +139,25 @@ def test_bad_input():
         branch_and_bound_search(mr, pts, (0, 0, 0), window_xy=100.0, window_th=0.1, step_th=0.02)
 
 
-@pytest.mark.parametrize("seed", range(3))
-def test_excluded_neighbourhood_gives_the_runner_up_of_the_lattice(seed):
-    """``exclude`` = (best pose, half_xy, half_th): the result is the exhaustive lattice's best
-    pose outside that box (the runner-up place), with its exact score; a box covering the whole
-    window gives (center, -inf)."""
-    rng = np.random.default_rng(10 + seed)
+def _exclusion_scene(seed: int):
+    """Random walls, a noisy scan of them 0.15 m / 0.04 rad off the window's centre: (score grid,
+    its multi-resolution tables, scan points, centre, window) for the ``exclude`` tests."""
+    rng = np.random.default_rng(seed)
     walls = _random_walls(rng)
     grid = _grid(walls, 0.1, 1.5)
     scan = walls[rng.choice(len(walls), 80)] + rng.normal(0, 0.03, (80, 2))
     true = np.array([0.2, -0.1, 0.1])
     pts = _to_robot(scan - true[:2], true[2])
     center = true + np.array([0.1, 0.1, -0.04])
-    win = dict(window_xy=1.5, window_th=0.25, step_th=0.01)
-    mr = MultiResolutionGrid(grid, 6)
+    return grid, MultiResolutionGrid(grid, 6), pts, center, dict(window_xy=1.5, window_th=0.25, step_th=0.01)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_excluded_neighbourhood_gives_the_runner_up_of_the_lattice(seed):
+    """``exclude`` = (best pose, half_xy, half_th): the result is the exhaustive lattice's best
+    pose outside that box (the runner-up place), with its exact score; a box covering the whole
+    window gives (center, -inf)."""
+    grid, mr, pts, center, win = _exclusion_scene(10 + seed)
     best, _ = branch_and_bound_search(mr, pts, center, **win)
     box = (best, 0.35, 0.06)
     pose, score = branch_and_bound_search(mr, pts, center, exclude=box, **win)
@@ -174,15 +179,7 @@ def test_excluded_neighbourhood_gives_the_runner_up_of_the_lattice(seed):
 def test_a_list_of_excluded_boxes_gives_the_best_pose_outside_all_of_them(seed):
     """``exclude`` = [box, box, ...]: the exhaustive lattice's best pose outside every box (the
     third distinct place after the best and the runner-up), with its exact score."""
-    rng = np.random.default_rng(20 + seed)
-    walls = _random_walls(rng)
-    grid = _grid(walls, 0.1, 1.5)
-    scan = walls[rng.choice(len(walls), 80)] + rng.normal(0, 0.03, (80, 2))
-    true = np.array([0.2, -0.1, 0.1])
-    pts = _to_robot(scan - true[:2], true[2])
-    center = true + np.array([0.1, 0.1, -0.04])
-    win = dict(window_xy=1.5, window_th=0.25, step_th=0.01)
-    mr = MultiResolutionGrid(grid, 6)
+    grid, mr, pts, center, win = _exclusion_scene(20 + seed)
     best, _ = branch_and_bound_search(mr, pts, center, **win)
     second, _ = branch_and_bound_search(mr, pts, center, exclude=(best, 0.35, 0.06), **win)
     boxes = [(best, 0.35, 0.06), (second, 0.35, 0.06)]
