@@ -309,23 +309,31 @@ def test_loop_candidates_come_from_the_covariance_not_a_radius():
     assert [c.j for c in near] == [0] and near[0].window_xy == cfg.min_window_xy   # small sigma -> small window
 
 
+def straight_line(drift: float, bound_xy: float, bound_th: float, n: int = 200):
+    """Keyframes on a 40 m straight line whose estimate is ``drift`` m off along it after keyframe
+    60, a flat relative bound (``bound_xy`` m, ``bound_th`` rad), a stiff graph segment, and
+    ``closure(i, j, off)``: the true relative pose of i seen from j, ``off`` m off along the line
+    (log posterior -off^2). Returns (estimate, bound, segment_bound, closure)."""
+    from slam.loops2d import RelativeBound
+    truth = np.c_[np.linspace(0, 40, n), np.zeros(n), np.zeros(n)]
+    est = truth.copy()
+    est[60:, 0] += drift
+    bound = RelativeBound(pos=np.tile(np.eye(2) * bound_xy ** 2, (n, 1, 1)), cross=np.zeros((n, 2)),
+                          heading=np.full(n, bound_th ** 2), reached=np.ones(n, bool))
+    cov = np.diag([1e-4, 1e-4, 1e-5])
+
+    def closure(i: int, j: int, off: float = 0.0) -> LoopClosure:
+        z = relative_pose(truth[i], truth[j])[0] + [off, 0.0, 0.0]
+        return LoopClosure(i, j, z, cov, outlier_density=1e-3, log_posterior=-off ** 2)
+    return list(est), bound, (lambda a, c: np.diag([1e-4, 1e-4, 1e-6])), closure
+
+
 def test_wrong_closure_is_rejected_by_pairwise_consistency():
     """Two closures that each move the map: both accepted when their cycle is consistent; a
     closure off by 0.8 m along a corridor (symmetric geometry) waits alone and is dropped."""
-    from slam.loops2d import ClosureVerifier, LoopConfig, RelativeBound
+    from slam.loops2d import ClosureVerifier, LoopConfig
     cfg = LoopConfig()
-    n = 200
-    truth = np.c_[np.linspace(0, 40, n), np.zeros(n), np.zeros(n)]
-    est = truth.copy()
-    est[60:, 0] += 0.5                                             # 0.5 m drift after keyframe 60
-    b = RelativeBound(pos=np.tile(np.eye(2) * 0.5 ** 2, (n, 1, 1)), cross=np.zeros((n, 2)),
-                      heading=np.full(n, 0.05 ** 2), reached=np.ones(n, bool))
-    seg = lambda a, c: np.diag([1e-4, 1e-4, 1e-6])
-    cov = np.diag([1e-4, 1e-4, 1e-5])
-
-    def closure(i, j, off=0.0):
-        z = relative_pose(truth[i], truth[j])[0] + [off, 0.0, 0.0]
-        return LoopClosure(i, j, z, cov, outlier_density=1e-3)
+    est, b, seg, closure = straight_line(drift=0.5, bound_xy=0.5, bound_th=0.05)   # 0.5 m after keyframe 60
     v = ClosureVerifier(cfg)
     assert v.verify([closure(10, 70)], list(est), b, seg) == []    # alone: pending
     got = v.verify([closure(12, 72)], list(est), b, seg)

@@ -5,7 +5,7 @@ import numpy as np
 
 from slam.posegraph import LoopClosure
 from slam.se2 import compose, relative_pose
-from tests.test_laser2d import _niche_corridor, _seen_from
+from tests.test_laser2d import _niche_corridor, _seen_from, straight_line
 
 
 def _look_alike_corridor():
@@ -50,20 +50,9 @@ def test_the_true_place_is_kept_as_a_hypothesis_when_an_alias_matches_best():
     assert hyps0 == [] and len(found0) == 1 and np.allclose(at(found0[0]), at(found[0]))
 
 
-def _line(n: int = 200):
-    from slam.loops2d import RelativeBound
-    truth = np.c_[np.linspace(0, 40, n), np.zeros(n), np.zeros(n)]
-    est = truth.copy()
-    est[60:, 0] += 3.0                                   # 3 m error after a long loop
-    wide = RelativeBound(pos=np.tile(np.eye(2) * 4.0 ** 2, (n, 1, 1)), cross=np.zeros((n, 2)),
-                         heading=np.full(n, 0.1 ** 2), reached=np.ones(n, bool))
-    seg = lambda a, c: np.diag([1e-4, 1e-4, 1e-6])
-    cov = np.diag([1e-4, 1e-4, 1e-5])
-
-    def closure(i, j, off=0.0):
-        z = relative_pose(truth[i], truth[j])[0] + [off, 0.0, 0.0]
-        return LoopClosure(i, j, z, cov, outlier_density=1e-3, log_posterior=-off ** 2)
-    return list(est), wide, seg, closure
+def _line():
+    """3 m estimate error after a long loop, a 4 m / 0.1 rad bound (``straight_line``)."""
+    return straight_line(drift=3.0, bound_xy=4.0, bound_th=0.1)
 
 
 def test_hypotheses_that_several_tries_agree_on_are_accepted_the_scattered_aliases_not():
