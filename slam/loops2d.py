@@ -375,8 +375,7 @@ class LoopSearch:
         """Best lattice poses of the window: exhaustive (top 3) while the lattice is no larger than
         that of the smallest-window search budget, else branch and bound (same optimum)."""
         c = self.cfg
-        n_lat = (2 * cand.window_xy / c.coarse_res + 1) ** 2 * (2 * cand.window_th / c.step_th + 1)
-        if n_lat <= self._exhaustive_budget:
+        if not self.wide(cand):
             return correlative_search(grid, pts, guess, window_xy=cand.window_xy, window_th=cand.window_th,
                                       step_th=c.step_th, top=3)[0]
         self.stats["loop_bnb"] = self.stats.get("loop_bnb", 0) + 1
@@ -409,16 +408,21 @@ class LoopSearch:
         LM; None if the box covers the window or LM ends inside the best's k-sigma ellipsoid
         (chi-square gate: the same mode, not another place)."""
         c = self.cfg
-        half_xy = max(c.k_sigma * math.sqrt(float(np.linalg.eigvalsh(cov[:2, :2])[-1])), c.cov_window_xy)
-        half_th = max(c.k_sigma * math.sqrt(float(cov[2, 2])), c.cov_window_th)
         pose, score = branch_and_bound_search(self._multires_of(cand.j, grid), pts, guess, window_xy=cand.window_xy,
                                               window_th=cand.window_th, step_th=c.step_th,
-                                              exclude=(best.pose, half_xy, half_th))
+                                              exclude=self._mode_box(best.pose, cov))
         if score == -np.inf:
             return None
         second = refine(core, pose, iterations=20)
-        d = logmap(relative_pose(best.pose, second.pose))[0]
-        return None if float(d @ np.linalg.solve(cov, d)) <= self.gate else second
+        return None if _within(best.pose, cov, second.pose, self.gate) else second
+
+    def _mode_box(self, pose: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, float, float]:
+        """(pose, half_xy, half_th): the box of k sigma of ``cov``'s largest position std and its
+        heading std about ``pose``, at least the ``cov_window`` of the ridge test (one optimum's mode)."""
+        c = self.cfg
+        half_xy = max(c.k_sigma * math.sqrt(float(np.linalg.eigvalsh(cov[:2, :2])[-1])), c.cov_window_xy)
+        half_th = max(c.k_sigma * math.sqrt(float(cov[2, 2])), c.cov_window_th)
+        return pose, half_xy, half_th
 
     def wide(self, cand: Candidate) -> bool:
         """The window of ``cand`` is searched by branch and bound (its lattice beyond the exhaustive budget)."""
@@ -437,9 +441,7 @@ class LoopSearch:
         prev = best
         for _ in range(c.hypotheses):
             cov = _with_floor(prev.covariance * info_scale, c.floor)
-            half_xy = max(c.k_sigma * math.sqrt(float(np.linalg.eigvalsh(cov[:2, :2])[-1])), c.cov_window_xy)
-            half_th = max(c.k_sigma * math.sqrt(float(cov[2, 2])), c.cov_window_th)
-            taken.append((prev.pose, half_xy, half_th))
+            taken.append(self._mode_box(prev.pose, cov))
             modes.append((prev.pose, cov))
             pose, score = branch_and_bound_search(self._multires_of(cand.j, grid), coarse_pts, guess,
                                                   window_xy=cand.window_xy, window_th=cand.window_th,
@@ -463,15 +465,13 @@ class LoopSearch:
         quality, _ = overlap_quality(core, view, match.pose, self.fe.max_dist)
         if (quality if c.overlap_quality else match.inlier_fraction) < c.min_inliers:
             return None
-        lat = lattice_covariance(grid, coarse_pts, match.pose, window_xy=c.cov_window_xy,
-                                 window_th=c.cov_window_th, step_th=0.5 * c.step_th)
+        lat = self._ridge_lattice(grid, coarse_pts, match.pose)
         if math.sqrt(float(np.linalg.eigvalsh(lat[:2, :2]).max())) > c.max_sigma:
             return None
         cov = self.closure_covariance(core, match, info_scale, lat)
-        volume = (2 * cand.window_xy) ** 2 * 2 * cand.window_th
         self.stats["loop_hypotheses"] = self.stats.get("loop_hypotheses", 0) + 1
         return LoopClosure(cand.j, k, match.pose, cov, quality=quality,
-                           outlier_density=_whitened_density(cov, c.floor, volume),
+                           outlier_density=_whitened_density(cov, c.floor, _window_volume(cand)),
                            log_posterior=log_posterior(match, guess, cand.prior, info_scale))
 
     def closure_covariance(self, core: ScanToMap, best, info_scale: float, lat: np.ndarray) -> np.ndarray:
@@ -482,6 +482,13 @@ class LoopSearch:
         if self.cfg.sandwich_cov:
             return sandwich_covariance(core, best.pose, surface_runs(core.points, self.fe))
         return best.covariance * info_scale + (0.5 * (lat + lat.T) if self.cfg.lattice_cov else 0.0)
+
+    def _ridge_lattice(self, grid: ScoreGrid, coarse_pts: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        """(3, 3) lattice posterior covariance about ``pose`` (``cov_window``, half the heading step):
+        the ridge test's surface (Olson 2009)."""
+        c = self.cfg
+        return lattice_covariance(grid, coarse_pts, pose, window_xy=c.cov_window_xy,
+                                  window_th=c.cov_window_th, step_th=0.5 * c.step_th)
 
     def ridge_closure(self, cand: Candidate, grid: ScoreGrid, pts: np.ndarray, pose: np.ndarray, guess: np.ndarray,
                       u_body: np.ndarray, lat_var: float, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -533,8 +540,7 @@ class LoopSearch:
                 self.stats["loop_weak"] += 1
                 continue
             # ambiguity: the score surface around the match is a ridge (corridor), Olson 2009
-            lat = lattice_covariance(grid, coarse_pts, best.pose, window_xy=c.cov_window_xy,
-                                     window_th=c.cov_window_th, step_th=0.5 * c.step_th)
+            lat = self._ridge_lattice(grid, coarse_pts, best.pose)
             ridge = math.sqrt(float(np.linalg.eigvalsh(lat[:2, :2]).max())) > c.max_sigma
             if ridge:
                 lam, vec = np.linalg.eigh(0.5 * (lat[:2, :2] + lat[:2, :2].T))
@@ -556,7 +562,7 @@ class LoopSearch:
                         self.stats["loop_not_unique"] += 1
                         continue
             # a false match lands anywhere in the window: uniform density there, in whitened units
-            volume = (2 * cand.window_xy) ** 2 * 2 * cand.window_th
+            volume = _window_volume(cand)
             lc = LoopClosure(cand.j, k, best.pose, cov, quality=quality,
                              outlier_density=_whitened_density(cov, c.floor, volume), log_posterior=log_post,
                              ridge=ridge)
@@ -598,6 +604,11 @@ def _within(mode: np.ndarray, cov: np.ndarray, pose: np.ndarray, gate: float) ->
     """``pose`` lies inside the chi-square ``gate`` ellipsoid of ``cov`` about ``mode`` (the same mode)."""
     d = logmap(relative_pose(mode, pose))[0]
     return float(d @ np.linalg.solve(cov, d)) <= gate
+
+
+def _window_volume(cand: Candidate) -> float:
+    """Volume (m^2 rad) of ``cand``'s search window, where a false match lands uniformly."""
+    return (2 * cand.window_xy) ** 2 * 2 * cand.window_th
 
 
 def _whitened_density(cov: np.ndarray, floor, volume: float) -> float:
@@ -658,11 +669,7 @@ class ClosureVerifier:
         if c.unique:
             found = self.unique_place(found, kf_pose, segment_bound)
         for lc in found:
-            est = relative_pose(kf_pose[lc.i], kf_pose[lc.j])[0]
-            r = logmap(relative_pose(lc.relative, est))[0]
-            S_z = _with_floor(lc.covariance, c.floor)
-            S = S_z + bound.body(lc.i, kf_pose[lc.j][2])
-            lc.mahalanobis = float(math.sqrt(r @ np.linalg.solve(S, r)))
+            r, S_z = self._innovation(lc, kf_pose, bound)
             if lc.mahalanobis ** 2 > self.gate:
                 self.stats["gated_out"] += 1
                 if c.confirm_gated:
@@ -760,12 +767,19 @@ class ClosureVerifier:
         self._prune()
         return best
 
-    def _gated(self, lc: LoopClosure, kf_pose, bound: RelativeBound) -> bool:
-        """Innovation gate of ``verify`` (sets ``lc.mahalanobis``): True if ``lc`` lies outside it."""
+    def _innovation(self, lc: LoopClosure, kf_pose, bound: RelativeBound) -> tuple[np.ndarray, np.ndarray]:
+        """(r, S_z): the closure's residual against the estimate and its floored covariance; sets
+        ``lc.mahalanobis`` against S_z + the bound (the innovation gate's statistic)."""
         est = relative_pose(kf_pose[lc.i], kf_pose[lc.j])[0]
         r = logmap(relative_pose(lc.relative, est))[0]
-        S = _with_floor(lc.covariance, self.cfg.floor) + bound.body(lc.i, kf_pose[lc.j][2])
+        S_z = _with_floor(lc.covariance, self.cfg.floor)
+        S = S_z + bound.body(lc.i, kf_pose[lc.j][2])
         lc.mahalanobis = float(math.sqrt(r @ np.linalg.solve(S, r)))
+        return r, S_z
+
+    def _gated(self, lc: LoopClosure, kf_pose, bound: RelativeBound) -> bool:
+        """Innovation gate of ``verify`` (sets ``lc.mahalanobis``): True if ``lc`` lies outside it."""
+        self._innovation(lc, kf_pose, bound)
         return lc.mahalanobis ** 2 > self.gate
 
     def _pair(self, a: LoopClosure, b: LoopClosure, kf_pose, segment_bound) -> bool:
