@@ -19,10 +19,10 @@ is weak, the odometry carries the step. Every scan keeps its own beam angles,
 count and maximum range (ROBOTLASER1 logs change them from line to line): nothing here
 stacks scans into one array. Optionally (``FrontEndConfig.static_map``, off: MIT CSAIL's map worse,
 fr-clinic's no better, BENCHMARKS.md) the local map holds only the end points the other local keyframes confirm
-and do not see through (``static_points``: moving objects out). Optionally
-(``FrontEndConfig.degenerate_odometry``, off: fr-clinic's score no better, BENCHMARKS.md) a match that
+and do not see through (``static_points``: moving objects out). A match that
 even the recovery search leaves with fewer than ``recover_below`` of its beams agreeing with the map
-is degenerate and the scan takes the odometry's prediction. At every keyframe candidate
+is degenerate and the scan takes the odometry's prediction (``FrontEndConfig.degenerate_odometry``, on:
+fr-clinic's near-object turn at scan 5101 goes, BENCHMARKS.md "A view filled by a near object"). At every keyframe candidate
 (``FrontEndConfig.recover_keyframes``, on: BENCHMARKS.md "Eight draws per log") the recovery search runs whatever LM's inlier fraction, and
 the lower negative log posterior of LM's optimum and the search's is kept: the scans that enter the
 graph do not depend on which side of ``recover_below`` a wrong LM optimum ends.
@@ -67,10 +67,11 @@ class FrontEndConfig:
     info_beams: int = 180             # a match's information is capped at that of this many beams
     local_keyframes: int = 12         # local map = last N keyframes, cropped to local_radius
     recover_below: float = 0.5        # inlier fraction below which a correlative search re-matches
-    degenerate_odometry: bool = False # a match still below it after that search is degenerate: the
+    degenerate_odometry: bool = True  # a match still below it after that search is degenerate: the
                                       # scan goes on from the odometry's prediction, no match edge
-                                      # information (``LocalMap.match``; off: fr-clinic's scan-5101
-                                      # turn goes, but 60 closures, not 158, BENCHMARKS.md)
+                                      # information (``LocalMap.match``; on since issue 9's 8 draws:
+                                      # fr-clinic median 0.284 -> 0.153, no degenerate scan on Intel,
+                                      # FR079, MIT CSAIL, FR101, BENCHMARKS.md "A view filled by a near object")
     recover_keyframes: bool = True    # the recovery search also at every keyframe candidate (the
                                       # prediction or LM's pose moved ``kf_distance`` / ``kf_angle``
                                       # from the last keyframe), whatever LM's inlier fraction: the

@@ -122,7 +122,8 @@ def test_gate_pose_keeps_the_heading_through_a_view_filled_by_a_near_object():
     turns the match by ~20 deg where the odometry goes straight, and the front end keeps that
     heading. With ``gate_pose`` the keyframe step that fails the odometry gate takes the
     odometry's step, with ``degenerate_odometry`` the degenerate scan does: the
-    heading error after them stays small (simulated room, no loop closing)."""
+    heading error after them stays small (simulated room, no loop closing). The defaults are
+    ``degenerate_odometry``'s."""
     from slam.demos import simulated_scans
     from slam.laser2d import LaserConfig, run_laser_slam
     from slam.se2 import relative_pose
@@ -130,9 +131,10 @@ def test_gate_pose_keeps_the_heading_through_a_view_filled_by_a_near_object():
     for k in (150, 151):
         scans[k].ranges = 0.8 + 0.3 * np.sin(3 * scans[k].angles)
     err = {}
-    for name, fe in (("match", FrontEndConfig()), ("gate_pose", FrontEndConfig(odometry_gate=True, gate_pose=True)),
-                     ("degenerate", FrontEndConfig(degenerate_odometry=True))):
+    for name, fe in (("match", FrontEndConfig(degenerate_odometry=False)), ("gate_pose", FrontEndConfig(odometry_gate=True, gate_pose=True)),
+                     ("degenerate", FrontEndConfig(degenerate_odometry=True)), ("defaults", FrontEndConfig())):
         P = np.asarray(run_laser_slam(scans, LaserConfig(progress=False, loop_closing=False, front_end=fe)).poses)
         e = relative_pose(truth[140], truth[140:]) - relative_pose(P[140], P[140:])
         err[name] = np.degrees(np.abs((e[:, 2] + np.pi) % (2 * np.pi) - np.pi).max())
     assert err["match"] > 10.0 and err["gate_pose"] < 3.0 and err["degenerate"] < 3.0, err
+    assert err["defaults"] == err["degenerate"], err              # on by default (issue 9's 8 draws)
