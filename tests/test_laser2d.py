@@ -551,7 +551,7 @@ def test_recovery_search_keeps_the_odometry_along_a_corridor():
     one, the posterior the near one."""
     from factors.noise import GaussianUniform
     from slam.frontend2d import FrontEndConfig, LocalMap, scan_end_points
-    fe = FrontEndConfig(recover_below=1.01)                        # always run the recovery search
+    fe = FrontEndConfig(recover_below=1.01, degenerate_odometry=False)   # always run the recovery search
     xs = np.arange(-25.0, 25.0, 0.01)
     post = lambda x, y0: np.c_[np.full(40, x), np.linspace(y0, 1.0125, 40)]
     walls = np.r_[np.c_[xs, np.full_like(xs, 1.0125)], np.c_[xs, np.full_like(xs, -1.0125)],
