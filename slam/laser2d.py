@@ -33,7 +33,8 @@ from factors.noise import GaussianUniform
 from slam.datasets.carmen import LaserScan, laser_mount, laser_poses, robot_poses
 from slam.frontend2d import (FrontEndChain, FrontEndConfig, LocalMap, OdometryNoise, moved_enough, scan_end_points,
                              transform)
-from slam.loops2d import ClosureVerifier, LoopConfig, LoopSearch, relative_bound, select_candidates
+from slam.loops2d import (ClosureVerifier, LoopConfig, LoopSearch, guided_candidates, relative_bound, select_candidates,
+                          sweep_candidates)
 from slam.optimize import optimize
 from slam.posegraph import LoopClosure, edge_noise
 from slam.se2 import compose, expmap, logmap, relative_pose
@@ -354,8 +355,12 @@ class LaserSLAM:
         if not self.cfg.loop_closing or k < c.min_gap or k % c.every:
             return []
         self._bound = self.uncertainty(k)
-        cands = select_candidates(np.array(self.kf_pose), self._bound, k, c,
+        poses = np.array(self.kf_pose)
+        cands = select_candidates(poses, self._bound, k, c,
                                   lambda p, q: self.loop_search.covers(p, q, self.kf_pose, self.kf_points, k))
+        if c.sweep:     # the region beyond the capped windows: guided by pending swept matches, then swept
+            cands += guided_candidates(poses, self._bound, k, c, self.verifier.pending, [cd.j for cd in cands])
+            cands += sweep_candidates(poses, self._bound, k, c, [cd.j for cd in cands], self.loop_search.swept)
         pts = self.kf_match_points[k]
         return self.loop_search.search(k, pts, cands, self.kf_pose, self.kf_points,
                                        self.local_map.info_scale(pts.shape[0]))

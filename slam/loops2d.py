@@ -14,7 +14,11 @@
    first, each outside what the picks' submaps saw): after a long loop the true partner is tried
    even when a parallel corridor is nearer in the estimate. The search window of each is ``k_sigma`` standard deviations
    (position: largest eigenvalue; heading), at least the 1.2 m / 0.35 rad of the exhaustive
-   search, at most 20 m / 1 rad.
+   search, at most 20 m / 1 rad. Where the bound is wider than that cap (``sweep``, off by default,
+   ``sweep_candidates``) a window about the estimate cannot hold the partner however it is
+   placed: the places of the region are asked in turn, most probable first, a few per try, each
+   in a window about its own keyframe; a pending match of them guides the next tries to where it
+   puts the robot (``guided_candidates``), and only independent evidence confirms it.
 3. ``LoopSearch.search``: correlative search of k's scan in the submap of the candidate over
    that window (exhaustive ``factors.scan.correlative_search`` up to the lattice of a 1.2 m /
    0.35 rad window, beyond it the multi-resolution branch and bound of
@@ -139,6 +143,16 @@ class LoopConfig:
                                       # kept as hypotheses; accepted as the largest mutually consistent set that
                                       # agrees with the recent accepted closures and outnumbers its rivals
                                       # (``ClosureVerifier.hypotheses``, PCM); 0: off
+    sweep: int = 0                    # when the k-sigma region is wider than ``max_window_xy``: this many more places
+                                      # of it per try, most probable first, each not tried for ``confirm_within``
+                                      # keyframes, each searched in a window about its own keyframe
+                                      # (``sweep_candidates``); a pending match of them guides the next tries'
+                                      # search to where it puts the robot (``guided_candidates``), and it is
+                                      # confirmed only by independent evidence (``ClosureVerifier._independent``);
+                                      # 0: off
+    independent: bool = False         # every closure that would move the map needs a partner of another
+                                      # keyframe onto a submap sharing no keyframe with its own (always on for
+                                      # ``sweep`` matches); off: any other closure passing the cycle test
 
     def __post_init__(self) -> None:
         if self.ridge_closures not in ("off", "profile", "window"):
@@ -222,6 +236,8 @@ class Candidate:
     window_xy: float
     window_th: float
     prior: np.ndarray | None = None   # (3, 3) bound of k relative to j, k's body frame (None: flat)
+    guess: np.ndarray | None = None   # window centre, k in j's frame (None: the estimate's relative pose)
+    swept: bool = False               # a place of the sweep or a guided search (``sweep``)
 
 
 def select_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopConfig,
@@ -278,6 +294,103 @@ def select_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: Loop
     return out
 
 
+def _region(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopConfig):
+    """(j, m2) of the older keyframes inside k's k-sigma region (``select_candidates``' test: the gap
+    beyond ``overlap_radius`` within k sigma along the line of sight) and their squared prior
+    Mahalanobis distance (gap / sigma)^2; None if none."""
+    last = k - cfg.min_gap
+    if last < 0:
+        return None
+    j = np.arange(last + 1)
+    d = poses[j, :2] - poses[k, :2]
+    dist = np.hypot(d[:, 0], d[:, 1])
+    u = d / np.maximum(dist, 1e-9)[:, None]
+    var_u = np.maximum(np.einsum("ni,nij,nj->n", u, bound.pos[j], u), 1e-12)
+    eff = np.maximum(dist - cfg.overlap_radius, 0.0)
+    inside = (eff <= cfg.k_sigma * np.sqrt(var_u)) & bound.reached[j]
+    return (j[inside], eff[inside] ** 2 / var_u[inside]) if inside.any() else None
+
+
+def sweep_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopConfig, taken: list[int],
+                     tried: dict[int, int]) -> list[Candidate]:
+    """Places of the k-sigma region beyond the reach of the capped windows (``sweep``): where the
+    bound's k-sigma position half width (largest eigenvalue) exceeds ``max_window_xy``, a window
+    centred on the estimate cannot hold the true partner, however it is placed (fr-clinic's return
+    after the right loop: 46 m off, bound 60 m, BENCHMARKS.md). Instead each place is asked "is the
+    robot here?": a submap centre of the region, the most probable first (prior Mahalanobis
+    distance), not in ``taken`` (this try's picks) nor within ``overlap_radius`` of them, not
+    tried in the last ``confirm_within`` keyframes (``tried``: centre -> keyframe, updated),
+    searched in a window of ``overlap_radius`` (the overlap of two scans, the places' spacing) about
+    the place's own keyframe, heading from the estimate +- k sigma. Over successive keyframes the
+    sweep covers the region (the robot sees one place for many keyframes). Returns <= ``sweep``."""
+    reg = _region(poses, bound, k, cfg)
+    if reg is None or cfg.sweep <= 0:
+        return []
+    j, m2 = reg
+    lam = np.linalg.eigvalsh(bound.pos[j])[:, -1]
+    beyond = cfg.k_sigma * np.sqrt(np.maximum(lam, 0.0)) > cfg.max_window_xy
+    if not beyond.any():
+        return []
+    j, m2 = j[beyond], m2[beyond]
+    last = k - cfg.min_gap
+    centres = np.minimum(np.round(j / cfg.submap).astype(int) * cfg.submap, last)
+    picks: list[int] = []
+    out = []
+    for idx in np.argsort(m2, kind="stable"):
+        if len(out) >= cfg.sweep:
+            break
+        jc = int(centres[idx])
+        if jc in taken or jc in picks or k - tried.get(jc, -10 ** 9) <= cfg.confirm_within:
+            continue
+        near = list(taken) + picks
+        if near and np.hypot(*(poses[near, :2] - poses[jc, :2]).T).min() <= cfg.overlap_radius:
+            continue
+        picks.append(jc)
+        tried[jc] = k
+        sth = math.sqrt(max(float(bound.heading[jc]), 0.0))
+        head = relative_pose(poses[jc], poses[k])[0][2]
+        out.append(Candidate(jc, float(np.clip(cfg.overlap_radius, cfg.min_window_xy, cfg.max_window_xy)),
+                             float(np.clip(cfg.k_sigma * sth, cfg.min_window_th, cfg.max_window_th)),
+                             _with_floor(bound.body(jc, float(poses[k, 2])), cfg.floor),
+                             guess=np.array([0.0, 0.0, head]), swept=True))
+    return out
+
+
+def guided_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopConfig, pending: list[LoopClosure],
+                      taken: list[int]) -> list[Candidate]:
+    """For each pending swept match a (i, j, z) (``sweep``): where it puts keyframe k, W = T_i z T_j^-1 T_k,
+    searched in the submap nearest W whose keyframes are disjoint from a's (|centre - i| > 2 ``submap``:
+    the partner must be independent evidence), the window about W of k sigma of k's bound relative to
+    j (the odometry since a, the bound's position and heading), clipped as every window. Aliases are
+    predicted as faithfully as the true place; what decides is whether the scan k, seen elsewhere,
+    still matches there (``ClosureVerifier._independent``). Prior None: the bound is centred on the
+    estimate, not on W (``log_posterior`` then counts the likelihood alone)."""
+    last = k - cfg.min_gap
+    out, seen = [], set(taken)
+    for a in pending:
+        if not a.swept or a.j >= k or last < 0:
+            continue
+        W = compose(compose(poses[a.i], a.relative)[0], relative_pose(poses[a.j], poses[k])[0])[0]
+        js = np.arange(last + 1)
+        js = js[np.abs(js - a.i) > 2 * cfg.submap]
+        if js.size == 0:
+            continue
+        jn = int(js[np.argmin(np.hypot(*(poses[js, :2] - W[:2]).T))])
+        jc = min(int(round(jn / cfg.submap)) * cfg.submap, last)
+        if abs(jc - a.i) <= 2 * cfg.submap:
+            jc = jn
+        if jc in seen:
+            continue
+        seen.add(jc)
+        S = bound.pos[a.j]
+        sxy = math.sqrt(max(float(np.linalg.eigvalsh(S)[-1]), 0.0))
+        sth = math.sqrt(max(float(bound.heading[a.j]), 0.0))
+        out.append(Candidate(jc, float(np.clip(cfg.k_sigma * sxy, cfg.min_window_xy, cfg.max_window_xy)),
+                             float(np.clip(cfg.k_sigma * sth, cfg.min_window_th, cfg.max_window_th)),
+                             None, guess=relative_pose(poses[jc], W)[0], swept=True))
+    return out
+
+
 # ---------------------------------------------------------------------- 3. search
 @dataclass
 class SubmapView:
@@ -331,6 +444,7 @@ class LoopSearch:
         self.stats = {"loop_s": 0.0, "loop_tries": 0, "loop_ambiguous": 0, "loop_weak": 0, "loop_not_unique": 0}
         self.gate = k_sigma_gate(cfg.k_sigma)
         self.found_hypotheses: list[LoopClosure] = []   # ``alternatives`` of the tries since taken
+        self.swept: dict[int, int] = {}   # place (submap centre) -> keyframe of its last sweep try (``sweep``)
         self.trace: list | None = None   # (k, j, inlier fraction, quality, seen share, runner-up margin
                                          # 2 (log posterior best - runner-up), nan: none) per try, if a list
 
@@ -526,7 +640,10 @@ class LoopSearch:
         for cand in cands:
             self.stats["loop_tries"] += 1
             fine, grid, view = self.submap(cand.j, kf_pose, kf_points, k)
-            guess = relative_pose(kf_pose[cand.j], kf_pose[k])[0]
+            est = relative_pose(kf_pose[cand.j], kf_pose[k])[0]
+            guess = est if cand.guess is None else cand.guess
+            if cand.swept:
+                self.stats["loop_swept"] = self.stats.get("loop_swept", 0) + 1
             poses = self._coarse(cand, grid, coarse_pts, guess)
             core = ScanToMap(fine, pts, self.fine)
             best = min((refine(core, p, iterations=20) for p in poses), key=lambda m: m.nll)
@@ -553,7 +670,7 @@ class LoopSearch:
                 self.stats["loop_ridge"] = self.stats.get("loop_ridge", 0) + 1
                 rel, cov = self.ridge_closure(cand, grid, coarse_pts, best.pose, guess, vec[:, -1], float(lam[-1]), cov)
                 best = dataclasses.replace(best, pose=rel)
-            log_post = log_posterior(best, guess, cand.prior, info_scale)
+            log_post = log_posterior(best, est, cand.prior, info_scale)
             if c.unique:                  # another place of the window nearly as probable?
                 second = self.runner_up(cand, grid, coarse_pts, guess, core, best, _with_floor(cov, c.floor))
                 if second is not None:
@@ -565,7 +682,7 @@ class LoopSearch:
             volume = _window_volume(cand)
             lc = LoopClosure(cand.j, k, best.pose, cov, quality=quality,
                              outlier_density=_whitened_density(cov, c.floor, volume), log_posterior=log_post,
-                             ridge=ridge)
+                             ridge=ridge, swept=cand.swept)
             if c.smoother_lattice_cov == "all" or (c.smoother_lattice_cov == "opposite" and abs(best.pose[2]) > math.pi / 2):
                 lc.smoother_covariance = cov + 0.5 * (lat + lat.T)     # what the smoother believes
                 lc.smoother_outlier_density = _whitened_density(lc.smoother_covariance, c.floor, volume)
@@ -812,8 +929,19 @@ class ClosureVerifier:
     def _confirms(self, a: LoopClosure, b: LoopClosure) -> bool:
         """May b confirm a (or a b)? ``ridge_confirm`` "full": not two corridor closures: they know the
         same directions and share the corridor's aliasing (MIT CSAIL: pairs of consecutive corridor
-        matches 2-3 m across off, confirmed by each other, BENCHMARKS.md); "any": every pair."""
+        matches 2-3 m across off, confirmed by each other, BENCHMARKS.md); "any": every pair. With
+        ``independent`` (always for ``sweep`` matches) only independent evidence (``_independent``)."""
+        if (self.cfg.independent or a.swept or b.swept) and not self._independent(a, b):
+            self.stats["not_independent"] = self.stats.get("not_independent", 0) + 1
+            return False
         return not (a.ridge and b.ridge and self.cfg.ridge_confirm == "full")
+
+    def _independent(self, a: LoopClosure, b: LoopClosure) -> bool:
+        """a and b are independent evidence: scans of different keyframes matched onto submaps that share
+        no keyframe (centres more than 2 ``submap`` apart). Two consecutive keyframes matched onto one
+        stretch of a corridor shifted alike (fr-clinic s=1500: 6592/6595 onto 1545-1553, 130 m off) see
+        the same walls in the same map; they pass the cycle test together whatever the shift."""
+        return a.j != b.j and abs(a.i - b.i) > 2 * self.cfg.submap
 
     def _consistent(self, a: LoopClosure, b: LoopClosure, kf_pose, segment_bound) -> bool:
         """Cycle i_a -> k_a -> k_b -> i_b -> i_a: z_a^-1 (+) T_ia^-1 T_ib (+) z_b vs T_ka^-1 T_kb."""

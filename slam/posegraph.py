@@ -27,6 +27,8 @@ class LoopClosure:
     log_posterior: float = math.nan  # match log-likelihood (tempered) + log prior density: places compared
     ridge: bool = False              # a corridor match: its covariance is wide along the corridor
                                      # (slam.loops2d ``ridge_closures``): full-covariance cycle test
+    swept: bool = False              # from a place of the k-sigma region's sweep or a search guided by such a
+                                     # match (slam.loops2d ``sweep``): confirmed only by independent evidence
 
     @property
     def noise_covariance(self) -> np.ndarray:
