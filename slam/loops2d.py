@@ -149,10 +149,13 @@ class LoopConfig:
                                       # (``sweep_candidates``); a pending match of them guides the next tries'
                                       # search to where it puts the robot (``guided_candidates``), and it is
                                       # confirmed only by independent evidence (``ClosureVerifier._independent``);
-                                      # 0: off
+                                      # 0: off (2: fr-clinic 8 draws median 0.2845 -> 0.2948, p 0.57, at most one
+                                      # swept match per run, none accepted: the change is the submap cache's;
+                                      # MIT CSAIL / FR079 / FR101: never fires, BENCHMARKS.md)
     independent: bool = False         # every closure that would move the map needs a partner of another
                                       # keyframe onto a submap sharing no keyframe with its own (always on for
                                       # ``sweep`` matches); off: any other closure passing the cycle test
+                                      # (not measured on whole logs, BENCHMARKS.md)
 
     def __post_init__(self) -> None:
         if self.ridge_closures not in ("off", "profile", "window"):
