@@ -155,7 +155,8 @@ class LoopConfig:
     independent: bool = False         # every closure that would move the map needs a partner of another
                                       # keyframe onto a submap sharing no keyframe with its own (always on for
                                       # ``sweep`` matches); off: any other closure passing the cycle test
-                                      # (not measured on whole logs, BENCHMARKS.md)
+                                      # (on, with ``sweep``: fr-clinic s=1500 0.4611 -> 0.1433, but MIT CSAIL
+                                      # 0.0460 -> 0.0577 as logged, worse on 4 of 4 draws, BENCHMARKS.md)
 
     def __post_init__(self) -> None:
         if self.ridge_closures not in ("off", "profile", "window"):
