@@ -152,10 +152,14 @@ class LoopConfig:
                                       # 0: off (2: fr-clinic 8 draws median 0.2845 -> 0.2948, p 0.57, at most one
                                       # swept match per run, none accepted: the change is the submap cache's;
                                       # MIT CSAIL / FR079 / FR101: never fires, BENCHMARKS.md)
-    independent: bool = False         # every closure that would move the map needs a partner of another
-                                      # keyframe onto a submap sharing no keyframe with its own (always on for
-                                      # ``sweep`` matches); off: any other closure passing the cycle test
-                                      # (on, with ``sweep``: fr-clinic s=1500 0.4611 -> 0.1433, but MIT CSAIL
+    independent: str = "off"          # a closure that would move the map needs a partner of another keyframe
+                                      # onto a submap sharing no keyframe with its own (always for ``sweep``
+                                      # matches): "all" = every closure, "capped" = if one of the two was searched
+                                      # in a window at ``max_window_xy`` (the bound beyond the cap: after a long
+                                      # loop); "off": any other closure passing the cycle test ("capped" with
+                                      # ``sweep``=2: fr-clinic s=1500 0.4611 -> 0.1939, the return closed by swept
+                                      # matches; "capped" alone: as logged 0.1461 -> 0.2575; MIT CSAIL unchanged)
+                                      # ("all" with ``sweep``: fr-clinic s=1500 0.4611 -> 0.1433, but MIT CSAIL
                                       # 0.0460 -> 0.0577 as logged, worse on 4 of 4 draws, BENCHMARKS.md)
 
     def __post_init__(self) -> None:
@@ -163,6 +167,8 @@ class LoopConfig:
             raise ValueError(f"ridge_closures: must be 'off', 'profile' or 'window', got {self.ridge_closures!r}")
         if self.ridge_confirm not in ("full", "any", "none"):
             raise ValueError(f"ridge_confirm: must be 'full', 'any' or 'none', got {self.ridge_confirm!r}")
+        if self.independent not in ("off", "all", "capped"):
+            raise ValueError(f"independent: must be 'off', 'all' or 'capped', got {self.independent!r}")
         if self.smoother_lattice_cov not in ("off", "all", "opposite"):
             raise ValueError(f"smoother_lattice_cov: must be 'off', 'all' or 'opposite', got {self.smoother_lattice_cov!r}")
 
@@ -686,7 +692,7 @@ class LoopSearch:
             volume = _window_volume(cand)
             lc = LoopClosure(cand.j, k, best.pose, cov, quality=quality,
                              outlier_density=_whitened_density(cov, c.floor, volume), log_posterior=log_post,
-                             ridge=ridge, swept=cand.swept)
+                             ridge=ridge, swept=cand.swept, capped=cand.window_xy >= c.max_window_xy)
             if c.smoother_lattice_cov == "all" or (c.smoother_lattice_cov == "opposite" and abs(best.pose[2]) > math.pi / 2):
                 lc.smoother_covariance = cov + 0.5 * (lat + lat.T)     # what the smoother believes
                 lc.smoother_outlier_density = _whitened_density(lc.smoother_covariance, c.floor, volume)
@@ -934,8 +940,12 @@ class ClosureVerifier:
         """May b confirm a (or a b)? ``ridge_confirm`` "full": not two corridor closures: they know the
         same directions and share the corridor's aliasing (MIT CSAIL: pairs of consecutive corridor
         matches 2-3 m across off, confirmed by each other, BENCHMARKS.md); "any": every pair. With
-        ``independent`` (always for ``sweep`` matches) only independent evidence (``_independent``)."""
-        if (self.cfg.independent or a.swept or b.swept) and not self._independent(a, b):
+        ``independent`` (always for ``sweep`` matches) only independent evidence (``_independent``): "all"
+        for every pair, "capped" for pairs with a match from a window at the cap."""
+        c = self.cfg
+        need = (c.independent == "all" or a.swept or b.swept
+                or (c.independent == "capped" and (a.capped or b.capped)))
+        if need and not self._independent(a, b):
             self.stats["not_independent"] = self.stats.get("not_independent", 0) + 1
             return False
         return not (a.ridge and b.ridge and self.cfg.ridge_confirm == "full")

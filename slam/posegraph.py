@@ -29,6 +29,7 @@ class LoopClosure:
                                      # (slam.loops2d ``ridge_closures``): full-covariance cycle test
     swept: bool = False              # from a place of the k-sigma region's sweep or a search guided by such a
                                      # match (slam.loops2d ``sweep``): confirmed only by independent evidence
+    capped: bool = False             # its search window was at the cap (slam.loops2d ``max_window_xy``)
 
     @property
     def noise_covariance(self) -> np.ndarray:

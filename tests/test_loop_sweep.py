@@ -89,6 +89,22 @@ def test_alias_confirmed_only_by_itself_is_rejected():
     plain = ClosureVerifier(LoopConfig())
     plain.verify([closure(10, 70, 3.0)], list(est), b, seg)
     assert len(plain.verify([closure(14, 72, 3.0)], list(est), b, seg)) == 2    # the alias confirms itself
-    strict = ClosureVerifier(LoopConfig(independent=True))
+    strict = ClosureVerifier(LoopConfig(independent="all"))
     strict.verify([closure(10, 70, 3.0)], list(est), b, seg)
     assert strict.verify([closure(14, 72, 3.0)], list(est), b, seg) == []
+
+
+def test_independent_capped_only_for_windows_at_the_cap():
+    """``independent="capped"``: the alias pair of consecutive keyframes is refused when one of them was
+    searched in a window at ``max_window_xy`` (``LoopClosure.capped``), and confirms as before when neither was."""
+    import pytest
+    from slam.loops2d import ClosureVerifier, LoopConfig
+    est, b, seg, closure = straight_line(drift=5.0, bound_xy=30.0, bound_th=0.1)
+    for capped, n in ((True, 0), (False, 2)):
+        v = ClosureVerifier(LoopConfig(independent="capped"))
+        a = closure(10, 70, 3.0)
+        a.capped = capped
+        v.verify([a], list(est), b, seg)
+        assert len(v.verify([closure(14, 72, 3.0)], list(est), b, seg)) == n
+    with pytest.raises(ValueError):
+        LoopConfig(independent="yes")
