@@ -261,19 +261,11 @@ def select_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: Loop
     ``overlap_radius`` from every pick and not ``covers(pick, centre)`` (the pick's submap saw
     the centre's position: a wide-window search there already holds that place). Window = k
     sigma, clipped to [min_window, max_window]; prior = the bound at the centre (k's body frame)."""
+    reg = _region(poses, bound, k, cfg)
+    if reg is None:
+        return []
+    j, m2, dist = reg
     last = k - cfg.min_gap
-    if last < 0:
-        return []
-    j = np.arange(last + 1)
-    d = poses[j, :2] - poses[k, :2]
-    dist = np.hypot(d[:, 0], d[:, 1])
-    u = d / np.maximum(dist, 1e-9)[:, None]
-    var_u = np.einsum("ni,nij,nj->n", u, bound.pos[j], u)
-    eff = np.maximum(dist - cfg.overlap_radius, 0.0)
-    inside = (eff <= cfg.k_sigma * np.sqrt(np.maximum(var_u, 1e-12))) & bound.reached[j]
-    if not inside.any():
-        return []
-    j, dist, m2 = j[inside], dist[inside], eff[inside] ** 2 / np.maximum(var_u[inside], 1e-12)
     lam = np.linalg.eigvalsh(bound.pos[j])[:, -1]
     centres = np.minimum(np.round(j / cfg.submap).astype(int) * cfg.submap, last)
     picks: list[int] = []
@@ -305,9 +297,10 @@ def select_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: Loop
 
 
 def _region(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopConfig):
-    """(j, m2) of the older keyframes inside k's k-sigma region (``select_candidates``' test: the gap
-    beyond ``overlap_radius`` within k sigma along the line of sight) and their squared prior
-    Mahalanobis distance (gap / sigma)^2; None if none."""
+    """(j, m2, dist) of the older keyframes inside k's k-sigma region (the gap beyond
+    ``overlap_radius`` within k sigma along the line of sight, at least ``min_gap`` keyframes older),
+    their squared prior Mahalanobis distance (gap / sigma)^2 and their distance in the estimate;
+    None if none. The region of ``select_candidates`` and ``sweep_candidates``."""
     last = k - cfg.min_gap
     if last < 0:
         return None
@@ -318,7 +311,7 @@ def _region(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopConfig):
     var_u = np.maximum(np.einsum("ni,nij,nj->n", u, bound.pos[j], u), 1e-12)
     eff = np.maximum(dist - cfg.overlap_radius, 0.0)
     inside = (eff <= cfg.k_sigma * np.sqrt(var_u)) & bound.reached[j]
-    return (j[inside], eff[inside] ** 2 / var_u[inside]) if inside.any() else None
+    return (j[inside], eff[inside] ** 2 / var_u[inside], dist[inside]) if inside.any() else None
 
 
 def sweep_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopConfig, taken: list[int],
@@ -336,7 +329,7 @@ def sweep_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopC
     reg = _region(poses, bound, k, cfg)
     if reg is None or cfg.sweep <= 0:
         return []
-    j, m2 = reg
+    j, m2, _ = reg
     lam = np.linalg.eigvalsh(bound.pos[j])[:, -1]
     beyond = cfg.k_sigma * np.sqrt(np.maximum(lam, 0.0)) > cfg.max_window_xy
     if not beyond.any():
