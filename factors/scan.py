@@ -509,9 +509,7 @@ def ridge_profile(grid: ScoreGrid, points: np.ndarray, pose, direction, *, lo: f
     if not hi > lo:
         raise ValueError(f"ridge_profile: need hi > lo, got [{lo}, {hi}]")
     t = np.arange(lo, hi + 0.5 * grid.res, grid.res)
-    c, s = np.cos(th), np.sin(th)
-    wx = c * pts[:, 0] - s * pts[:, 1] + x
-    wy = s * pts[:, 0] + c * pts[:, 1] + y
+    wx, wy = _transform(x, y, th, pts).T
     jj = np.clip(np.floor((wx[None] + t[:, None] * u[0] - grid.origin[0]) / grid.res).astype(np.intp), 0, grid.w - 1)
     ii = np.clip(np.floor((wy[None] + t[:, None] * u[1] - grid.origin[1]) / grid.res).astype(np.intp), 0, grid.h - 1)
     sc = grid.flat[ii * grid.w + jj].sum(axis=1)

@@ -267,7 +267,7 @@ def select_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: Loop
     j, m2, dist = reg
     last = k - cfg.min_gap
     lam = np.linalg.eigvalsh(bound.pos[j])[:, -1]
-    centres = np.minimum(np.round(j / cfg.submap).astype(int) * cfg.submap, last)
+    centres = _centres(j, cfg, last)
     picks: list[int] = []
     for idx in np.argsort(dist, kind="stable"):             # the nearest submaps (local consistency)
         if len(picks) >= cfg.candidates:
@@ -288,12 +288,22 @@ def select_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: Loop
             picks.append(jc)
     out = []
     for jc in picks:
-        sxy = math.sqrt(max(float(np.linalg.eigvalsh(bound.pos[jc])[-1]), 0.0))
-        sth = math.sqrt(max(float(bound.heading[jc]), 0.0))
-        out.append(Candidate(jc, float(np.clip(cfg.k_sigma * sxy, cfg.min_window_xy, cfg.max_window_xy)),
-                             float(np.clip(cfg.k_sigma * sth, cfg.min_window_th, cfg.max_window_th)),
-                             _with_floor(bound.body(jc, float(poses[k, 2])), cfg.floor)))
+        out.append(Candidate(jc, *_window(bound, jc, cfg), _with_floor(bound.body(jc, float(poses[k, 2])), cfg.floor)))
     return out
+
+
+def _window(bound: RelativeBound, j: int, cfg: LoopConfig) -> tuple[float, float]:
+    """(half_xy, half_th) of the search window from the bound at j: k sigma of the largest position
+    std and of the heading std, clipped to [min_window, max_window]."""
+    sxy = math.sqrt(max(float(np.linalg.eigvalsh(bound.pos[j])[-1]), 0.0))
+    sth = math.sqrt(max(float(bound.heading[j]), 0.0))
+    return (float(np.clip(cfg.k_sigma * sxy, cfg.min_window_xy, cfg.max_window_xy)),
+            float(np.clip(cfg.k_sigma * sth, cfg.min_window_th, cfg.max_window_th)))
+
+
+def _centres(j: np.ndarray, cfg: LoopConfig, last: int) -> np.ndarray:
+    """Submap centre keyframe of each keyframe j (the nearest multiple of ``submap``, at most ``last``)."""
+    return np.minimum(np.round(j / cfg.submap).astype(int) * cfg.submap, last)
 
 
 def _region(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopConfig):
@@ -335,8 +345,7 @@ def sweep_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopC
     if not beyond.any():
         return []
     j, m2 = j[beyond], m2[beyond]
-    last = k - cfg.min_gap
-    centres = np.minimum(np.round(j / cfg.submap).astype(int) * cfg.submap, last)
+    centres = _centres(j, cfg, k - cfg.min_gap)
     picks: list[int] = []
     out = []
     for idx in np.argsort(m2, kind="stable"):
@@ -350,11 +359,9 @@ def sweep_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopC
             continue
         picks.append(jc)
         tried[jc] = k
-        sth = math.sqrt(max(float(bound.heading[jc]), 0.0))
         head = relative_pose(poses[jc], poses[k])[0][2]
         out.append(Candidate(jc, float(np.clip(cfg.overlap_radius, cfg.min_window_xy, cfg.max_window_xy)),
-                             float(np.clip(cfg.k_sigma * sth, cfg.min_window_th, cfg.max_window_th)),
-                             _with_floor(bound.body(jc, float(poses[k, 2])), cfg.floor),
+                             _window(bound, jc, cfg)[1], _with_floor(bound.body(jc, float(poses[k, 2])), cfg.floor),
                              guess=np.array([0.0, 0.0, head]), swept=True))
     return out
 
@@ -379,18 +386,13 @@ def guided_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: Loop
         if js.size == 0:
             continue
         jn = int(js[np.argmin(np.hypot(*(poses[js, :2] - W[:2]).T))])
-        jc = min(int(round(jn / cfg.submap)) * cfg.submap, last)
+        jc = int(_centres(np.array([jn]), cfg, last)[0])
         if abs(jc - a.i) <= 2 * cfg.submap:
             jc = jn
         if jc in seen:
             continue
         seen.add(jc)
-        S = bound.pos[a.j]
-        sxy = math.sqrt(max(float(np.linalg.eigvalsh(S)[-1]), 0.0))
-        sth = math.sqrt(max(float(bound.heading[a.j]), 0.0))
-        out.append(Candidate(jc, float(np.clip(cfg.k_sigma * sxy, cfg.min_window_xy, cfg.max_window_xy)),
-                             float(np.clip(cfg.k_sigma * sth, cfg.min_window_th, cfg.max_window_th)),
-                             None, guess=relative_pose(poses[jc], W)[0], swept=True))
+        out.append(Candidate(jc, *_window(bound, a.j, cfg), None, guess=relative_pose(poses[jc], W)[0], swept=True))
     return out
 
 
