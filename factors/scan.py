@@ -132,7 +132,8 @@ class EndPointResidual:
 class ScanToMap:
     """The numeric core of the scan-to-map factor: error vector and body-frame Jacobian."""
 
-    def __init__(self, field: DistanceField, points: np.ndarray, residual: EndPointResidual) -> None:
+    def __init__(self, field: DistanceField, points: np.ndarray, residual: EndPointResidual,
+                 scale: np.ndarray | None = None) -> None:
         pts = as_finite("points", points, ndim=2)
         if pts.shape[1] != 2:
             raise ValueError(f"points: expected shape (n, 2), got {pts.shape}")
@@ -141,6 +142,20 @@ class ScanToMap:
         self.field = field
         self.points = np.ascontiguousarray(pts)
         self.residual = residual
+        self.scale = None
+        if scale is not None:   # per-beam s_k = sigma / sigma_k: beam k's distance in units of its own sigma
+            sc = as_finite("scale", scale, ndim=1)
+            if sc.shape != (pts.shape[0],) or (sc <= 0).any():
+                raise ValueError(f"scale: expected {pts.shape[0]} positive values, got shape {sc.shape}")
+            self.scale = sc
+
+    def _distances(self, pw: np.ndarray, gradient: bool = False):
+        """Field distances of world points pw (times ``scale``), and their gradients (also scaled)."""
+        d, g = self.field.interpolate(pw, check=False)
+        if self.scale is not None:
+            d = d * self.scale
+            g = g * self.scale[:, None] if gradient else g
+        return d, g
 
     @classmethod
     def from_scan(cls, field: DistanceField, ranges, angles, *, max_range: float, sigma: float = 0.05,
@@ -170,7 +185,7 @@ class ScanToMap:
         """Whitened error e (n,) and de/dxi (n, 3) for the Pose2 body tangent xi = (v_x, v_y, omega)."""
         x, y, th = _pose_tuple(pose)
         pw = _transform(x, y, th, self.points)
-        d, g = self.field.interpolate(pw, check=False)
+        d, g = self._distances(pw, gradient=jacobian)
         e, de, _ = self.residual(d)
         if not jacobian:
             return e, None
@@ -186,13 +201,13 @@ class ScanToMap:
     def nll(self, pose) -> float:
         """-alpha sum_k log p(z_k | x, m) (no constant dropped)."""
         x, y, th = _pose_tuple(pose)
-        d, _ = self.field.interpolate(_transform(x, y, th, self.points), check=False)
+        d, _ = self._distances(_transform(x, y, th, self.points))
         return self.residual.nll(d)
 
     def inlier_fraction(self, pose) -> float:
         """Mean inlier responsibility gamma over the used beams (a match-quality score in [0, 1])."""
         x, y, th = _pose_tuple(pose)
-        d, _ = self.field.interpolate(_transform(x, y, th, self.points), check=False)
+        d, _ = self._distances(_transform(x, y, th, self.points))
         return float(self.residual.model.logpdf_and_grad(d)[2].mean())
 
 

@@ -53,7 +53,7 @@ import numpy as np
 
 from factors.validate import as_finite, positive_scalar
 from slam.datasets.carmen import LaserScan
-from slam.frontend2d import FrontEndConfig
+from slam.frontend2d import FrontEndConfig, beam_width, end_point_sigmas  # noqa: F401 (re-exported)
 
 
 @dataclass
@@ -96,23 +96,6 @@ def select_scans(poses: np.ndarray, distance: float, angle: float) -> np.ndarray
             keep.append(i)
             last = poses[i]
     return np.array(keep, dtype=np.intp)
-
-
-def beam_width(scan: LaserScan) -> float:
-    """Angle between neighbouring beams (rad): the log's own resolution, else the median spacing."""
-    if np.isfinite(scan.angular_resolution) and scan.angular_resolution > 0:
-        return float(scan.angular_resolution)
-    return float(np.median(np.abs(np.diff(scan.angles)))) if scan.angles.size > 1 else 0.0
-
-
-def end_point_sigmas(r: np.ndarray, cos_inc: np.ndarray, dphi: float, sigma_hit: float):
-    """Standard deviations (along the ray, across it) of end points at ranges r whose beams
-    meet the surface at incidence cos_inc = cos(a): footprint w = r dphi, depth spread w tan(a)
-    uniform, sigma_along^2 = sigma_hit^2 + (w tan a)^2 / 12, sigma_across = w / sqrt(12)."""
-    w = r * dphi
-    tan_inc = np.sqrt(np.maximum(1.0 - cos_inc ** 2, 0.0)) / np.maximum(cos_inc, 1e-9)
-    along = np.sqrt(sigma_hit ** 2 + (w * np.minimum(tan_inc, 1e9)) ** 2 / 12.0)
-    return along, w / np.sqrt(12.0)
 
 
 def _rays(scan: LaserScan, pose: np.ndarray, cfg: ConsistencyConfig):

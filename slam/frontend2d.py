@@ -22,7 +22,9 @@ fr-clinic's no better, BENCHMARKS.md) the local map holds only the end points th
 and do not see through (``static_points``: moving objects out). A match that
 even the recovery search leaves with fewer than ``recover_below`` of its beams agreeing with the map
 is degenerate and the scan takes the odometry's prediction (``FrontEndConfig.degenerate_odometry``, on:
-fr-clinic's near-object turn at scan 5101 goes, BENCHMARKS.md "A view filled by a near object"). At every keyframe candidate
+fr-clinic's near-object turn at scan 5101 goes, BENCHMARKS.md "A view filled by a near object"). Optionally
+(``FrontEndConfig.incidence_sigma``, off: fr-clinic's corridor heading bias gets worse, BENCHMARKS.md "The corridor
+heading bias") each beam counts with the end-point sigma of its incidence (``beam_scales``). At every keyframe candidate
 (``FrontEndConfig.recover_keyframes``, on: BENCHMARKS.md "Eight draws per log") the recovery search runs whatever LM's inlier fraction, and
 the lower negative log posterior of LM's optimum and the search's is kept: the scans that enter the
 graph do not depend on which side of ``recover_below`` a wrong LM optimum ends.
@@ -93,9 +95,22 @@ class FrontEndConfig:
                                       # pose; the match edge stays in the graph, widened)
     static_map: str = "off"           # local map of the static end points only (``static_points``:
                                       # "majority" or "confirmed"; "off": every end point)
+    incidence_sigma: bool = False     # each beam's end-point distance in units of its own sigma along
+                                      # the ray: the hit sigma and the footprint's depth spread at its
+                                      # incidence (``beam_scales``, ``end_point_sigmas``; off: fr-clinic's
+                                      # top corridor -6.75 deg against the defaults' -5.65, BENCHMARKS.md
+                                      # "The corridor heading bias")
     surface_map: bool = False         # local map of the surfaces between neighbouring end points
                                       # (``surface_points``), not of the end points alone (off: fr-clinic
                                       # 5 closures, 0.52, BENCHMARKS.md "A polyline local map")
+    span_odometry: bool = False       # an odometry heading factor over every span of ``span_keyframes``
+                                      # keyframes (k - L -> k), noise learned by EM on the span residuals
+                                      # against the front end's chain (``SpanOdometry``), and a smoothing step
+                                      # at each (off: fr-clinic's corridor -3.10 deg against -5.65, FR079 and
+                                      # FR101 better, but Intel's score 0.0313 against 0.0247 and fr-clinic's
+                                      # 8 draws median 0.183 against 0.153; BENCHMARKS.md "Odometry over the
+                                      # local map's span")
+    span_keyframes: int = 0           # L (0: ``local_keyframes``, the local map's span)
 
     @property
     def local_radius(self) -> float:
@@ -154,6 +169,56 @@ def surface_runs(pts: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
     limit = np.minimum(r[:-1], r[1:]) * np.sin(dphi) / np.sin(np.maximum(lam - dphi, 1e-6)) + 3.0 * cfg.sigma
     joined = (gap < limit) & (dphi < lam)
     return np.r_[0, np.cumsum(~joined)]
+
+
+def beam_width(scan: LaserScan) -> float:
+    """Angle between neighbouring beams (rad): the log's own resolution, else the median spacing."""
+    if np.isfinite(scan.angular_resolution) and scan.angular_resolution > 0:
+        return float(scan.angular_resolution)
+    return float(np.median(np.abs(np.diff(scan.angles)))) if scan.angles.size > 1 else 0.0
+
+
+def end_point_sigmas(r: np.ndarray, cos_inc: np.ndarray, dphi: float, sigma_hit: float):
+    """Standard deviations (along the ray, across it) of end points at ranges r whose beams
+    meet the surface at incidence cos_inc = cos(a): footprint w = r dphi, depth spread w tan(a)
+    uniform, sigma_along^2 = sigma_hit^2 + (w tan a)^2 / 12, sigma_across = w / sqrt(12)."""
+    w = r * dphi
+    tan_inc = np.sqrt(np.maximum(1.0 - cos_inc ** 2, 0.0)) / np.maximum(cos_inc, 1e-9)
+    along = np.sqrt(sigma_hit ** 2 + (w * np.minimum(tan_inc, 1e9)) ** 2 / 12.0)
+    return along, w / np.sqrt(12.0)
+
+
+def incidence_cosines(pts: np.ndarray) -> np.ndarray:
+    """(n,) cos(a) of the angle a between each beam and the normal of the surface it ends on
+    (``pts`` (n, 2) in beam order, sensor frame): the surface's tangent is the direction to the
+    nearer of the two neighbouring end points (at a depth jump that one lies on the same
+    surface; along a wall at grazing incidence both lie along the wall). An end point without
+    neighbours gets 1 (no tangent: no incidence claimed)."""
+    n = pts.shape[0]
+    if n < 2:
+        return np.ones(n)
+    gap = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    back = np.r_[np.inf, gap]                  # to the previous end point
+    fwd = np.r_[gap, np.inf]                   # to the next
+    idx = np.arange(n)
+    nb = np.where(fwd <= back, np.minimum(idx + 1, n - 1), np.maximum(idx - 1, 0))
+    t = pts[nb] - pts
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    tn = np.hypot(t[:, 0], t[:, 1])
+    cross = np.abs(pts[:, 0] * t[:, 1] - pts[:, 1] * t[:, 0])
+    return np.clip(cross / np.maximum(r * tn, 1e-12), 0.0, 1.0)
+
+
+def beam_scales(pts: np.ndarray, dphi: float, cfg: FrontEndConfig) -> np.ndarray:
+    """(n,) per-beam scale sigma / sigma_k of the end-point distances in the match
+    (``FrontEndConfig.incidence_sigma``): sigma_k is the end point's standard deviation along its
+    ray, ``end_point_sigmas`` (hit sigma and the beam footprint's depth spread r dphi tan(a),
+    ``incidence_cosines``), so that a beam at grazing incidence, whose end point moves along
+    the wall with the footprint and the surface's relief, weighs (sigma / sigma_k)^2 of a beam
+    meeting the wall head-on, and the match's covariance says what it cannot tell."""
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    along, _ = end_point_sigmas(r, incidence_cosines(pts), dphi, cfg.sigma)
+    return cfg.sigma / along
 
 
 def surface_points(pts: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
@@ -226,13 +291,24 @@ class LocalMap:
         that of ``info_beams`` beams, since neighbouring beams of a dense scan are correlated."""
         return max(1.0, n_points / self.cfg.info_beams)
 
-    def honest_covariance(self, pts: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    def core(self, pts: np.ndarray, dphi: float | None = None) -> ScanToMap:
+        """The scan-to-map core of end points ``pts`` against the local map; with
+        ``incidence_sigma`` each beam's distance is scaled by ``beam_scales`` (``dphi``: the
+        log's beam width, ``beam_width``; None: the median bearing step of ``pts``)."""
+        scale = None
+        if self.cfg.incidence_sigma and pts.shape[0] >= 2:
+            if dphi is None:
+                dphi = float(np.median(np.abs(np.diff(np.arctan2(pts[:, 1], pts[:, 0])))))
+            scale = beam_scales(pts, dphi, self.cfg)
+        return ScanToMap(self.field, pts, self.residual, scale)
+
+    def honest_covariance(self, pts: np.ndarray, pose: np.ndarray, dphi: float | None = None) -> np.ndarray:
         """Sandwich covariance of the match at ``pose`` (see ``sandwich_covariance``): what the
         pose error of this match is, for the propagated uncertainty (loop search, gates)."""
-        return sandwich_covariance(ScanToMap(self.field, pts, self.residual), pose, surface_runs(pts, self.cfg))
+        return sandwich_covariance(self.core(pts, dphi), pose, surface_runs(pts, self.cfg))
 
     def match(self, pts: np.ndarray, guess: np.ndarray, prior: GaussianUniform | None = None,
-              last_kf: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+              last_kf: np.ndarray | None = None, dphi: float | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """(pose, covariance): LM on the tempered NLL from ``guess``; a correlative search around
         it when the match is poor (fast turn, slip). Covariance = (J^T J)^-1 * info_scale.
 
@@ -253,7 +329,7 @@ class LocalMap:
         posterior optimum over the search window whatever LM's inlier fraction: no threshold on
         it decides whether a wrong LM optimum is kept there (MIT CSAIL scan 1156: 0.498 / 0.518)."""
         t0 = time.perf_counter()
-        core = ScanToMap(self.field, pts, self.residual)
+        core = self.core(pts, dphi)
         m = refine(core, guess, iterations=15)
         if m.inlier_fraction < self.cfg.recover_below:
             m = self._recover(core, pts, guess, m, prior)
@@ -453,4 +529,64 @@ class OdometryNoise:
         self.model = GaussianUniform(fit.sigma / np.sqrt(a), fit.w_inlier, u * a ** 1.5, dim=3)
         self._fitted_at = n
         return True
+
+
+class SpanOdometry:
+    """Noise of the odometry's heading change over a span of L keyframes, learned from the log.
+
+    A small bias of every match (a local map that pulls the heading by 0.07 deg a keyframe, fr-clinic's
+    corridor, BENCHMARKS.md "The corridor heading bias") stays far inside each step's covariance but
+    adds up over a span; the odometry over the same span does not share it. Residual of the span
+    ending at keyframe k: r_k = Logmap(odo_{k-L,k}^-1 (+) chain_{k-L,k}), chain = the composed match
+    increments (the front end's own chain, not the smoothed estimate), one per keyframe (overlapping
+    spans; for the fit only). Model: ``factors.noise.GaussianUniform`` on the heading component,
+    fitted by EM, the uniform part spread over the range of the heading residuals seen; its sigma is
+    the spread of the disagreement of odometry and front end over L keyframes, an upper bound of the
+    odometry's own heading error over the span (both errors are in it): the factor (non-overlapping
+    spans, ``due``) cannot claim more than the log shows. Heading only: the translation of a span is
+    what the per-step odometry factors carry where the match is weak (a corridor), and there the
+    front end's length along the corridor differs from the odometry's by more than the span
+    residuals' spread, so a joint 3-D mixture throws the span out as an outlier (fr-clinic's
+    corridor: -5.25 deg against -2.18 heading-only, BENCHMARKS.md). Refitted whenever the number of
+    residuals doubles; no factor before the first fit (``fit_after`` residuals)."""
+
+    FREE = 1e3      # sigma (m) of the factor's x, y: free (heading only)
+
+    def __init__(self, span: int, fit_after: int = 50) -> None:
+        if span < 1:
+            raise ValueError(f"span: must be >= 1 keyframe, got {span}")
+        self.span = span
+        self.fit_after = fit_after
+        self.residuals: list[np.ndarray] = []
+        self.fitted: GaussianUniform | None = None    # the EM fit (1-D, heading, rad)
+        self._fitted_at = 0
+
+    def add(self, odo_span: np.ndarray, chain_span: np.ndarray) -> None:
+        self.residuals.append(logmap(relative_pose(odo_span, chain_span))[0])
+
+    def fit_if_due(self) -> bool:
+        """(Re)fit when the number of residuals doubled since the last fit; True if refitted."""
+        n = len(self.residuals)
+        if n < self.fit_after or n < 2 * self._fitted_at:
+            return False
+        r = np.array(self.residuals)[:, 2]
+        u = 1.0 / max(2.0 * float(np.abs(r).max()), 1e-4)
+        self.fitted = GaussianUniform(max(float(r.std()), 1e-5), 0.9, u, dim=1).fit(r[:, None])
+        self._fitted_at = n
+        return True
+
+    @property
+    def model(self) -> GaussianUniform | None:
+        """The factor's noise: the heading fit in 3-D, x and y free (sigma ``FREE``), the outlier
+        density divided by the free axes' Gaussian normaliser 2 pi FREE^2 so that every heading
+        residual has the responsibility of the 1-D fit."""
+        f = self.fitted
+        if f is None:
+            return None
+        return GaussianUniform([self.FREE, self.FREE, float(f.sigma[0])], f.w_inlier,
+                               f.outlier_density / (2 * math.pi * self.FREE ** 2), dim=3)
+
+    def due(self, k: int) -> bool:
+        """A factor k - L -> k is added at every L-th keyframe once fitted (non-overlapping spans)."""
+        return self.fitted is not None and k >= self.span and k % self.span == 0
 

@@ -9,7 +9,8 @@ One step per line of :meth:`LaserSLAM.run` (the model: kiss-icp's ``register_fra
         if keyframe:  node + BetweenFactorPose2 with that covariance (+ floor)
             loop search    older keyframes inside the k-sigma region of the relative pose's
                            propagated covariance; search window sized from it (slam.loops2d)
-            verify         chi-square gate + pairwise cycle consistency of closures
+            verify         chi-square gate + pairwise cycle consistency of closures (+ ``trial``: a
+                           correction no later independent closure confirms is retracted)
             smooth         gtsam LM (slam.optimize), every closure with the Gaussian-uniform
                            mixture of factors.noise, graduated (inlier scale 30 -> 1; from a long loop's residual, graduated_scales)
     at the end:       smooth
@@ -31,13 +32,13 @@ import numpy as np
 from factors.detection import wrap_angle
 from factors.noise import GaussianUniform
 from slam.datasets.carmen import LaserScan, laser_mount, laser_poses, robot_poses
-from slam.frontend2d import (FrontEndChain, FrontEndConfig, LocalMap, OdometryNoise, moved_enough, scan_end_points,
-                             transform)
-from slam.loops2d import (ClosureVerifier, LoopConfig, LoopSearch, guided_candidates, relative_bound, select_candidates,
-                          sweep_candidates)
+from slam.frontend2d import (FrontEndChain, FrontEndConfig, LocalMap, OdometryNoise, SpanOdometry, beam_width,
+                             moved_enough, scan_end_points, transform)
+from slam.loops2d import (ClosureVerifier, LoopConfig, LoopSearch, Trial, guided_candidates, relative_bound,
+                          select_candidates, sweep_candidates)
 from slam.optimize import optimize
 from slam.posegraph import LoopClosure, edge_noise
-from slam.se2 import compose, expmap, logmap, relative_pose
+from slam.se2 import compose, compose_chain, expmap, logmap, relative_pose
 
 X = gtsam.symbol_shorthand.X
 
@@ -231,6 +232,11 @@ class LaserSLAM:
         self.loop_search = LoopSearch(self.cfg.loops, self.cfg.front_end)
         self.verifier = ClosureVerifier(self.cfg.loops)
         self.odometry_noise = OdometryNoise(self.cfg.front_end)
+        fe = self.cfg.front_end
+        self.span_odometry = (SpanOdometry(fe.span_keyframes or fe.local_keyframes)
+                              if fe.span_odometry and fe.odometry_factors else None)
+        self.match_rel: list[np.ndarray] = []   # match edge k-1 -> k as added (the front end's chain)
+        self._new_span_factor = False
         self.graph = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
         self.kf_scan: list[int] = []          # scan index of each keyframe
@@ -247,12 +253,15 @@ class LaserSLAM:
         self.scan_kf: list[int] = []          # reference keyframe of each scan
         self.scan_rel: list[np.ndarray] = []  # pose of the scan in its keyframe's frame
         self.closures: list[LoopClosure] = []
+        self.trial: Trial | None = None       # a correction on trial (LoopConfig.trial)
+        self.retracted: list[LoopClosure] = []  # closures of failed trials (kept: ids key the noise cache)
         self._n_optimised_closures = 0
         self._since_smooth = 0
         self._noise_cache: dict = {}
         self._odo: np.ndarray | None = None
         self.opt_iterations = 0
-        self.stats = {"optimise_s": 0.0, "optimise_calls": 0, "odometry_factors": 0, "graduated_from_residual": 0}
+        self.stats = {"optimise_s": 0.0, "optimise_calls": 0, "odometry_factors": 0, "graduated_from_residual": 0,
+                      "span_factors": 0, "trials": 0, "trials_confirmed": 0, "retracted": 0}
 
     # ------------------------------------------------------------------ the loop
     def run(self, scans: list[LaserScan], odometry: np.ndarray | None = None,
@@ -265,7 +274,7 @@ class LaserSLAM:
         for i in self._progress(len(scans)):
             pose = self.predict(pose, odo, i)
             pts = scan_end_points(scans[i], self.cfg.front_end)
-            pose, cov = self.match(pts, pose, last_kf)
+            pose, cov = self.match(pts, pose, last_kf, beam_width(scans[i]))
             if self.is_keyframe(pose, last_kf, pts):
                 k = self.add_keyframe(i, pose, scans[i], pts, cov)
                 found = self.search_loops(k)
@@ -280,15 +289,17 @@ class LaserSLAM:
     def predict(self, pose: np.ndarray, odo: np.ndarray, i: int) -> np.ndarray:
         return pose if i == 0 else compose(pose, relative_pose(odo[i - 1], odo[i]))[0]
 
-    def match(self, pts: np.ndarray, guess: np.ndarray,
-              last_kf: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    def match(self, pts: np.ndarray, guess: np.ndarray, last_kf: np.ndarray | None = None,
+              dphi: float | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """(pose, covariance of the graph edge); records both covariances of the scan's match.
-        ``last_kf``: the last keyframe's pose (``FrontEndConfig.recover_keyframes``)."""
+        ``last_kf``: the last keyframe's pose (``FrontEndConfig.recover_keyframes``); ``dphi``:
+        the scan's beam width (``FrontEndConfig.incidence_sigma``)."""
         if not self.local_map.ready or pts.shape[0] < 10:
             pose, cov, honest = guess, None, None
         else:
-            pose, cov = self.local_map.match(pts, guess, self.odometry_noise.model, last_kf)
-            honest = self.local_map.honest_covariance(pts, pose) if self.cfg.honest_covariances and cov is not None else None
+            pose, cov = self.local_map.match(pts, guess, self.odometry_noise.model, last_kf, dphi)
+            honest = (self.local_map.honest_covariance(pts, pose, dphi)
+                      if self.cfg.honest_covariances and cov is not None else None)
         self.scan_cov.append(cov)
         self.scan_honest.append(honest)
         return pose, cov
@@ -326,8 +337,11 @@ class LaserSLAM:
         honest = self.scan_honest[scan_index] if scan_index < len(self.scan_honest) else None
         self.chain_honest.append(edge_noise(self.chain_cov[-1] if honest is None else honest, fe.floor).covariance())
         self.graph.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), _pose2(rel), noise))
+        self.match_rel.append(rel)
         if use_odometry:
             self.add_odometry_factors()
+            if self.span_odometry is not None:
+                self.add_span_factor(k)
         return k
 
     def add_odometry_factors(self) -> None:
@@ -350,6 +364,22 @@ class LaserSLAM:
             self.odo_info.append(info if weaker else np.zeros((3, 3)))
             self.odo_honest.append(honest if weaker else np.zeros((3, 3)))
 
+    def add_span_factor(self, k: int) -> None:
+        """Odometry over the last L keyframes against the front end's chain (``SpanOdometry``): the
+        span residual joins the EM fit; every L-th keyframe after the fit a BetweenFactorPose2 of the
+        odometry increment k - L -> k with the learned mixture noise (``FrontEndConfig.span_odometry``)."""
+        so = self.span_odometry
+        L = so.span
+        if k < L:
+            return
+        odo_span = relative_pose(self._odo[self.kf_scan[k - L]], self._odo[self.kf_scan[k]])[0]
+        so.add(odo_span, compose_chain(np.zeros(3), np.array(self.match_rel[k - L:k]))[-1])
+        so.fit_if_due()
+        if so.due(k):
+            self.graph.add(gtsam.BetweenFactorPose2(X(k - L), X(k), _pose2(odo_span), so.model.model()))
+            self.stats["span_factors"] += 1
+            self._new_span_factor = True
+
     def search_loops(self, k: int) -> list[LoopClosure]:
         c = self.cfg.loops
         if not self.cfg.loop_closing or k < c.min_gap or k % c.every:
@@ -368,6 +398,7 @@ class LaserSLAM:
     def verify(self, found: list[LoopClosure]) -> None:
         alts, self.loop_search.found_hypotheses = self.loop_search.found_hypotheses, []
         if not found and not alts:
+            self.judge_trial([])
             return
         cache: dict[int, object] = {}
 
@@ -376,9 +407,48 @@ class LaserSLAM:
                 cache[b] = self.uncertainty(b)
             return cache[b].body(a, self.kf_pose[b][2])
 
-        self.closures += self.verifier.verify(found, self.kf_pose, self._bound, segment)
+        n = len(self.closures)
+        self.closures += self.verifier.verify(found, self.kf_pose, self._bound, segment, self.closures)
+        self.judge_trial(self.closures[n:])
+        self.open_trial(self.verifier.unproven)
         if alts:        # wide-window hypotheses (LoopConfig.hypotheses): the largest consistent set
             self.closures += self.verifier.hypotheses(alts, self.kf_pose, self._bound, segment, self.closures)
+
+    def open_trial(self, unproven: list[LoopClosure]) -> None:
+        """Put the closures accepted without independent evidence on trial (loops2d ``Trial``), with the
+        estimate before them (not smoothed yet). One trial at a time: closures accepted while one is
+        open stand or fall with it."""
+        if not unproven or self.trial is not None:
+            return
+        first = min(next(n for n, c in enumerate(self.closures) if c is lc) for lc in unproven)
+        self.trial = Trial(list(unproven), max(lc.j for lc in unproven), first, [p.copy() for p in self.kf_pose])
+        self.stats["trials"] += 1
+
+    def judge_trial(self, new: list[LoopClosure]) -> None:
+        """The trial's verdict at this keyframe: confirmed by a closure of ``new`` (this keyframe's
+        accepted ones), retracted at its deadline (``confirm_within`` keyframes), else still open."""
+        t, k = self.trial, len(self.kf_pose) - 1
+        if t is None:
+            return
+        if any(t.confirmed_by(lc, self.cfg.loops) for lc in new):
+            self.trial = None
+            self.stats["trials_confirmed"] += 1
+        elif k - t.start > self.cfg.loops.confirm_within:
+            self.retract(t)
+            self.trial = None
+
+    def retract(self, t: Trial) -> None:
+        """Drop the trial's closures and every closure accepted since; restore the estimate before them
+        (the keyframes added since: their chain from the last keyframe then, T_K0 (+) T_K0'^-1 T_k')."""
+        self.retracted += self.closures[t.first:]
+        self.stats["retracted"] += len(self.closures) - t.first
+        del self.closures[t.first:]
+        self._n_optimised_closures = min(self._n_optimised_closures, len(self.closures))
+        last = len(t.poses) - 1
+        moved = np.array(self.kf_pose[last:])
+        self.kf_pose = [p.copy() for p in t.poses[:last]] + list(compose(t.poses[last], relative_pose(moved[0], moved)))
+        for k, p in enumerate(self.kf_pose):
+            self.values.update(X(k), _pose2(p))
 
     def smooth_if_due(self, k: int) -> np.ndarray:
         """Smooth every ``smoother.every`` keyframes with new closures, and at once when a confirmed
@@ -387,6 +457,9 @@ class LaserSLAM:
         if new and (self._since_smooth >= self.cfg.smoother.every or self.verifier.moves_map):
             self.smooth()
             self.verifier.moves_map = False
+        elif self._new_span_factor:     # FrontEndConfig.span_odometry: the span factor acts at once (a
+            self.smooth()               # loop without closures is never smoothed before its return)
+        self._new_span_factor = False
         return self.kf_pose[k].copy()
 
     def attach_scan(self, pose: np.ndarray) -> None:

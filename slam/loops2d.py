@@ -52,6 +52,11 @@
    and ridge tests wait in a pool; the largest pairwise-consistent set of the pool and the pending
    matches, consistent with the recent accepted closures, is accepted when it spans two keyframes
    and outnumbers its rivals (``ClosureVerifier.hypotheses``; PCM, Mangelson et al. ICRA 2018).
+   Corrections on trial (``trial``, on by default): a pair that confirms itself from one stretch of
+   map (consecutive keyframes onto overlapping submaps: not independent evidence) and that no recent
+   independent closure vouches for is accepted, then retracted with everything accepted since unless
+   a later independent closure across the loop follows within ``confirm_within`` keyframes
+   (``Trial``, ``LaserSLAM.judge_trial``): a sequential test, the corrected estimate must keep matching.
 In the smoother every closure carries the Gaussian-uniform mixture of ``factors.noise``, on its
 ``LoopClosure.noise_covariance`` (the verification's, unless ``smoother_lattice_cov`` gives the
 smoother its own).
@@ -161,6 +166,16 @@ class LoopConfig:
                                       # matches; "capped" alone: as logged 0.1461 -> 0.2575; MIT CSAIL unchanged)
                                       # ("all" with ``sweep``: fr-clinic s=1500 0.4611 -> 0.1433, but MIT CSAIL
                                       # 0.0460 -> 0.0577 as logged, worse on 4 of 4 draws, BENCHMARKS.md)
+
+    trial: bool = True                # a correction confirmed only by a partner sharing its evidence (not
+                                      # ``independent``: consecutive keyframes onto one stretch)
+                                      # and by no independent closure of the last ``confirm_within`` keyframes
+                                      # (``_proven``) is accepted on trial (``Trial``): a later independent closure
+                                      # across the loop must follow within ``confirm_within`` keyframes, else it is
+                                      # retracted with every closure accepted since and the estimate before it restored
+                                      # (off: fr-clinic s=1500 0.2662 -> 0.4611, the other 7 draws equal; MIT CSAIL
+                                      # median 0.0383 -> 0.0413, max 0.0439 -> 0.0590; FR079 0.0333 m / 0.0388 ->
+                                      # 0.0343 m / 0.0554; Intel equal; FR101 0.0630 -> 0.0626; BENCHMARKS.md)
 
     def __post_init__(self) -> None:
         if self.ridge_closures not in ("off", "profile", "window"):
@@ -765,6 +780,36 @@ def cycle_covariance(za: np.ndarray, zb: np.ndarray, pred: np.ndarray, Sa: np.nd
     return 0.5 * (S + S.T)
 
 
+def independent(a: LoopClosure, b: LoopClosure, submap: int) -> bool:
+    """a and b are independent evidence: scans of different keyframes matched onto submaps that share
+    no keyframe (centres more than 2 ``submap`` apart). Two consecutive keyframes matched onto one
+    stretch of a corridor shifted alike (fr-clinic s=1500: 6592/6595 onto 1545-1553, 130 m off) see
+    the same walls in the same map; they pass the cycle test together whatever the shift."""
+    return a.j != b.j and abs(a.i - b.i) > 2 * submap
+
+
+@dataclass
+class Trial:
+    """A correction accepted on trial (``LoopConfig.trial``): two matches of consecutive keyframes onto
+    one stretch of map confirm each other whatever the stretch, a shifted alias along a periodic
+    corridor as readily as the true place (fr-clinic s=1500: keyframes of scans 6494/6498 onto submaps
+    13 m along the first corridor, BENCHMARKS.md). What tells them apart is what follows: at the
+    corrected estimate the true place keeps matching (as logged, the return's first pair 6595/6603 is
+    followed by matches of every try onto both passes of the corridor), an alias does not (s=1500: no
+    match in the next 60 tries). A sequential test, then: confirmed by a later accepted closure (found at
+    the corrected estimate) that spans the corrected loop (its older keyframe older than the trial's
+    newer ones by ``min_gap``) and is independent evidence of every member (``independent``);
+    retracted if none comes within ``confirm_within`` keyframes. No new constant."""
+    members: list[LoopClosure]     # the closures accepted without independent evidence
+    start: int                     # newest keyframe of them (the deadline counts from it)
+    first: int                     # index of the first of them in the pipeline's closure list
+    poses: list[np.ndarray]        # the estimate before them (restored on retraction)
+
+    def confirmed_by(self, lc: LoopClosure, cfg: LoopConfig) -> bool:
+        return (lc.j > self.start and lc.i < min(m.j for m in self.members) - cfg.min_gap
+                and all(independent(lc, m, cfg.submap) for m in self.members))
+
+
 class ClosureVerifier:
     """Gate against the estimate, then pairwise (cycle) consistency for closures that would move it."""
 
@@ -776,16 +821,19 @@ class ClosureVerifier:
         self.pool: list[LoopClosure] = []        # wide-window hypotheses waiting (``hypotheses``)
         self._pairs: dict[tuple[int, int], bool] = {}   # pairwise cycle test of pool / pending / accepted
         self.moves_map = False      # a confirmed closure disagrees with the estimate: smooth now
+        self.unproven: list[LoopClosure] = []    # this call's pairs without independent evidence (``trial``)
         self.stats = {"gated_out": 0, "pending_dropped": 0, "confirmed_pairs": 0, "ambiguous_places": 0,
                       "gated_confirmed": 0, "hypotheses_gated": 0, "hypothesis_sets": 0, "hypotheses_accepted": 0}
 
     def verify(self, found: list[LoopClosure], kf_pose: list[np.ndarray], bound: RelativeBound,
-               segment_bound) -> list[LoopClosure]:
+               segment_bound, closures: list[LoopClosure] = ()) -> list[LoopClosure]:
         """Accepted closures among ``found`` and the pending ones; ``segment_bound(a, b)`` = (3, 3)
-        covariance of b relative to a along the graph."""
+        covariance of b relative to a along the graph; ``closures``: those accepted before (``trial``:
+        a pair consistent with an independent one of the last ``confirm_within`` keyframes is proven)."""
         c = self.cfg
         accepted: list[LoopClosure] = []
         fresh = []
+        self.unproven = []
         if found:                   # gated matches too old to be confirmed (before they are tried)
             self.contested = [p for p in self.contested if max(lc.j for lc in found) - p.j <= c.confirm_within]
         if c.unique:
@@ -810,6 +858,8 @@ class ClosureVerifier:
                 self.stats["confirmed_pairs"] += 1
                 self.moves_map = True
                 accepted.append(lc)
+                if c.trial and not self._independent(lc, partner) and not self._proven(lc, closures, kf_pose, segment_bound):
+                    self.unproven += [lc, partner]
                 if partner in self.pending:
                     self.pending.remove(partner)
                     accepted.append(partner)
@@ -945,12 +995,14 @@ class ClosureVerifier:
             return False
         return not (a.ridge and b.ridge and self.cfg.ridge_confirm == "full")
 
+    def _proven(self, lc: LoopClosure, closures, kf_pose, segment_bound) -> bool:
+        """Is ``lc`` consistent (cycle test) with an accepted closure of the last ``confirm_within``
+        keyframes that is independent evidence (``_independent``)? The recent map then vouches for it."""
+        return any(lc.j - a.j <= self.cfg.confirm_within and self._independent(lc, a)
+                   and self._consistent(lc, a, kf_pose, segment_bound) for a in closures if a.accepted)
+
     def _independent(self, a: LoopClosure, b: LoopClosure) -> bool:
-        """a and b are independent evidence: scans of different keyframes matched onto submaps that share
-        no keyframe (centres more than 2 ``submap`` apart). Two consecutive keyframes matched onto one
-        stretch of a corridor shifted alike (fr-clinic s=1500: 6592/6595 onto 1545-1553, 130 m off) see
-        the same walls in the same map; they pass the cycle test together whatever the shift."""
-        return a.j != b.j and abs(a.i - b.i) > 2 * self.cfg.submap
+        return independent(a, b, self.cfg.submap)
 
     def _consistent(self, a: LoopClosure, b: LoopClosure, kf_pose, segment_bound) -> bool:
         """Cycle i_a -> k_a -> k_b -> i_b -> i_a: z_a^-1 (+) T_ia^-1 T_ib (+) z_b vs T_ka^-1 T_kb."""
