@@ -508,27 +508,3 @@ def lattice_covariance(grid: ScoreGrid, points: np.ndarray, pose, *, window_xy: 
     c, s = np.cos(th0), np.sin(th0)
     R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return R.T @ cov @ R
-
-
-def ridge_profile(grid: ScoreGrid, points: np.ndarray, pose, direction, *, lo: float, hi: float) -> tuple[float, float]:
-    """Posterior mean and variance of t along the line ``pose`` + t ``direction`` (grid frame,
-    heading fixed), t in [lo, hi] at the grid's cell size: weights w_t ∝ exp(score_t - max) of
-    sum_k log p(d_k) (:func:`lattice_scores`' score), i.e. Olson 2009's lattice posterior
-    restricted to the ridge line of a corridor match, over a whole search window where the
-    0.4 m lattice of :func:`lattice_covariance` cannot show a 20 m ridge. A flat profile gives
-    the uniform's (hi - lo)^2 / 12: the match carries no information along the ridge."""
-    pts = as_finite("points", points, ndim=2, nonempty=True)
-    x, y, th = _pose_tuple(pose)
-    u = np.asarray(direction, dtype=float).reshape(2)
-    u = u / np.linalg.norm(u)
-    if not hi > lo:
-        raise ValueError(f"ridge_profile: need hi > lo, got [{lo}, {hi}]")
-    t = np.arange(lo, hi + 0.5 * grid.res, grid.res)
-    wx, wy = _transform(x, y, th, pts).T
-    jj = np.clip(np.floor((wx[None] + t[:, None] * u[0] - grid.origin[0]) / grid.res).astype(np.intp), 0, grid.w - 1)
-    ii = np.clip(np.floor((wy[None] + t[:, None] * u[1] - grid.origin[1]) / grid.res).astype(np.intp), 0, grid.h - 1)
-    sc = grid.flat[ii * grid.w + jj].sum(axis=1)
-    w = np.exp(sc - sc.max())
-    w /= w.sum()
-    mean = float(w @ t)
-    return mean, float(w @ (t - mean) ** 2)

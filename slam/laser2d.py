@@ -34,8 +34,7 @@ from factors.noise import GaussianUniform
 from slam.datasets.carmen import LaserScan, laser_mount, laser_poses, robot_poses
 from slam.frontend2d import (FrontEndChain, FrontEndConfig, LocalMap, OdometryNoise, SpanOdometry, beam_width,
                              moved_enough, scan_end_points, transform)
-from slam.loops2d import (ClosureVerifier, LoopConfig, LoopSearch, Trial, guided_candidates, relative_bound,
-                          select_candidates, sweep_candidates)
+from slam.loops2d import ClosureVerifier, LoopConfig, LoopSearch, Trial, relative_bound, select_candidates
 from slam.optimize import optimize
 from slam.posegraph import LoopClosure, edge_noise
 from slam.se2 import compose, compose_chain, expmap, logmap, relative_pose
@@ -388,16 +387,12 @@ class LaserSLAM:
         poses = np.array(self.kf_pose)
         cands = select_candidates(poses, self._bound, k, c,
                                   lambda p, q: self.loop_search.covers(p, q, self.kf_pose, self.kf_points, k))
-        if c.sweep:     # the region beyond the capped windows: guided by pending swept matches, then swept
-            cands += guided_candidates(poses, self._bound, k, c, self.verifier.pending, [cd.j for cd in cands])
-            cands += sweep_candidates(poses, self._bound, k, c, [cd.j for cd in cands], self.loop_search.swept)
         pts = self.kf_match_points[k]
         return self.loop_search.search(k, pts, cands, self.kf_pose, self.kf_points,
                                        self.local_map.info_scale(pts.shape[0]))
 
     def verify(self, found: list[LoopClosure]) -> None:
-        alts, self.loop_search.found_hypotheses = self.loop_search.found_hypotheses, []
-        if not found and not alts:
+        if not found:
             self.judge_trial([])
             return
         cache: dict[int, object] = {}
@@ -411,8 +406,6 @@ class LaserSLAM:
         self.closures += self.verifier.verify(found, self.kf_pose, self._bound, segment, self.closures)
         self.judge_trial(self.closures[n:])
         self.open_trial(self.verifier.unproven)
-        if alts:        # wide-window hypotheses (LoopConfig.hypotheses): the largest consistent set
-            self.closures += self.verifier.hypotheses(alts, self.kf_pose, self._bound, segment, self.closures)
 
     def open_trial(self, unproven: list[LoopClosure]) -> None:
         """Put the closures accepted without independent evidence on trial (loops2d ``Trial``), with the
@@ -483,10 +476,7 @@ class LaserSLAM:
     def uncertainty(self, root: int):
         """Propagated covariance bound of keyframe ``root`` relative to every keyframe (slam.loops2d)."""
         n = len(self.kf_pose)
-        # not the corridor closures (loops ``ridge_closures``): along the corridor they are as wide as
-        # their window, a path through one would widen every later window (MIT CSAIL: 21 -> 542
-        # branch-and-bound windows, BENCHMARKS.md); without them the path bound is still a bound
-        acc = [lc for lc in self.closures if lc.accepted and not lc.ridge]
+        acc = [lc for lc in self.closures if lc.accepted]
         chain = np.c_[np.arange(n - 1), np.arange(1, n)]
         edges = np.concatenate([chain, np.array([[lc.i, lc.j] for lc in acc], dtype=int).reshape(-1, 2)])
         fl = np.diag(np.asarray(self.cfg.loops.floor) ** 2)
@@ -506,14 +496,14 @@ class LaserSLAM:
         key = (id(lc), scale)
         if key not in self._noise_cache:
             c = self.cfg.loops
-            base = edge_noise(scale ** 2 * lc.noise_covariance, scale * np.asarray(c.floor))
-            self._noise_cache[key] = GaussianUniform(1.0, c.w_inlier, lc.noise_outlier_density * scale ** 3, dim=3).model(base)
+            base = edge_noise(scale ** 2 * lc.covariance, scale * np.asarray(c.floor))
+            self._noise_cache[key] = GaussianUniform(1.0, c.w_inlier, lc.outlier_density * scale ** 3, dim=3).model(base)
         return self._noise_cache[key]
 
     def _mixture(self, lc: LoopClosure) -> GaussianUniform:
         key = (id(lc), "mixture")
         if key not in self._noise_cache:
-            self._noise_cache[key] = GaussianUniform(1.0, self.cfg.loops.w_inlier, lc.noise_outlier_density, dim=3)
+            self._noise_cache[key] = GaussianUniform(1.0, self.cfg.loops.w_inlier, lc.outlier_density, dim=3)
         return self._noise_cache[key]
 
     def _graph_with_closures(self, scale: float) -> gtsam.NonlinearFactorGraph:
@@ -524,7 +514,7 @@ class LaserSLAM:
 
     def _whitened(self, lc: LoopClosure, values: gtsam.Values) -> float:
         f = gtsam.BetweenFactorPose2(X(lc.i), X(lc.j), _pose2(lc.relative),
-                                     edge_noise(lc.noise_covariance, self.cfg.loops.floor))
+                                     edge_noise(lc.covariance, self.cfg.loops.floor))
         return float(np.sqrt(2.0 * f.error(values)))
 
     def smooth(self, final: bool = False) -> None:

@@ -14,56 +14,32 @@
    first, each outside what the picks' submaps saw): after a long loop the true partner is tried
    even when a parallel corridor is nearer in the estimate. The search window of each is ``k_sigma`` standard deviations
    (position: largest eigenvalue; heading), at least the 1.2 m / 0.35 rad of the exhaustive
-   search, at most 20 m / 1 rad. Where the bound is wider than that cap (``sweep``, off by default,
-   ``sweep_candidates``) a window about the estimate cannot hold the partner however it is
-   placed: the places of the region are asked in turn, most probable first, a few per try, each
-   in a window about its own keyframe; a pending match of them guides the next tries to where it
-   puts the robot (``guided_candidates``), and only independent evidence confirms it.
+   search, at most 20 m / 1 rad.
 3. ``LoopSearch.search``: correlative search of k's scan in the submap of the candidate over
    that window (exhaustive ``factors.scan.correlative_search`` up to the lattice of a 1.2 m /
    0.35 rad window, beyond it the multi-resolution branch and bound of
    ``factors.correlative``, same optimum), refined by LM on the likelihood field;
    kept if its quality is high and its score surface is no ridge (lattice posterior std,
-   Olson 2009); with ``ridge_closures`` a ridge only along one direction (a corridor) in a window
-   wider than the smallest is kept as a partial closure, its covariance as wide as the window
-   along the ridge (``LoopSearch.ridge_closure``), and pairs with such a closure take the
-   full-covariance cycle test (``cycle_covariance``). Quality = mean inlier responsibility over the beams that end where the
+   Olson 2009). Quality = mean inlier responsibility over the beams that end where the
    submap's keyframes looked (``SubmapView``, ``overlap_quality``): a corridor revisited in the
    opposite direction, or a hall entered from another side, sees much the submap never saw;
    those beams are evidence neither for nor against the match (scored over all beams, such
    revisits fell below 0.75 and the loops after them stayed open: MIT CSAIL's doubled hall).
-   Place uniqueness (``unique``, off by default): the best match of the window outside the
-   match's own k-sigma region (branch and bound with that box left out, refined) must be clearly
-   less probable, by posterior =
-   tempered log-likelihood + log density of the bound's Gaussian (``log_posterior``):
-   2 (log post_best - log post_runner-up) > chi-square(3) at ``k_sigma`` (14.2), the gate's.
-4. ``ClosureVerifier``: (``unique``) matches of one try in several submaps at places the cycle
-   test says are different (``unique_place``): the most probable only if clearly more probable
-   than every other (the same test), else none; then an innovation gate against the bound (chi-square, ``k_sigma`` probability),
+4. ``ClosureVerifier``: an innovation gate against the bound (chi-square, ``k_sigma`` probability),
    then closures that would move the map by more than their own uncertainty wait until a second
    closure confirms them: pairwise cycle consistency
    (z_a^-1 (+) T_ia^-1 T_ib (+) z_b against T_ka^-1 T_kb). One closure alone, e.g. in a
-   symmetric corridor, never bends the map. A match outside the innovation gate is not
-   dropped at once (``confirm_gated``): the gate trusts the bound, which trusts every accepted
-   closure; two gated matches of different keyframes that pass the same cycle test confirm each
-   other (``ClosureVerifier.contest``): one closure that agreed with a wrong estimate must not gate
-   out every true match after it. Wide-window hypotheses (``hypotheses``, off by default): a
-   branch-and-bound window's next distinct optima (``LoopSearch.alternatives``) that pass the quality
-   and ridge tests wait in a pool; the largest pairwise-consistent set of the pool and the pending
-   matches, consistent with the recent accepted closures, is accepted when it spans two keyframes
-   and outnumbers its rivals (``ClosureVerifier.hypotheses``; PCM, Mangelson et al. ICRA 2018).
+   symmetric corridor, never bends the map.
    Corrections on trial (``trial``, on by default): a pair that confirms itself from one stretch of
    map (consecutive keyframes onto overlapping submaps: not independent evidence) and that no recent
    independent closure vouches for is accepted, then retracted with everything accepted since unless
    a later independent closure across the loop follows within ``confirm_within`` keyframes
    (``Trial``, ``LaserSLAM.judge_trial``): a sequential test, the corrected estimate must keep matching.
-In the smoother every closure carries the Gaussian-uniform mixture of ``factors.noise``, on its
-``LoopClosure.noise_covariance`` (the verification's, unless ``smoother_lattice_cov`` gives the
-smoother its own).
+In the smoother every closure carries the Gaussian-uniform mixture of ``factors.noise`` on the
+covariance the verification used (``LoopClosure.covariance``).
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -74,11 +50,10 @@ from scipy.sparse.csgraph import breadth_first_order
 
 from factors.correlative import MultiResolutionGrid, branch_and_bound_search
 from factors.fields import DistanceField
-from factors.scan import EndPointResidual, ScanToMap, ScoreGrid, correlative_search, lattice_covariance, refine, ridge_profile
+from factors.scan import EndPointResidual, ScanToMap, ScoreGrid, correlative_search, lattice_covariance, refine
 from slam.posegraph import LoopClosure
 from slam.se2 import compose, logmap, relative_pose
 from slam.frontend2d import FrontEndConfig, k_sigma_gate, sandwich_covariance, surface_runs, transform
-from slam.relations_nees import adjoint
 
 _J = np.array([[0.0, -1.0], [1.0, 0.0]])
 CACHED_SUBMAPS = 401              # submaps kept for later tries (fields, score grids, branch-and-bound
@@ -91,13 +66,8 @@ class LoopConfig:
     min_gap: int = 30                 # candidates at least this many keyframes older
     every: int = 2                    # try closing every k-th keyframe
     candidates: int = 2               # the nearest candidate submaps per try ...
-    most_uncertain: bool = False      # ... plus the one of the most uncertain relative pose
     max_tries: int = 2                # ... then the other places of the k-sigma region, most probable
-                                      # first, up to this many submaps per try (<= candidates: the nearest only; 6 with
-                                      # ``unique``: fr-clinic 148 closures, map_inconsistency 0.278, BENCHMARKS.md)
-    unique: bool = False              # accept a match only if no other place of the region (runner-up
-                                      # of its window, other submaps of the try) is nearly as probable
-                                      # (on: MIT CSAIL map_inconsistency 0.073 -> 0.213, BENCHMARKS.md)
+                                      # first, up to this many submaps per try (<= candidates: the nearest only)
     submap: int = 4                   # submap = candidate keyframe +- this many keyframes
     k_sigma: float = 3.0              # candidate region and search window, in standard deviations
     overlap_radius: float = 4.0       # scans of keyframes this close overlap enough to match (m)
@@ -111,62 +81,18 @@ class LoopConfig:
     min_inliers: float = 0.75         # accept a match if its mean inlier responsibility >= this
     overlap_quality: bool = True      # ... over the beams ending where the submap looked (SubmapView;
                                       # False: over all beams, the rule before issue 9's MIT fix)
-    max_sigma: float = 0.08           # reject a match whose lattice posterior std (m) exceeds this
-    ridge_closures: str = "off"       # a match failing that test only along one direction (across-ridge std
-                                      # <= max_sigma: a corridor) is kept as a partial closure, wide along the
-                                      # ridge (``LoopSearch.ridge_closure``), only in windows wider than the
-                                      # smallest (the estimate not trusted): "profile" = the score's posterior
-                                      # along the ridge line over the window, "window" = the window's uniform /
-                                      # the prior bound there (no information); "off": dropped (on, "window":
-                                      # fr-clinic median 0.18 -> 0.32 under nudges, MIT CSAIL s=700 0.097 ->
-                                      # 0.345: corridor matches alias across; with recover_keyframes on:
-                                      # fr-clinic 0.244 -> 0.303, MIT CSAIL 0.041 -> 0.038, BENCHMARKS.md)
-    ridge_confirm: str = "any"        # a corridor closure that would move the map waits for a partner: "any" =
-                                      # any consistent closure (as every closure), "full" = a full-rank one,
-                                      # "none" = it never moves the map (MIT CSAIL, before the window rule
-                                      # below: 0.30 / 0.49 / 0.38, BENCHMARKS.md)
+    max_sigma: float = 0.08           # reject a match whose lattice posterior std (m) exceeds this (a ridge)
     cov_window_xy: float = 0.4        # lattice around the match for that test (m, rad)
     cov_window_th: float = 0.1
     lattice_cov: bool = False         # True: closure covariance = inverse GN Hessian + that lattice
                                       # posterior covariance (Olson 2009); off: FR079 0.0466 m, above
                                       # its 0.045 target (BENCHMARKS.md, Laser SLAM 2D)
-    smoother_lattice_cov: str = "off"  # "all" / "opposite" (revisits, |heading| > 90 deg): that sum only in
-                                      # the smoother's closure factor, gate / pairwise test / bound keep the
-                                      # Hessian's; off: FR079 0.0464 / 0.0468 m, MIT CSAIL 0.342 (BENCHMARKS.md)
     sandwich_cov: bool = False        # True: closure covariance = the match's cluster-robust sandwich
                                       # (slam.frontend2d.sandwich_covariance, beams grouped by surface);
                                       # off: FR079 0.0486 m, above its 0.045 target (BENCHMARKS.md)
     w_inlier: float = 0.8             # prior probability of a verified closure (mixture weight)
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # closure sigma floor (m, m, rad)
     confirm_within: int = 60          # a pending closure waits this many keyframes for a partner
-    confirm_gated: bool = False       # a match outside the innovation gate waits (as long) too, and two
-                                      # such of different keyframes that pass the pairwise cycle test are
-                                      # accepted (a closure in the estimate is what is wrong; on: fr-clinic
-                                      # nudged at 3000 0.35 -> 0.16, but MIT CSAIL 0.068 -> 0.338, BENCHMARKS.md)
-    hypotheses: int = 0               # wide (branch-and-bound) windows: this many more distinct optima per try
-                                      # (each outside the others' k-sigma boxes), refined, quality + ridge tested,
-                                      # kept as hypotheses; accepted as the largest mutually consistent set that
-                                      # agrees with the recent accepted closures and outnumbers its rivals
-                                      # (``ClosureVerifier.hypotheses``, PCM); 0: off
-    sweep: int = 0                    # when the k-sigma region is wider than ``max_window_xy``: this many more places
-                                      # of it per try, most probable first, each not tried for ``confirm_within``
-                                      # keyframes, each searched in a window about its own keyframe
-                                      # (``sweep_candidates``); a pending match of them guides the next tries'
-                                      # search to where it puts the robot (``guided_candidates``), and it is
-                                      # confirmed only by independent evidence (``ClosureVerifier._independent``);
-                                      # 0: off (2: fr-clinic 8 draws median 0.2845 -> 0.2948, p 0.57, at most one
-                                      # swept match per run, none accepted: the change is the submap cache's;
-                                      # MIT CSAIL / FR079 / FR101: never fires, BENCHMARKS.md)
-    independent: str = "off"          # a closure that would move the map needs a partner of another keyframe
-                                      # onto a submap sharing no keyframe with its own (always for ``sweep``
-                                      # matches): "all" = every closure, "capped" = if one of the two was searched
-                                      # in a window at ``max_window_xy`` (the bound beyond the cap: after a long
-                                      # loop); "off": any other closure passing the cycle test ("capped" with
-                                      # ``sweep``=2: fr-clinic s=1500 0.4611 -> 0.1939, the return closed by swept
-                                      # matches; "capped" alone: as logged 0.1461 -> 0.2575; MIT CSAIL unchanged)
-                                      # ("all" with ``sweep``: fr-clinic s=1500 0.4611 -> 0.1433, but MIT CSAIL
-                                      # 0.0460 -> 0.0577 as logged, worse on 4 of 4 draws, BENCHMARKS.md)
-
     trial: bool = True                # a correction confirmed only by a partner sharing its evidence (not
                                       # ``independent``: consecutive keyframes onto one stretch)
                                       # and by no independent closure of the last ``confirm_within`` keyframes
@@ -176,16 +102,6 @@ class LoopConfig:
                                       # (off: fr-clinic s=1500 0.2662 -> 0.4611, the other 7 draws equal; MIT CSAIL
                                       # median 0.0383 -> 0.0413, max 0.0439 -> 0.0590; FR079 0.0333 m / 0.0388 ->
                                       # 0.0343 m / 0.0554; Intel equal; FR101 0.0630 -> 0.0626; BENCHMARKS.md)
-
-    def __post_init__(self) -> None:
-        if self.ridge_closures not in ("off", "profile", "window"):
-            raise ValueError(f"ridge_closures: must be 'off', 'profile' or 'window', got {self.ridge_closures!r}")
-        if self.ridge_confirm not in ("full", "any", "none"):
-            raise ValueError(f"ridge_confirm: must be 'full', 'any' or 'none', got {self.ridge_confirm!r}")
-        if self.independent not in ("off", "all", "capped"):
-            raise ValueError(f"independent: must be 'off', 'all' or 'capped', got {self.independent!r}")
-        if self.smoother_lattice_cov not in ("off", "all", "opposite"):
-            raise ValueError(f"smoother_lattice_cov: must be 'off', 'all' or 'opposite', got {self.smoother_lattice_cov!r}")
 
 
 # ---------------------------------------------------------------------- 1. uncertainty bound
@@ -261,15 +177,12 @@ class Candidate:
     window_xy: float
     window_th: float
     prior: np.ndarray | None = None   # (3, 3) bound of k relative to j, k's body frame (None: flat)
-    guess: np.ndarray | None = None   # window centre, k in j's frame (None: the estimate's relative pose)
-    swept: bool = False               # a place of the sweep or a guided search (``sweep``)
 
 
 def select_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopConfig,
                       covers=None) -> list[Candidate]:
     """Older keyframes inside the k-sigma region (see the module docstring): the ``cfg.candidates``
-    nearest submap centres in the estimate (plus, if ``cfg.most_uncertain``, the one of the most
-    uncertain relative pose), then the other places of the region, up to ``cfg.max_tries``
+    nearest submap centres in the estimate, then the other places of the region, up to ``cfg.max_tries``
     submaps: in the order of their prior Mahalanobis distance (gap beyond ``overlap_radius`` /
     sigma along the line of sight), each wider than the smallest window (k sigma >
     ``min_window_xy``: where the estimate is trusted the nearest are the places), farther than
@@ -289,9 +202,6 @@ def select_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: Loop
             break
         if centres[idx] not in picks:
             picks.append(int(centres[idx]))
-    far = int(centres[int(np.argmax(lam))])                 # + the most uncertain: the big loop
-    if cfg.most_uncertain and far not in picks:
-        picks.append(far)
     wide = cfg.k_sigma * np.sqrt(np.maximum(lam, 0.0)) > cfg.min_window_xy
     for idx in np.argsort(m2, kind="stable") if cfg.max_tries > cfg.candidates else []:   # the other places
         if len(picks) >= cfg.max_tries:
@@ -325,7 +235,7 @@ def _region(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopConfig):
     """(j, m2, dist) of the older keyframes inside k's k-sigma region (the gap beyond
     ``overlap_radius`` within k sigma along the line of sight, at least ``min_gap`` keyframes older),
     their squared prior Mahalanobis distance (gap / sigma)^2 and their distance in the estimate;
-    None if none. The region of ``select_candidates`` and ``sweep_candidates``."""
+    None if none. The region of ``select_candidates``."""
     last = k - cfg.min_gap
     if last < 0:
         return None
@@ -337,78 +247,6 @@ def _region(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopConfig):
     eff = np.maximum(dist - cfg.overlap_radius, 0.0)
     inside = (eff <= cfg.k_sigma * np.sqrt(var_u)) & bound.reached[j]
     return (j[inside], eff[inside] ** 2 / var_u[inside], dist[inside]) if inside.any() else None
-
-
-def sweep_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopConfig, taken: list[int],
-                     tried: dict[int, int]) -> list[Candidate]:
-    """Places of the k-sigma region beyond the reach of the capped windows (``sweep``): where the
-    bound's k-sigma position half width (largest eigenvalue) exceeds ``max_window_xy``, a window
-    centred on the estimate cannot hold the true partner, however it is placed (fr-clinic's return
-    after the right loop: 46 m off, bound 60 m, BENCHMARKS.md). Instead each place is asked "is the
-    robot here?": a submap centre of the region, the most probable first (prior Mahalanobis
-    distance), not in ``taken`` (this try's picks) nor within ``overlap_radius`` of them, not
-    tried in the last ``confirm_within`` keyframes (``tried``: centre -> keyframe, updated),
-    searched in a window of ``overlap_radius`` (the overlap of two scans, the places' spacing) about
-    the place's own keyframe, heading from the estimate +- k sigma. Over successive keyframes the
-    sweep covers the region (the robot sees one place for many keyframes). Returns <= ``sweep``."""
-    reg = _region(poses, bound, k, cfg)
-    if reg is None or cfg.sweep <= 0:
-        return []
-    j, m2, _ = reg
-    lam = np.linalg.eigvalsh(bound.pos[j])[:, -1]
-    beyond = cfg.k_sigma * np.sqrt(np.maximum(lam, 0.0)) > cfg.max_window_xy
-    if not beyond.any():
-        return []
-    j, m2 = j[beyond], m2[beyond]
-    centres = _centres(j, cfg, k - cfg.min_gap)
-    picks: list[int] = []
-    out = []
-    for idx in np.argsort(m2, kind="stable"):
-        if len(out) >= cfg.sweep:
-            break
-        jc = int(centres[idx])
-        if jc in taken or jc in picks or k - tried.get(jc, -10 ** 9) <= cfg.confirm_within:
-            continue
-        near = list(taken) + picks
-        if near and np.hypot(*(poses[near, :2] - poses[jc, :2]).T).min() <= cfg.overlap_radius:
-            continue
-        picks.append(jc)
-        tried[jc] = k
-        head = relative_pose(poses[jc], poses[k])[0][2]
-        out.append(Candidate(jc, float(np.clip(cfg.overlap_radius, cfg.min_window_xy, cfg.max_window_xy)),
-                             _window(bound, jc, cfg)[1], _with_floor(bound.body(jc, float(poses[k, 2])), cfg.floor),
-                             guess=np.array([0.0, 0.0, head]), swept=True))
-    return out
-
-
-def guided_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopConfig, pending: list[LoopClosure],
-                      taken: list[int]) -> list[Candidate]:
-    """For each pending swept match a (i, j, z) (``sweep``): where it puts keyframe k, W = T_i z T_j^-1 T_k,
-    searched in the submap nearest W whose keyframes are disjoint from a's (|centre - i| > 2 ``submap``:
-    the partner must be independent evidence), the window about W of k sigma of k's bound relative to
-    j (the odometry since a, the bound's position and heading), clipped as every window. Aliases are
-    predicted as faithfully as the true place; what decides is whether the scan k, seen elsewhere,
-    still matches there (``ClosureVerifier._independent``). Prior None: the bound is centred on the
-    estimate, not on W (``log_posterior`` then counts the likelihood alone)."""
-    last = k - cfg.min_gap
-    out, seen = [], set(taken)
-    for a in pending:
-        if not a.swept or a.j >= k or last < 0:
-            continue
-        W = compose(compose(poses[a.i], a.relative)[0], relative_pose(poses[a.j], poses[k])[0])[0]
-        js = np.arange(last + 1)
-        js = js[np.abs(js - a.i) > 2 * cfg.submap]
-        if js.size == 0:
-            continue
-        jn = int(js[np.argmin(np.hypot(*(poses[js, :2] - W[:2]).T))])
-        jc = int(_centres(np.array([jn]), cfg, last)[0])
-        if abs(jc - a.i) <= 2 * cfg.submap:
-            jc = jn
-        if jc in seen:
-            continue
-        seen.add(jc)
-        out.append(Candidate(jc, *_window(bound, a.j, cfg), None, guess=relative_pose(poses[jc], W)[0], swept=True))
-    return out
 
 
 # ---------------------------------------------------------------------- 3. search
@@ -461,12 +299,9 @@ class LoopSearch:
         self._views: dict[int, SubmapView] = {}     # what submap j saw, for ``covers``
         # exhaustive search while the lattice is at most that of a 1.2 m / 0.35 rad window
         self._exhaustive_budget = (2 * 1.2 / cfg.coarse_res + 1) ** 2 * (2 * 0.35 / cfg.step_th + 1)
-        self.stats = {"loop_s": 0.0, "loop_tries": 0, "loop_ambiguous": 0, "loop_weak": 0, "loop_not_unique": 0}
+        self.stats = {"loop_s": 0.0, "loop_tries": 0, "loop_ambiguous": 0, "loop_weak": 0}
         self.gate = k_sigma_gate(cfg.k_sigma)
-        self.found_hypotheses: list[LoopClosure] = []   # ``alternatives`` of the tries since taken
-        self.swept: dict[int, int] = {}   # place (submap centre) -> keyframe of its last sweep try (``sweep``)
-        self.trace: list | None = None   # (k, j, inlier fraction, quality, seen share, runner-up margin
-                                         # 2 (log posterior best - runner-up), nan: none) per try, if a list
+        self.trace: list | None = None   # (k, j, inlier fraction, quality, seen share) per try, if a list
 
     def _members(self, j: int, kf_pose: list[np.ndarray], newest: int) -> tuple[int, int, np.ndarray]:
         """Keyframes lo..hi-1 of submap j and their poses in j's frame."""
@@ -534,79 +369,10 @@ class LoopSearch:
             self._multires.pop(old, None)
             self._bytes.pop(old)
 
-    def runner_up(self, cand: Candidate, grid: ScoreGrid, pts: np.ndarray, guess: np.ndarray,
-                  core: ScanToMap, best, cov: np.ndarray) -> object | None:
-        """The best match of the window outside the best's own k-sigma region (``cov``, its body-
-        frame covariance; a box of k sigma of its largest position and its heading std, at least
-        the ``cov_window`` of the ridge test): branch and bound with that box left out, refined by
-        LM; None if the box covers the window or LM ends inside the best's k-sigma ellipsoid
-        (chi-square gate: the same mode, not another place)."""
-        c = self.cfg
-        pose, score = branch_and_bound_search(self._multires_of(cand.j, grid), pts, guess, window_xy=cand.window_xy,
-                                              window_th=cand.window_th, step_th=c.step_th,
-                                              exclude=self._mode_box(best.pose, cov))
-        if score == -np.inf:
-            return None
-        second = refine(core, pose, iterations=20)
-        return None if _within(best.pose, cov, second.pose, self.gate) else second
-
-    def _mode_box(self, pose: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, float, float]:
-        """(pose, half_xy, half_th): the box of k sigma of ``cov``'s largest position std and its
-        heading std about ``pose``, at least the ``cov_window`` of the ridge test (one optimum's mode)."""
-        c = self.cfg
-        half_xy = max(c.k_sigma * math.sqrt(float(np.linalg.eigvalsh(cov[:2, :2])[-1])), c.cov_window_xy)
-        half_th = max(c.k_sigma * math.sqrt(float(cov[2, 2])), c.cov_window_th)
-        return pose, half_xy, half_th
-
     def wide(self, cand: Candidate) -> bool:
         """The window of ``cand`` is searched by branch and bound (its lattice beyond the exhaustive budget)."""
         c = self.cfg
         return (2 * cand.window_xy / c.coarse_res + 1) ** 2 * (2 * cand.window_th / c.step_th + 1) > self._exhaustive_budget
-
-    def alternatives(self, k: int, cand: Candidate, grid: ScoreGrid, pts: np.ndarray, coarse_pts: np.ndarray,
-                     guess: np.ndarray, core: ScanToMap, view: "SubmapView", best, info_scale: float) -> list[LoopClosure]:
-        """The next ``hypotheses`` distinct optima of a wide window after ``best`` (``cfg.hypotheses``): branch
-        and bound with the k-sigma boxes of every optimum so far left out (the box of ``runner_up``), each
-        refined by LM and kept if it passes the quality and ridge tests of ``search``. In a corridor the
-        window's single best lattice cell may be a look-alike place while the true one is the second or
-        third; these are the try's hypotheses (``ClosureVerifier.hypotheses`` decides among them)."""
-        c = self.cfg
-        out, taken, modes = [], [], []
-        prev = best
-        for _ in range(c.hypotheses):
-            cov = _with_floor(prev.covariance * info_scale, c.floor)
-            taken.append(self._mode_box(prev.pose, cov))
-            modes.append((prev.pose, cov))
-            pose, score = branch_and_bound_search(self._multires_of(cand.j, grid), coarse_pts, guess,
-                                                  window_xy=cand.window_xy, window_th=cand.window_th,
-                                                  step_th=c.step_th, exclude=list(taken))
-            if score == -np.inf:
-                break
-            self.stats["loop_hypotheses_tried"] = self.stats.get("loop_hypotheses_tried", 0) + 1
-            prev = refine(core, pose, iterations=20)
-            if any(_within(m, C, prev.pose, self.gate) for m, C in modes):   # LM fell back into a mode
-                continue
-            lc = self._hypothesis(k, cand, grid, coarse_pts, guess, core, view, prev, info_scale)
-            if lc is not None:
-                out.append(lc)
-        return out
-
-    def _hypothesis(self, k: int, cand: Candidate, grid: ScoreGrid, coarse_pts: np.ndarray, guess: np.ndarray,
-                    core: ScanToMap, view: "SubmapView", match, info_scale: float) -> LoopClosure | None:
-        """``match`` as a closure if it passes the quality (``overlap_quality`` >= ``min_inliers``) and ridge
-        (lattice posterior std <= ``max_sigma``, Olson 2009) tests, else None."""
-        c = self.cfg
-        quality, _ = overlap_quality(core, view, match.pose, self.fe.max_dist)
-        if (quality if c.overlap_quality else match.inlier_fraction) < c.min_inliers:
-            return None
-        lat = self._ridge_lattice(grid, coarse_pts, match.pose)
-        if math.sqrt(float(np.linalg.eigvalsh(lat[:2, :2]).max())) > c.max_sigma:
-            return None
-        cov = self.closure_covariance(core, match, info_scale, lat)
-        self.stats["loop_hypotheses"] = self.stats.get("loop_hypotheses", 0) + 1
-        return LoopClosure(cand.j, k, match.pose, cov, quality=quality,
-                           outlier_density=_whitened_density(cov, c.floor, _window_volume(cand)),
-                           log_posterior=log_posterior(match, guess, cand.prior, info_scale))
 
     def closure_covariance(self, core: ScanToMap, best, info_scale: float, lat: np.ndarray) -> np.ndarray:
         """(3, 3) body-frame covariance of a loop match (floors are added where it is used):
@@ -624,33 +390,6 @@ class LoopSearch:
         return lattice_covariance(grid, coarse_pts, pose, window_xy=c.cov_window_xy,
                                   window_th=c.cov_window_th, step_th=0.5 * c.step_th)
 
-    def ridge_closure(self, cand: Candidate, grid: ScoreGrid, pts: np.ndarray, pose: np.ndarray, guess: np.ndarray,
-                      u_body: np.ndarray, lat_var: float, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(relative pose, covariance) of a corridor match: the lattice posterior (Olson 2009) of
-        ``pose`` is a ridge along ``u_body`` (its body frame), so the match knows the pose across
-        the ridge and the heading, not along it. Along it the 0.4 m lattice cannot say how wide the
-        ridge is; the variance there comes from the whole window (``ridge_closures``):
-        "profile": mean and variance of the score's posterior along the ridge line through the
-        window (``factors.scan.ridge_profile``), "window": the estimate's position there (no pull)
-        and the larger of the window's uniform variance (2 w)^2 / 12 and the prior bound along u;
-        both at least the lattice's ``lat_var``. The covariance loses its correlations with the
-        along direction: P cov P + var u u^T (P = I - u u^T in the (v_x, v_y, omega) tangent)."""
-        u = np.array([u_body[0], u_body[1], 0.0]) / float(np.linalg.norm(u_body))
-        c, s = math.cos(pose[2]), math.sin(pose[2])
-        u_grid = np.array([c * u[0] - s * u[1], s * u[0] + c * u[1]])          # the ridge in the submap frame
-        t_guess = float(u_grid @ (guess[:2] - pose[:2]))                        # the window is centred on the guess
-        w = cand.window_xy
-        if self.cfg.ridge_closures == "profile":
-            t, var = ridge_profile(grid, pts, pose, u_grid, lo=t_guess - w, hi=t_guess + w)
-        else:
-            prior = 0.0 if cand.prior is None else float(u @ cand.prior @ u)
-            t, var = t_guess, max((2.0 * w) ** 2 / 12.0, prior)
-        var = max(var, lat_var)
-        P = np.eye(3) - np.outer(u, u)
-        rel = pose.copy()
-        rel[:2] += t * u_grid
-        return rel, P @ cov @ P + var * np.outer(u, u)
-
     def search(self, k: int, pts: np.ndarray, cands: list[Candidate], kf_pose: list[np.ndarray],
                kf_points: list[np.ndarray], info_scale: float) -> list[LoopClosure]:
         c = self.cfg
@@ -661,52 +400,25 @@ class LoopSearch:
             self.stats["loop_tries"] += 1
             fine, grid, view = self.submap(cand.j, kf_pose, kf_points, k)
             est = relative_pose(kf_pose[cand.j], kf_pose[k])[0]
-            guess = est if cand.guess is None else cand.guess
-            if cand.swept:
-                self.stats["loop_swept"] = self.stats.get("loop_swept", 0) + 1
-            poses = self._coarse(cand, grid, coarse_pts, guess)
+            poses = self._coarse(cand, grid, coarse_pts, est)
             core = ScanToMap(fine, pts, self.fine)
             best = min((refine(core, p, iterations=20) for p in poses), key=lambda m: m.nll)
-            if c.hypotheses and self.wide(cand):
-                self.found_hypotheses += self.alternatives(k, cand, grid, pts, coarse_pts, guess, core, view, best, info_scale)
             quality, seen_share = overlap_quality(core, view, best.pose, self.fe.max_dist)
-            trace = [k, cand.j, best.inlier_fraction, quality, seen_share, math.nan]
             if self.trace is not None:
-                self.trace.append(trace)
+                self.trace.append([k, cand.j, best.inlier_fraction, quality, seen_share])
             if (quality if c.overlap_quality else best.inlier_fraction) < c.min_inliers:
                 self.stats["loop_weak"] += 1
                 continue
             # ambiguity: the score surface around the match is a ridge (corridor), Olson 2009
             lat = self._ridge_lattice(grid, coarse_pts, best.pose)
-            ridge = math.sqrt(float(np.linalg.eigvalsh(lat[:2, :2]).max())) > c.max_sigma
-            if ridge:
-                lam, vec = np.linalg.eigh(0.5 * (lat[:2, :2] + lat[:2, :2].T))
-            if ridge and (c.ridge_closures == "off" or math.sqrt(max(float(lam[0]), 0.0)) > c.max_sigma
-                          or cand.window_xy <= c.min_window_xy):    # the estimate trusted: across it knows
+            if math.sqrt(float(np.linalg.eigvalsh(lat[:2, :2]).max())) > c.max_sigma:
                 self.stats["loop_ambiguous"] += 1
                 continue
             cov = self.closure_covariance(core, best, info_scale, lat)
-            if ridge:                     # a corridor: tight across and in heading, wide along
-                self.stats["loop_ridge"] = self.stats.get("loop_ridge", 0) + 1
-                rel, cov = self.ridge_closure(cand, grid, coarse_pts, best.pose, guess, vec[:, -1], float(lam[-1]), cov)
-                best = dataclasses.replace(best, pose=rel)
-            log_post = log_posterior(best, est, cand.prior, info_scale)
-            if c.unique:                  # another place of the window nearly as probable?
-                second = self.runner_up(cand, grid, coarse_pts, guess, core, best, _with_floor(cov, c.floor))
-                if second is not None:
-                    trace[5] = 2.0 * (log_post - log_posterior(second, guess, cand.prior, info_scale))
-                    if trace[5] <= self.gate:
-                        self.stats["loop_not_unique"] += 1
-                        continue
             # a false match lands anywhere in the window: uniform density there, in whitened units
-            volume = _window_volume(cand)
-            lc = LoopClosure(cand.j, k, best.pose, cov, quality=quality,
-                             outlier_density=_whitened_density(cov, c.floor, volume), log_posterior=log_post,
-                             ridge=ridge, swept=cand.swept, capped=cand.window_xy >= c.max_window_xy)
-            if c.smoother_lattice_cov == "all" or (c.smoother_lattice_cov == "opposite" and abs(best.pose[2]) > math.pi / 2):
-                lc.smoother_covariance = cov + 0.5 * (lat + lat.T)     # what the smoother believes
-                lc.smoother_outlier_density = _whitened_density(lc.smoother_covariance, c.floor, volume)
-            found.append(lc)
+            found.append(LoopClosure(cand.j, k, best.pose, cov, quality=quality,
+                                     outlier_density=_whitened_density(cov, c.floor, _window_volume(cand)),
+                                     log_posterior=log_posterior(best, est, cand.prior, info_scale)))
         self.stats["loop_s"] += time.perf_counter() - t0
         return found
 
@@ -737,12 +449,6 @@ def log_posterior(match, guess: np.ndarray, prior: np.ndarray | None, info_scale
     return out
 
 
-def _within(mode: np.ndarray, cov: np.ndarray, pose: np.ndarray, gate: float) -> bool:
-    """``pose`` lies inside the chi-square ``gate`` ellipsoid of ``cov`` about ``mode`` (the same mode)."""
-    d = logmap(relative_pose(mode, pose))[0]
-    return float(d @ np.linalg.solve(cov, d)) <= gate
-
-
 def _window_volume(cand: Candidate) -> float:
     """Volume (m^2 rad) of ``cand``'s search window, where a false match lands uniformly."""
     return (2 * cand.window_xy) ** 2 * 2 * cand.window_th
@@ -763,21 +469,6 @@ def _iso(cov: np.ndarray) -> np.ndarray:
     """Rotation-invariant bound of a Pose2 covariance: translation -> largest eigenvalue * I."""
     lam = float(np.linalg.eigvalsh(cov[:2, :2])[-1])
     return np.diag([lam, lam, cov[2, 2]])
-
-
-def cycle_covariance(za: np.ndarray, zb: np.ndarray, pred: np.ndarray, Sa: np.ndarray, Sb: np.ndarray,
-                     Si: np.ndarray, Sk: np.ndarray) -> np.ndarray:
-    """(3, 3) first-order covariance of the cycle residual r = Log(t_k^-1 pred), pred = z_a^-1 t_i z_b,
-    every factor with a right perturbation in its own body tangent (z_a: Sa, z_b: Sb, t_i = T_ia^-1 T_ib:
-    Si at i_b, t_k = T_ka^-1 T_kb: Sk at k_b): z_a Exp(x) -> pred Exp(-Ad(pred^-1) x), t_i Exp(x) ->
-    pred Exp(Ad(z_b^-1) x), z_b Exp(x) -> pred Exp(x), t_k Exp(x) -> Exp(-x) t_k^-1 pred (~ -x, the
-    residual near identity). The full-covariance form of the pairwise test (Olson 2009's pairwise
-    consistency; the isotropic bound ``_iso`` lets every pair through a closure that is wide along a
-    corridor)."""
-    A1 = adjoint(relative_pose(pred, np.zeros(3))[0])       # Ad(pred^-1)
-    A2 = adjoint(relative_pose(zb, np.zeros(3))[0])         # Ad(z_b^-1)
-    S = A1 @ Sa @ A1.T + A2 @ Si @ A2.T + Sb + Sk
-    return 0.5 * (S + S.T)
 
 
 def independent(a: LoopClosure, b: LoopClosure, submap: int) -> bool:
@@ -817,13 +508,9 @@ class ClosureVerifier:
         self.cfg = cfg
         self.gate = k_sigma_gate(cfg.k_sigma)
         self.pending: list[LoopClosure] = []
-        self.contested: list[LoopClosure] = []   # gated out, waiting for a consistent partner (confirm_gated)
-        self.pool: list[LoopClosure] = []        # wide-window hypotheses waiting (``hypotheses``)
-        self._pairs: dict[tuple[int, int], bool] = {}   # pairwise cycle test of pool / pending / accepted
         self.moves_map = False      # a confirmed closure disagrees with the estimate: smooth now
         self.unproven: list[LoopClosure] = []    # this call's pairs without independent evidence (``trial``)
-        self.stats = {"gated_out": 0, "pending_dropped": 0, "confirmed_pairs": 0, "ambiguous_places": 0,
-                      "gated_confirmed": 0, "hypotheses_gated": 0, "hypothesis_sets": 0, "hypotheses_accepted": 0}
+        self.stats = {"gated_out": 0, "pending_dropped": 0, "confirmed_pairs": 0}
 
     def verify(self, found: list[LoopClosure], kf_pose: list[np.ndarray], bound: RelativeBound,
                segment_bound, closures: list[LoopClosure] = ()) -> list[LoopClosure]:
@@ -834,26 +521,18 @@ class ClosureVerifier:
         accepted: list[LoopClosure] = []
         fresh = []
         self.unproven = []
-        if found:                   # gated matches too old to be confirmed (before they are tried)
-            self.contested = [p for p in self.contested if max(lc.j for lc in found) - p.j <= c.confirm_within]
-        if c.unique:
-            found = self.unique_place(found, kf_pose, segment_bound)
         for lc in found:
             r, S_z = self._innovation(lc, kf_pose, bound)
             if lc.mahalanobis ** 2 > self.gate:
                 self.stats["gated_out"] += 1
-                if c.confirm_gated:
-                    accepted += self.contest(lc, kf_pose, segment_bound)
                 continue
             if r @ np.linalg.solve(S_z, r) <= self.gate:   # agrees with the map already
                 accepted.append(lc)
-            elif lc.ridge and c.ridge_confirm == "none":   # a corridor closure never moves the map
-                self.stats["ridge_dropped"] = self.stats.get("ridge_dropped", 0) + 1
             else:
                 fresh.append(lc)
         for lc in fresh:
             partner = next((p for p in self.pending + accepted + [f for f in fresh if f is not lc]
-                            if self._confirms(lc, p) and self._consistent(lc, p, kf_pose, segment_bound)), None)
+                            if self._consistent(lc, p, kf_pose, segment_bound)), None)
             if partner is not None:
                 self.stats["confirmed_pairs"] += 1
                 self.moves_map = True
@@ -877,68 +556,6 @@ class ClosureVerifier:
                 out.append(lc)
         return out
 
-    def contest(self, lc: LoopClosure, kf_pose, segment_bound) -> list[LoopClosure]:
-        """A match the innovation gate rejected (``confirm_gated``): the gate trusts the bound, and
-        the bound trusts every accepted closure; one wrong closure that agreed with the estimate
-        (accepted without a partner) narrows it so that every true match after it is gated out
-        (fr-clinic's return, BENCHMARKS.md). So a gated match is kept ``confirm_within`` keyframes;
-        a later gated match of another keyframe that passes the pairwise cycle test with it
-        (``_consistent``: two scans, two places, one rigid correction) confirms both: they are
-        accepted and the map is smoothed at once (the mixture of every closure then decides
-        between them and the closure they contradict). Returns the accepted pair or []."""
-        partner = next((p for p in self.contested if p.j != lc.j and self._consistent(lc, p, kf_pose, segment_bound)), None)
-        if partner is None:
-            self.contested.append(lc)
-            return []
-        self.contested.remove(partner)
-        self.stats["gated_confirmed"] += 1
-        self.moves_map = True
-        return [partner, lc]
-
-    def hypotheses(self, new: list[LoopClosure], kf_pose: list[np.ndarray], bound: RelativeBound, segment_bound,
-                   closures: list[LoopClosure]) -> list[LoopClosure]:
-        """Accepted closures among the wide-window hypotheses (``LoopSearch.alternatives``, ``hypotheses``).
-
-        Each new hypothesis inside the innovation gate joins the pool (for ``confirm_within`` keyframes);
-        the pool and the pending matches are the nodes, the pairwise cycle test (``_consistent``) the
-        edges. Nodes inconsistent with an accepted closure of the last ``confirm_within`` keyframes
-        are left out (the map is evidence too: two aliases that agree with each other but not with
-        the map lose, PCM, Mangelson et al. 2018). The largest mutually consistent set (maximum clique,
-        counted in distinct keyframes, ties by summed ``log_posterior``) is accepted if it spans two
-        keyframes or more, holds a hypothesis and outnumbers the largest consistent set of its rivals
-        (the nodes inconsistent with it): the true place is the one several tries agree on; an alias
-        of one try has no partner, the aliases of several tries scatter. No new constant: the gate is
-        ``k_sigma_gate``, the window ``confirm_within``."""
-        c = self.cfg
-        for lc in new:
-            if self._gated(lc, kf_pose, bound):
-                self.stats["hypotheses_gated"] += 1
-            else:
-                self.pool.append(lc)
-        if not new:
-            return []
-        newest = max(lc.j for lc in new)
-        self.pool = [h for h in self.pool if newest - h.j <= c.confirm_within]
-        ok = lambda a, b: self._pair(a, b, kf_pose, segment_bound)
-        recent = [lc for lc in closures if lc.accepted and newest - lc.j <= c.confirm_within]
-        nodes = [n for n in self.pool + self.pending if all(ok(n, a) for a in recent)]
-        best = _max_clique(nodes, ok)
-        if len({n.j for n in best}) < 2 or not any(any(n is h for h in self.pool) for n in best):
-            self._prune()
-            return []
-        rivals = [n for n in nodes if not any(n is b for b in best) and not all(ok(n, b) for b in best)]
-        if len({n.j for n in _max_clique(rivals, ok)}) >= len({n.j for n in best}):
-            self._prune()
-            return []
-        self.stats["hypothesis_sets"] += 1
-        self.stats["hypotheses_accepted"] += sum(any(n is h for h in self.pool) for n in best)
-        self.moves_map = True
-        won = {n.j for n in best}
-        self.pool = [h for h in self.pool if h.j not in won and not any(h is b for b in best)]
-        self.pending = [p for p in self.pending if not any(p is b for b in best)]
-        self._prune()
-        return best
-
     def _innovation(self, lc: LoopClosure, kf_pose, bound: RelativeBound) -> tuple[np.ndarray, np.ndarray]:
         """(r, S_z): the closure's residual against the estimate and its floored covariance; sets
         ``lc.mahalanobis`` against S_z + the bound (the innovation gate's statistic)."""
@@ -948,52 +565,6 @@ class ClosureVerifier:
         S = S_z + bound.body(lc.i, kf_pose[lc.j][2])
         lc.mahalanobis = float(math.sqrt(r @ np.linalg.solve(S, r)))
         return r, S_z
-
-    def _gated(self, lc: LoopClosure, kf_pose, bound: RelativeBound) -> bool:
-        """Innovation gate of ``verify`` (sets ``lc.mahalanobis``): True if ``lc`` lies outside it."""
-        self._innovation(lc, kf_pose, bound)
-        return lc.mahalanobis ** 2 > self.gate
-
-    def _pair(self, a: LoopClosure, b: LoopClosure, kf_pose, segment_bound) -> bool:
-        """``_consistent`` of a and b, tested once (at the estimate of then; symmetric)."""
-        key = (id(a), id(b)) if id(a) < id(b) else (id(b), id(a))
-        if key not in self._pairs:
-            self._pairs[key] = self._consistent(a, b, kf_pose, segment_bound)
-        return self._pairs[key]
-
-    def _prune(self) -> None:
-        """Forget the pair tests of closures no longer in the pool or pending (their ids may be reused)."""
-        if len(self._pairs) < 4096:
-            return
-        alive = {id(n) for n in self.pool + self.pending}
-        self._pairs = {k: v for k, v in self._pairs.items() if k[0] in alive and k[1] in alive}
-
-    def unique_place(self, found: list[LoopClosure], kf_pose, segment_bound) -> list[LoopClosure]:
-        """Matches of one keyframe (one try) at mutually inconsistent places (the pairwise cycle
-        test fails): the most probable one (``log_posterior``) and those consistent with it if every
-        other place is clearly less probable (2 delta log posterior > gate), else none."""
-        if len(found) < 2:
-            return found
-        best = max(found, key=lambda lc: lc.log_posterior)
-        rivals = [lc for lc in found if lc is not best and not self._consistent(best, lc, kf_pose, segment_bound)]
-        if any(2.0 * (best.log_posterior - lc.log_posterior) <= self.gate for lc in rivals):
-            self.stats["ambiguous_places"] += 1
-            return []
-        return [lc for lc in found if not any(lc is r for r in rivals)]
-
-    def _confirms(self, a: LoopClosure, b: LoopClosure) -> bool:
-        """May b confirm a (or a b)? ``ridge_confirm`` "full": not two corridor closures: they know the
-        same directions and share the corridor's aliasing (MIT CSAIL: pairs of consecutive corridor
-        matches 2-3 m across off, confirmed by each other, BENCHMARKS.md); "any": every pair. With
-        ``independent`` (always for ``sweep`` matches) only independent evidence (``_independent``): "all"
-        for every pair, "capped" for pairs with a match from a window at the cap."""
-        c = self.cfg
-        need = (c.independent == "all" or a.swept or b.swept
-                or (c.independent == "capped" and (a.capped or b.capped)))
-        if need and not self._independent(a, b):
-            self.stats["not_independent"] = self.stats.get("not_independent", 0) + 1
-            return False
-        return not (a.ridge and b.ridge and self.cfg.ridge_confirm == "full")
 
     def _proven(self, lc: LoopClosure, closures, kf_pose, segment_bound) -> bool:
         """Is ``lc`` consistent (cycle test) with an accepted closure of the last ``confirm_within``
@@ -1013,35 +584,6 @@ class ClosureVerifier:
         zi = relative_pose(a.relative, np.zeros(3))[0]                 # z_a^-1
         pred = compose(compose(zi, t_i), b.relative)[0]
         r = logmap(relative_pose(t_k, pred))[0]
-        if a.ridge or b.ridge:        # a corridor closure: its wide direction only where it is wide
-            S = cycle_covariance(a.relative, b.relative, pred, _with_floor(a.covariance, self.cfg.floor),
-                                 _with_floor(b.covariance, self.cfg.floor), segment_bound(a.i, b.i),
-                                 segment_bound(a.j, b.j))
-        else:
-            S = (_iso(_with_floor(a.covariance, self.cfg.floor)) + _iso(_with_floor(b.covariance, self.cfg.floor))
-                 + _iso(segment_bound(a.i, b.i)) + _iso(segment_bound(a.j, b.j)))
+        S = (_iso(_with_floor(a.covariance, self.cfg.floor)) + _iso(_with_floor(b.covariance, self.cfg.floor))
+             + _iso(segment_bound(a.i, b.i)) + _iso(segment_bound(a.j, b.j)))
         return float(r @ np.linalg.solve(S, r)) <= self.gate
-
-
-def _max_clique(nodes: list, consistent) -> list:
-    """Largest set of ``nodes`` that are pairwise ``consistent`` (Bron-Kerbosch with pivoting), counted
-    in distinct keyframes (``.j``), ties broken by the summed ``log_posterior``: the maximum
-    consistent measurement set of PCM (Mangelson et al., ICRA 2018)."""
-    n = len(nodes)
-    adj = [{b for b in range(n) if b != a and consistent(nodes[a], nodes[b])} for a in range(n)]
-    key = lambda s: (len({nodes[i].j for i in s}), sum(nodes[i].log_posterior for i in s))
-    best: list[set] = [set()]
-
-    def expand(r: set, p: set, x: set) -> None:
-        if not p and not x:
-            if key(r) > key(best[0]) or not best[0]:
-                best[0] = r
-            return
-        u = max(p | x, key=lambda v: len(adj[v] & p))
-        for v in list(p - adj[u]):
-            expand(r | {v}, p & adj[v], x & adj[v])
-            p = p - {v}
-            x = x | {v}
-
-    expand(set(), set(range(n)), set())
-    return [nodes[i] for i in sorted(best[0])]

@@ -21,25 +21,7 @@ class LoopClosure:
     mahalanobis: float = math.nan    # innovation distance against the estimate it was tested on
     quality: float = math.nan        # match quality (mean inlier responsibility of the beams/points)
     outlier_density: float = math.nan  # density of a false match's residual (whitened units)
-    smoother_covariance: np.ndarray | None = None   # the smoother's, if not ``covariance`` (which
-                                                    # the verification uses)
-    smoother_outlier_density: float = math.nan      # ... and its outlier density
-    log_posterior: float = math.nan  # match log-likelihood (tempered) + log prior density: places compared
-    ridge: bool = False              # a corridor match: its covariance is wide along the corridor
-                                     # (slam.loops2d ``ridge_closures``): full-covariance cycle test
-    swept: bool = False              # from a place of the k-sigma region's sweep or a search guided by such a
-                                     # match (slam.loops2d ``sweep``): confirmed only by independent evidence
-    capped: bool = False             # its search window was at the cap (slam.loops2d ``max_window_xy``)
-
-    @property
-    def noise_covariance(self) -> np.ndarray:
-        """Covariance of the closure's factor in the smoother."""
-        return self.covariance if self.smoother_covariance is None else self.smoother_covariance
-
-    @property
-    def noise_outlier_density(self) -> float:
-        """Outlier density of the closure's factor in the smoother (its whitened units)."""
-        return self.outlier_density if self.smoother_covariance is None else self.smoother_outlier_density
+    log_posterior: float = math.nan  # match log-likelihood (tempered) + log prior density (slam.loops2d ``log_posterior``)
 
     @property
     def accepted(self) -> bool:

@@ -346,43 +346,6 @@ def test_wrong_closure_is_rejected_by_pairwise_consistency():
     assert not any(p.j in (70, 72) for p in v.pending)            # never confirmed: dropped
 
 
-def test_gated_matches_that_confirm_each_other_are_accepted():
-    """A wrong closure accepted earlier narrowed the bound (0.1 m / 0.01 rad) while the estimate
-    after keyframe 60 is 2 m off: every true match is then outside the innovation gate. Without
-    ``confirm_gated`` all of them are lost; with it the second of two mutually consistent gated
-    matches of different keyframes accepts both (and asks for smoothing); a single gated match,
-    a pair of one keyframe (one scan), and an inconsistent pair stay out, and they expire."""
-    from slam.loops2d import ClosureVerifier, LoopConfig, RelativeBound
-    n = 200
-    truth = np.c_[np.linspace(0, 40, n), np.zeros(n), np.zeros(n)]
-    est = truth.copy()
-    est[60:, 1] += 2.0                                             # 2 m off across the corridor
-    b = RelativeBound(pos=np.tile(np.eye(2) * 0.1 ** 2, (n, 1, 1)), cross=np.zeros((n, 2)),
-                      heading=np.full(n, 0.01 ** 2), reached=np.ones(n, bool))
-    seg = lambda a, c: np.diag([1e-4, 1e-4, 1e-6])
-    cov = np.diag([1e-4, 1e-4, 1e-5])
-
-    def closure(i, j, off=0.0):
-        z = relative_pose(truth[i], truth[j])[0] + [0.0, off, 0.0]
-        return LoopClosure(i, j, z, cov, outlier_density=1e-3)
-    off = ClosureVerifier(LoopConfig(confirm_gated=False))
-    assert off.verify([closure(10, 70)], list(est), b, seg) == []
-    assert off.verify([closure(12, 72)], list(est), b, seg) == []
-    assert off.stats["gated_out"] == 2 and off.contested == []
-    v = ClosureVerifier(LoopConfig(confirm_gated=True))
-    assert v.verify([closure(10, 70)], list(est), b, seg) == [] and not v.moves_map   # alone: waits
-    assert v.verify([closure(14, 70)], list(est), b, seg) == []    # same keyframe: no confirmation
-    got = v.verify([closure(12, 72)], list(est), b, seg)
-    assert sorted((c.i, c.j) for c in got) == [(10, 70), (12, 72)] and v.moves_map
-    assert v.stats["gated_confirmed"] == 1 and v.stats["gated_out"] == 3
-    v = ClosureVerifier(LoopConfig(confirm_gated=True))
-    assert v.verify([closure(10, 70)], list(est), b, seg) == []
-    assert v.verify([closure(12, 72, off=-1.0)], list(est), b, seg) == []   # gated, inconsistent pair
-    assert len(v.contested) == 2
-    v.verify([closure(20, 74 + v.cfg.confirm_within)], list(est), b, seg)
-    assert [c.j for c in v.contested] == [74 + v.cfg.confirm_within]        # the old ones expired
-
-
 def test_graduated_scales_start_from_the_largest_new_residual():
     """The fixed schedule below the residual (all of it at the end); with the gate, a residual
     beyond the first scale's gate prepends scales from rmax / sqrt(gate) down by the same ratio."""
@@ -614,8 +577,7 @@ def test_loop_match_quality_counts_only_beams_the_submap_could_see():
 def test_loop_closure_covariance_adds_the_lattice_posterior():
     """A loop match in a long room (8 x 2 m): the closure covariance is the inverse GN Hessian
     plus the correlative lattice's posterior covariance (Olson 2009), so it is symmetric PSD, at
-    least the Hessian's, and longest along the room; with ``lattice_cov=False`` the Hessian's;
-    with ``smoother_lattice_cov`` the sum only in the smoother's factor (noise_covariance)."""
+    least the Hessian's, and longest along the room; with ``lattice_cov=False`` the Hessian's."""
     from slam.frontend2d import FrontEndConfig
     from slam.loops2d import Candidate, LoopConfig, LoopSearch
     s = np.linspace(0.0, 1.0, 400)
@@ -638,20 +600,9 @@ def test_loop_closure_covariance_adds_the_lattice_posterior():
     assert np.linalg.eigvalsh(with_lat).min() > 0
     assert np.linalg.eigvalsh(with_lat - hess).min() > -1e-12       # adds a PSD term
     assert with_lat[0, 0] > with_lat[1, 1] and with_lat[0, 0] > 1.5 * hess[0, 0]
-    # smoother_lattice_cov: the same sum only in the smoother's factor, verification keeps the Hessian
-    search = LoopSearch(LoopConfig(smoother_lattice_cov="all", max_sigma=1.0), FrontEndConfig())
-    (lc,) = search.search(n - 1, scan, [Candidate(0, 1.2, 0.35)], kf_pose, kf_points, info_scale=1.0)
-    assert np.allclose(lc.covariance, hess) and np.allclose(lc.noise_covariance, with_lat)
     fl = np.diag(np.asarray(LoopConfig().floor) ** 2)
-    ratio = np.sqrt(np.linalg.det(with_lat + fl) / np.linalg.det(hess + fl))
-    assert np.isclose(lc.noise_outlier_density, lc.outlier_density * ratio)   # same window, its whitened units
-    slam = LaserSLAM(LaserConfig(progress=False))
-    assert np.allclose(slam._closure_noise(lc, 1.0).noise().covariance(), with_lat + fl)
-    search = LoopSearch(LoopConfig(smoother_lattice_cov="opposite", max_sigma=1.0), FrontEndConfig())
-    (lc,) = search.search(n - 1, scan, [Candidate(0, 1.2, 0.35)], kf_pose, kf_points, info_scale=1.0)
-    assert lc.smoother_covariance is None and np.allclose(lc.noise_covariance, hess)  # same-direction match
-    with pytest.raises(ValueError, match="smoother_lattice_cov"):
-        LoopConfig(smoother_lattice_cov="yes")
+    slam = LaserSLAM(LaserConfig(progress=False))                  # the smoother's factor: that covariance
+    assert np.allclose(slam._closure_noise(lc, 1.0).noise().covariance(), hess + fl)
 
 
 def test_loop_closure_sandwich_covariance():
@@ -746,64 +697,21 @@ def _two_corridors(niches_b):
     return kf_pose, kf_points, scan, bound, truth
 
 
-def _loop_closures_of_one_try(niches_b, cfg=None):
-    """Candidates, search and the verifier's place test for keyframe 110 of ``_two_corridors``."""
-    from slam.frontend2d import FrontEndConfig
-    from slam.loops2d import ClosureVerifier, LoopConfig, LoopSearch, select_candidates
-    cfg = cfg or LoopConfig(max_tries=6, unique=True)      # candidates from the whole region, places compared
-    kf_pose, kf_points, scan, bound, truth = _two_corridors(niches_b)
-    k = len(kf_pose) - 1
-    search = LoopSearch(cfg, FrontEndConfig())
-    cands = select_candidates(np.array(kf_pose), bound, k, cfg, lambda p, q: search.covers(p, q, kf_pose, kf_points, k))
-    found = search.search(k, scan, cands, kf_pose, kf_points, info_scale=max(1.0, len(scan) / 180))
-    seg = lambda i, j: np.diag([0.5 ** 2, 0.5 ** 2, 0.05 ** 2])   # A and B are well apart in the graph
-    kept = ClosureVerifier(cfg).unique_place(found, kf_pose, seg)
-    return cands, found, kept, kf_pose, truth
-
-
-def test_closure_to_a_parallel_corridor_nearer_in_the_estimate_is_ambiguous():
+def test_nearest_candidates_match_a_parallel_corridor_nearer_in_the_estimate():
     """Two identical parallel corridors; after a long loop the estimate puts the robot (truly in
-    A) near B. The nearest submaps are B's and match perfectly; the candidates from the whole
-    k-sigma region also try A, which explains the scan as well: two places of the region match,
-    so no closure of this try survives (before: a closure to B)."""
-    cands, found, kept, _, _ = _loop_closures_of_one_try((-11.0, -4.0, 2.5, 9.0))
-    assert any(c.j < 40 for c in cands) and any(40 <= c.j < 80 for c in cands)   # both corridors tried
-    assert {lc.i < 40 for lc in found} == {True, False}                        # both match
-    assert kept == []
-    from slam.loops2d import LoopConfig                                         # the nearest only:
-    cands, found, kept, _, _ = _loop_closures_of_one_try((-11.0, -4.0, 2.5, 9.0), LoopConfig(max_tries=2, unique=False))
-    assert cands and all(40 <= c.j <= 80 for c in cands) and kept and all(lc.i >= 40 for lc in kept)   # B: false
-
-
-def test_closure_to_the_one_matching_place_of_the_region_is_kept():
-    """The same, but B's niches lie elsewhere: B's submaps still reach the quality threshold
-    (walls), yet A explains the scan far better than B despite B's nearer prior: only A's
-    closure is kept, at the true pose."""
-    cands, found, kept, kf_pose, truth = _loop_closures_of_one_try((-8.0, 0.0, 6.0, 12.0))
-    assert kept and all(lc.i < 40 for lc in kept)
-    for lc in kept:
-        np.testing.assert_allclose(compose(kf_pose[lc.i], lc.relative)[0], truth, atol=0.05)
-
-
-def test_match_in_a_corridor_with_periodic_doors_is_not_unique():
-    """A corridor with a niche every 3 m and a wide window (2 m sigma, 6 m): the scan matches
-    as well one period away, so the match is rejected as not unique (runner-up of the window
-    outside the best's neighbourhood, by posterior); with irregular niches it is kept."""
+    A) near B. The defaults try the nearest submaps only: B's, which match perfectly (a false
+    closure, left to the verifier); with ``max_tries`` above ``candidates`` A is tried too."""
     from slam.frontend2d import FrontEndConfig
-    from slam.loops2d import Candidate, LoopConfig, LoopSearch
-    truth, out = np.array([0.5, 0.0, 0.0]), {}
-    for name, niches in (("periodic", np.arange(-39.0, 40.0, 3.0)), ("irregular", (-13.0, -6.5, -1.0, 3.0, 11.0))):
-        walls = _niche_corridor(0.0, niches, half_length=40.0)
-        kf_pose = [np.array([x, 0.0, 0.0]) for x in np.linspace(-5.0, 5.0, 40)] * 2
-        kf_points = [_seen_from(p, walls) for p in kf_pose]
-        scan = _seen_from(truth, walls, reach=8.0)[::4]
-        kf_pose[-1], kf_points[-1] = np.array([1.5, 0.2, 0.02]), scan
-        search = LoopSearch(LoopConfig(unique=True), FrontEndConfig())
-        prior = np.diag([2.0 ** 2, 2.0 ** 2, 0.1 ** 2])
-        found = search.search(79, scan, [Candidate(20, 6.0, 0.35, prior)], kf_pose, kf_points,
-                              info_scale=max(1.0, len(scan) / 180))
-        out[name] = (found, search.stats["loop_not_unique"])
-    assert out["periodic"] == ([], 1)
-    (lc,), rejected = out["irregular"]
-    assert rejected == 0
-    np.testing.assert_allclose(compose(kf_pose[20], lc.relative)[0], truth, atol=0.05)
+    from slam.loops2d import LoopConfig, LoopSearch, select_candidates
+    kf_pose, kf_points, scan, bound, truth = _two_corridors((-11.0, -4.0, 2.5, 9.0))
+    k = len(kf_pose) - 1
+    for cfg in (LoopConfig(), LoopConfig(max_tries=6)):
+        search = LoopSearch(cfg, FrontEndConfig())
+        cands = select_candidates(np.array(kf_pose), bound, k, cfg,
+                                  lambda p, q: search.covers(p, q, kf_pose, kf_points, k))
+        found = search.search(k, scan, cands, kf_pose, kf_points, info_scale=max(1.0, len(scan) / 180))
+        if cfg.max_tries <= cfg.candidates:
+            assert cands and all(40 <= c.j <= 80 for c in cands) and found and all(lc.i >= 40 for lc in found)
+        else:
+            assert any(c.j < 40 for c in cands) and any(40 <= c.j < 80 for c in cands)   # both corridors tried
+            assert {lc.i < 40 for lc in found} == {True, False}                        # both match
