@@ -17,14 +17,10 @@ beam covariance sees), so the loop search keeps the tempered one (BENCHMARKS.md)
 odometry increment with a noise learned from the log (``OdometryNoise``, EM): where the match
 is weak, the odometry carries the step. Every scan keeps its own beam angles,
 count and maximum range (ROBOTLASER1 logs change them from line to line): nothing here
-stacks scans into one array. Optionally (``FrontEndConfig.static_map``, off: MIT CSAIL's map worse,
-fr-clinic's no better, BENCHMARKS.md) the local map holds only the end points the other local keyframes confirm
-and do not see through (``static_points``: moving objects out). A match that
+stacks scans into one array. A match that
 even the recovery search leaves with fewer than ``recover_below`` of its beams agreeing with the map
 is degenerate and the scan takes the odometry's prediction (``FrontEndConfig.degenerate_odometry``, on:
-fr-clinic's near-object turn at scan 5101 goes, BENCHMARKS.md "A view filled by a near object"). Optionally
-(``FrontEndConfig.incidence_sigma``, off: fr-clinic's corridor heading bias gets worse, BENCHMARKS.md "The corridor
-heading bias") each beam counts with the end-point sigma of its incidence (``beam_scales``). At every keyframe candidate
+fr-clinic's near-object turn at scan 5101 goes, BENCHMARKS.md "A view filled by a near object"). At every keyframe candidate
 (``FrontEndConfig.recover_keyframes``, on: BENCHMARKS.md "Eight draws per log") the recovery search runs whatever LM's inlier fraction, and
 the lower negative log posterior of LM's optimum and the search's is kept: the scans that enter the
 graph do not depend on which side of ``recover_below`` a wrong LM optimum ends.
@@ -89,28 +85,6 @@ class FrontEndConfig:
                                       # 10 deg, Borges & Aldon 2004): the sandwich's beam clusters
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # edge sigma floor (m, m, rad)
     odometry_factors: bool = True     # odometry increments in the graph, noise learned by EM
-    odometry_gate: bool = False       # widen a match's covariance where it fails the chi-square test
-                                      # against the odometry (``OdometryNoise.gate``)
-    gate_pose: bool = False           # ... and go on from the odometry's step there (the keyframe's
-                                      # pose; the match edge stays in the graph, widened)
-    static_map: str = "off"           # local map of the static end points only (``static_points``:
-                                      # "majority" or "confirmed"; "off": every end point)
-    incidence_sigma: bool = False     # each beam's end-point distance in units of its own sigma along
-                                      # the ray: the hit sigma and the footprint's depth spread at its
-                                      # incidence (``beam_scales``, ``end_point_sigmas``; off: fr-clinic's
-                                      # top corridor -6.75 deg against the defaults' -5.65, BENCHMARKS.md
-                                      # "The corridor heading bias")
-    surface_map: bool = False         # local map of the surfaces between neighbouring end points
-                                      # (``surface_points``), not of the end points alone (off: fr-clinic
-                                      # 5 closures, 0.52, BENCHMARKS.md "A polyline local map")
-    span_odometry: bool = False       # an odometry heading factor over every span of ``span_keyframes``
-                                      # keyframes (k - L -> k), noise learned by EM on the span residuals
-                                      # against the front end's chain (``SpanOdometry``), and a smoothing step
-                                      # at each (off: fr-clinic's corridor -3.10 deg against -5.65, FR079 and
-                                      # FR101 better, but Intel's score 0.0313 against 0.0247 and fr-clinic's
-                                      # 8 draws median 0.183 against 0.153; BENCHMARKS.md "Odometry over the
-                                      # local map's span")
-    span_keyframes: int = 0           # L (0: ``local_keyframes``, the local map's span)
 
     @property
     def local_radius(self) -> float:
@@ -188,62 +162,6 @@ def end_point_sigmas(r: np.ndarray, cos_inc: np.ndarray, dphi: float, sigma_hit:
     return along, w / np.sqrt(12.0)
 
 
-def incidence_cosines(pts: np.ndarray) -> np.ndarray:
-    """(n,) cos(a) of the angle a between each beam and the normal of the surface it ends on
-    (``pts`` (n, 2) in beam order, sensor frame): the surface's tangent is the direction to the
-    nearer of the two neighbouring end points (at a depth jump that one lies on the same
-    surface; along a wall at grazing incidence both lie along the wall). An end point without
-    neighbours gets 1 (no tangent: no incidence claimed)."""
-    n = pts.shape[0]
-    if n < 2:
-        return np.ones(n)
-    gap = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    back = np.r_[np.inf, gap]                  # to the previous end point
-    fwd = np.r_[gap, np.inf]                   # to the next
-    idx = np.arange(n)
-    nb = np.where(fwd <= back, np.minimum(idx + 1, n - 1), np.maximum(idx - 1, 0))
-    t = pts[nb] - pts
-    r = np.hypot(pts[:, 0], pts[:, 1])
-    tn = np.hypot(t[:, 0], t[:, 1])
-    cross = np.abs(pts[:, 0] * t[:, 1] - pts[:, 1] * t[:, 0])
-    return np.clip(cross / np.maximum(r * tn, 1e-12), 0.0, 1.0)
-
-
-def beam_scales(pts: np.ndarray, dphi: float, cfg: FrontEndConfig) -> np.ndarray:
-    """(n,) per-beam scale sigma / sigma_k of the end-point distances in the match
-    (``FrontEndConfig.incidence_sigma``): sigma_k is the end point's standard deviation along its
-    ray, ``end_point_sigmas`` (hit sigma and the beam footprint's depth spread r dphi tan(a),
-    ``incidence_cosines``), so that a beam at grazing incidence, whose end point moves along
-    the wall with the footprint and the surface's relief, weighs (sigma / sigma_k)^2 of a beam
-    meeting the wall head-on, and the match's covariance says what it cannot tell."""
-    r = np.hypot(pts[:, 0], pts[:, 1])
-    along, _ = end_point_sigmas(r, incidence_cosines(pts), dphi, cfg.sigma)
-    return cfg.sigma / along
-
-
-def surface_points(pts: np.ndarray, cfg: FrontEndConfig) -> np.ndarray:
-    """End points (n, 2, beam order, sensor frame) with the segments between neighbours of one
-    surface (``surface_runs``) filled in at no more than ``cfg.resolution`` spacing: the
-    likelihood field of a polyline map, not of a point map. Far along a wall at grazing
-    incidence neighbouring end points lie r dphi / cos(a) apart (0.6 m at 10 m, 80 deg); a
-    point map's field dips at each point and rises between them, and a scan's end points falling
-    between the map's are pulled towards them (a heading bias that builds along a corridor)."""
-    if pts.shape[0] < 2:
-        return pts
-    lab = surface_runs(pts, cfg)
-    same = lab[1:] == lab[:-1]
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    n = np.where(same, np.ceil(seg / cfg.resolution).astype(np.int64) - 1, 0).clip(min=0)
-    total = int(n.sum())
-    if total == 0:
-        return pts
-    i = np.repeat(np.arange(n.size), n)
-    k = np.arange(total) - np.repeat(np.cumsum(n) - n, n) + 1
-    t = (k / (n[i] + 1.0))[:, None]
-    fill = pts[i] + t * (pts[i + 1] - pts[i])
-    return np.concatenate([pts, fill])
-
-
 def moved_enough(pose: np.ndarray, last: np.ndarray | None, cfg: FrontEndConfig) -> bool:
     return last is None or bool(np.hypot(*(pose[:2] - last[:2])) > cfg.kf_distance
                                 or abs(wrap_angle(pose[2] - last[2])) > cfg.kf_angle)
@@ -265,19 +183,12 @@ class LocalMap:
         return self.field is not None
 
     def rebuild(self, kf_poses: list[np.ndarray], kf_points: list[np.ndarray], around: np.ndarray) -> None:
-        """Likelihood field of the last ``local_keyframes`` keyframes' end points (only the static
-        ones, ``static_points``, when ``static_map`` is on), cropped to ``local_radius`` around ``around``."""
+        """Likelihood field of the last ``local_keyframes`` keyframes' end points, cropped to
+        ``local_radius`` around ``around``."""
         t0 = time.perf_counter()
         c = self.cfg
         k0 = max(0, len(kf_poses) - c.local_keyframes)
-        local = kf_points[k0:]
-        if c.static_map != "off":
-            keep = static_points(kf_poses[k0:], local, 3.0 * c.sigma, c.static_map)
-            if sum(int(m.sum()) for m in keep) >= 10:
-                local = [p[m] for p, m in zip(local, keep)]
-        if c.surface_map:
-            local = [surface_points(p, c) for p in local]
-        world = [transform(pose, p) for pose, p in zip(kf_poses[k0:], local)]
+        world = [transform(pose, p) for pose, p in zip(kf_poses[k0:], kf_points[k0:])]
         pts = np.concatenate(world)
         near = np.hypot(pts[:, 0] - around[0], pts[:, 1] - around[1]) < c.local_radius
         if near.sum() >= 10:
@@ -291,24 +202,17 @@ class LocalMap:
         that of ``info_beams`` beams, since neighbouring beams of a dense scan are correlated."""
         return max(1.0, n_points / self.cfg.info_beams)
 
-    def core(self, pts: np.ndarray, dphi: float | None = None) -> ScanToMap:
-        """The scan-to-map core of end points ``pts`` against the local map; with
-        ``incidence_sigma`` each beam's distance is scaled by ``beam_scales`` (``dphi``: the
-        log's beam width, ``beam_width``; None: the median bearing step of ``pts``)."""
-        scale = None
-        if self.cfg.incidence_sigma and pts.shape[0] >= 2:
-            if dphi is None:
-                dphi = float(np.median(np.abs(np.diff(np.arctan2(pts[:, 1], pts[:, 0])))))
-            scale = beam_scales(pts, dphi, self.cfg)
-        return ScanToMap(self.field, pts, self.residual, scale)
+    def core(self, pts: np.ndarray) -> ScanToMap:
+        """The scan-to-map core of end points ``pts`` against the local map."""
+        return ScanToMap(self.field, pts, self.residual)
 
-    def honest_covariance(self, pts: np.ndarray, pose: np.ndarray, dphi: float | None = None) -> np.ndarray:
+    def honest_covariance(self, pts: np.ndarray, pose: np.ndarray) -> np.ndarray:
         """Sandwich covariance of the match at ``pose`` (see ``sandwich_covariance``): what the
         pose error of this match is, for the propagated uncertainty (loop search, gates)."""
-        return sandwich_covariance(self.core(pts, dphi), pose, surface_runs(pts, self.cfg))
+        return sandwich_covariance(self.core(pts), pose, surface_runs(pts, self.cfg))
 
     def match(self, pts: np.ndarray, guess: np.ndarray, prior: GaussianUniform | None = None,
-              last_kf: np.ndarray | None = None, dphi: float | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+              last_kf: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """(pose, covariance): LM on the tempered NLL from ``guess``; a correlative search around
         it when the match is poor (fast turn, slip). Covariance = (J^T J)^-1 * info_scale.
 
@@ -329,7 +233,7 @@ class LocalMap:
         posterior optimum over the search window whatever LM's inlier fraction: no threshold on
         it decides whether a wrong LM optimum is kept there (MIT CSAIL scan 1156: 0.498 / 0.518)."""
         t0 = time.perf_counter()
-        core = self.core(pts, dphi)
+        core = self.core(pts)
         m = refine(core, guess, iterations=15)
         if m.inlier_fraction < self.cfg.recover_below:
             m = self._recover(core, pts, guess, m, prior)
@@ -384,49 +288,6 @@ class LocalMap:
             if c2 < best - margin:
                 m, best = m2, c2
         return m
-
-
-def static_points(poses: list[np.ndarray], points: list[np.ndarray], margin: float,
-                  rule: str = "majority") -> list[np.ndarray]:
-    """Per keyframe, (n_k,) bool: which of its end points are static, by the votes of the other
-    keyframes (a polar z-buffer per keyframe j, its end points sorted by bearing). A point p seen
-    from j between two neighbouring beams of j (bearings within 2 beam spacings) with end-point
-    ranges r1, r2:
-        j *sees through* p   if |p|_j < min(r1, r2) - margin   (j's rays passed where p is: free)
-        j *confirms* p       if min(r1, r2) - margin <= |p|_j <= max(r1, r2) + margin
-        otherwise (behind j's surfaces, outside its field of view): no vote.
-    Static (``rule``): "majority": more confirmations than see-throughs (the rule of
-    ``slam.consistency``); "confirmed": at least one confirmation, see-throughs ignored (a thin
-    post that some keyframes' beams miss stays).
-    A moving object fails it twice: its older copies are seen through by the later keyframes,
-    its newest copy is confirmed by none (the older keyframes saw the object elsewhere). With
-    one keyframe only there is no vote: every point is kept."""
-    if rule not in ("majority", "confirmed"):
-        raise ValueError(f"rule: must be 'majority' or 'confirmed', got {rule!r}")
-    if len(points) < 2:
-        return [np.ones(p.shape[0], bool) for p in points]
-    world = np.concatenate([transform(pose, p) for pose, p in zip(poses, points)])
-    owner = np.repeat(np.arange(len(points)), [p.shape[0] for p in points])
-    confirm = np.zeros(world.shape[0], int)
-    through = np.zeros(world.shape[0], int)
-    for j, (pose, p) in enumerate(zip(poses, points)):
-        if p.shape[0] < 2:
-            continue
-        b = np.arctan2(p[:, 1], p[:, 0])
-        o = np.argsort(b)
-        b, r = b[o], np.hypot(p[o, 0], p[o, 1])
-        dx, dy = world[:, 0] - pose[0], world[:, 1] - pose[1]    # j's frame: R_j^T (p - t_j)
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        qx, qy = c * dx + s * dy, c * dy - s * dx
-        qb, qr = np.arctan2(qy, qx), np.hypot(qx, qy)
-        i = np.clip(np.searchsorted(b, qb), 1, b.size - 1)
-        tol = 2.0 * float(np.median(np.diff(b)))
-        lo, hi = np.minimum(r[i - 1], r[i]), np.maximum(r[i - 1], r[i])
-        voted = (owner != j) & (b[i - 1] - tol <= qb) & (qb <= b[i] + tol) & (b[i] - b[i - 1] <= tol)
-        through += voted & (qr < lo - margin)
-        confirm += voted & (qr >= lo - margin) & (qr <= hi + margin)
-    static = confirm > through if rule == "majority" else confirm >= 1
-    return np.split(static, np.cumsum([p.shape[0] for p in points])[:-1])
 
 
 def sandwich_covariance(core: ScanToMap, pose: np.ndarray, clusters: np.ndarray) -> np.ndarray:
@@ -487,30 +348,12 @@ class OdometryNoise:
         self.model: GaussianUniform | None = None     # the factor's noise (tempered)
         self.fitted: GaussianUniform | None = None    # the EM fit itself
         self._fitted_at = 0
-        self.suspect = 0                              # keyframe steps that failed ``gate``
 
     def add(self, odo_rel: np.ndarray, match_rel: np.ndarray, match_cov: np.ndarray | None) -> None:
         if match_cov is None:
             return
         self.residuals.append(logmap(relative_pose(odo_rel, match_rel))[0])
         self.spread.append(float(np.sqrt(np.linalg.eigvalsh(0.5 * (match_cov + match_cov.T))[-1])))
-
-    def gate(self, odo_rel: np.ndarray, match_rel: np.ndarray, match_cov: np.ndarray) -> np.ndarray:
-        """Match covariance of a keyframe step, widened where match and odometry disagree beyond
-        their joint covariance: with d = Logmap(odo^-1 (+) match) and S = Sigma_match +
-        Sigma_odo (the factor's noise), d^T S^-1 d above the chi-square(3) quantile of the 3-sigma
-        probability makes the match suspect (a moving object, a wrong optimum) and its covariance
-        becomes Sigma_match + d d^T: along d the step is then as uncertain as the disagreement
-        (d^T (S + d d^T)^-1 d < 1), the odometry factor carries it (``add_odometry_factors``) and
-        the propagated bound of the loop search sees the doubt. Unchanged before the first fit."""
-        if self.model is None:
-            return match_cov
-        d = logmap(relative_pose(odo_rel, match_rel))[0]
-        S = 0.5 * (match_cov + match_cov.T) + np.diag(self.model.sigma ** 2)
-        if float(d @ np.linalg.solve(S, d)) <= _GATE_3SIGMA:
-            return match_cov
-        self.suspect += 1
-        return match_cov + np.outer(d, d)
 
     def fit_if_due(self) -> bool:
         """(Re)fit when the number of residuals doubled since the last fit; True if refitted."""
@@ -529,64 +372,3 @@ class OdometryNoise:
         self.model = GaussianUniform(fit.sigma / np.sqrt(a), fit.w_inlier, u * a ** 1.5, dim=3)
         self._fitted_at = n
         return True
-
-
-class SpanOdometry:
-    """Noise of the odometry's heading change over a span of L keyframes, learned from the log.
-
-    A small bias of every match (a local map that pulls the heading by 0.07 deg a keyframe, fr-clinic's
-    corridor, BENCHMARKS.md "The corridor heading bias") stays far inside each step's covariance but
-    adds up over a span; the odometry over the same span does not share it. Residual of the span
-    ending at keyframe k: r_k = Logmap(odo_{k-L,k}^-1 (+) chain_{k-L,k}), chain = the composed match
-    increments (the front end's own chain, not the smoothed estimate), one per keyframe (overlapping
-    spans; for the fit only). Model: ``factors.noise.GaussianUniform`` on the heading component,
-    fitted by EM, the uniform part spread over the range of the heading residuals seen; its sigma is
-    the spread of the disagreement of odometry and front end over L keyframes, an upper bound of the
-    odometry's own heading error over the span (both errors are in it): the factor (non-overlapping
-    spans, ``due``) cannot claim more than the log shows. Heading only: the translation of a span is
-    what the per-step odometry factors carry where the match is weak (a corridor), and there the
-    front end's length along the corridor differs from the odometry's by more than the span
-    residuals' spread, so a joint 3-D mixture throws the span out as an outlier (fr-clinic's
-    corridor: -5.25 deg against -2.18 heading-only, BENCHMARKS.md). Refitted whenever the number of
-    residuals doubles; no factor before the first fit (``fit_after`` residuals)."""
-
-    FREE = 1e3      # sigma (m) of the factor's x, y: free (heading only)
-
-    def __init__(self, span: int, fit_after: int = 50) -> None:
-        if span < 1:
-            raise ValueError(f"span: must be >= 1 keyframe, got {span}")
-        self.span = span
-        self.fit_after = fit_after
-        self.residuals: list[np.ndarray] = []
-        self.fitted: GaussianUniform | None = None    # the EM fit (1-D, heading, rad)
-        self._fitted_at = 0
-
-    def add(self, odo_span: np.ndarray, chain_span: np.ndarray) -> None:
-        self.residuals.append(logmap(relative_pose(odo_span, chain_span))[0])
-
-    def fit_if_due(self) -> bool:
-        """(Re)fit when the number of residuals doubled since the last fit; True if refitted."""
-        n = len(self.residuals)
-        if n < self.fit_after or n < 2 * self._fitted_at:
-            return False
-        r = np.array(self.residuals)[:, 2]
-        u = 1.0 / max(2.0 * float(np.abs(r).max()), 1e-4)
-        self.fitted = GaussianUniform(max(float(r.std()), 1e-5), 0.9, u, dim=1).fit(r[:, None])
-        self._fitted_at = n
-        return True
-
-    @property
-    def model(self) -> GaussianUniform | None:
-        """The factor's noise: the heading fit in 3-D, x and y free (sigma ``FREE``), the outlier
-        density divided by the free axes' Gaussian normaliser 2 pi FREE^2 so that every heading
-        residual has the responsibility of the 1-D fit."""
-        f = self.fitted
-        if f is None:
-            return None
-        return GaussianUniform([self.FREE, self.FREE, float(f.sigma[0])], f.w_inlier,
-                               f.outlier_density / (2 * math.pi * self.FREE ** 2), dim=3)
-
-    def due(self, k: int) -> bool:
-        """A factor k - L -> k is added at every L-th keyframe once fitted (non-overlapping spans)."""
-        return self.fitted is not None and k >= self.span and k % self.span == 0
-

@@ -32,12 +32,12 @@ import numpy as np
 from factors.detection import wrap_angle
 from factors.noise import GaussianUniform
 from slam.datasets.carmen import LaserScan, laser_mount, laser_poses, robot_poses
-from slam.frontend2d import (FrontEndChain, FrontEndConfig, LocalMap, OdometryNoise, SpanOdometry, beam_width,
-                             moved_enough, scan_end_points, transform)
+from slam.frontend2d import (FrontEndChain, FrontEndConfig, LocalMap, OdometryNoise, moved_enough, scan_end_points,
+                             transform)
 from slam.loops2d import ClosureVerifier, LoopConfig, LoopSearch, Trial, relative_bound, select_candidates
 from slam.optimize import optimize
 from slam.posegraph import LoopClosure, edge_noise
-from slam.se2 import compose, compose_chain, expmap, logmap, relative_pose
+from slam.se2 import compose, expmap, logmap, relative_pose
 
 X = gtsam.symbol_shorthand.X
 
@@ -231,11 +231,6 @@ class LaserSLAM:
         self.loop_search = LoopSearch(self.cfg.loops, self.cfg.front_end)
         self.verifier = ClosureVerifier(self.cfg.loops)
         self.odometry_noise = OdometryNoise(self.cfg.front_end)
-        fe = self.cfg.front_end
-        self.span_odometry = (SpanOdometry(fe.span_keyframes or fe.local_keyframes)
-                              if fe.span_odometry and fe.odometry_factors else None)
-        self.match_rel: list[np.ndarray] = []   # match edge k-1 -> k as added (the front end's chain)
-        self._new_span_factor = False
         self.graph = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
         self.kf_scan: list[int] = []          # scan index of each keyframe
@@ -260,7 +255,7 @@ class LaserSLAM:
         self._odo: np.ndarray | None = None
         self.opt_iterations = 0
         self.stats = {"optimise_s": 0.0, "optimise_calls": 0, "odometry_factors": 0, "graduated_from_residual": 0,
-                      "span_factors": 0, "trials": 0, "trials_confirmed": 0, "retracted": 0}
+                      "trials": 0, "trials_confirmed": 0, "retracted": 0}
 
     # ------------------------------------------------------------------ the loop
     def run(self, scans: list[LaserScan], odometry: np.ndarray | None = None,
@@ -273,7 +268,7 @@ class LaserSLAM:
         for i in self._progress(len(scans)):
             pose = self.predict(pose, odo, i)
             pts = scan_end_points(scans[i], self.cfg.front_end)
-            pose, cov = self.match(pts, pose, last_kf, beam_width(scans[i]))
+            pose, cov = self.match(pts, pose, last_kf)
             if self.is_keyframe(pose, last_kf, pts):
                 k = self.add_keyframe(i, pose, scans[i], pts, cov)
                 found = self.search_loops(k)
@@ -288,16 +283,15 @@ class LaserSLAM:
     def predict(self, pose: np.ndarray, odo: np.ndarray, i: int) -> np.ndarray:
         return pose if i == 0 else compose(pose, relative_pose(odo[i - 1], odo[i]))[0]
 
-    def match(self, pts: np.ndarray, guess: np.ndarray, last_kf: np.ndarray | None = None,
-              dphi: float | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    def match(self, pts: np.ndarray, guess: np.ndarray,
+              last_kf: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """(pose, covariance of the graph edge); records both covariances of the scan's match.
-        ``last_kf``: the last keyframe's pose (``FrontEndConfig.recover_keyframes``); ``dphi``:
-        the scan's beam width (``FrontEndConfig.incidence_sigma``)."""
+        ``last_kf``: the last keyframe's pose (``FrontEndConfig.recover_keyframes``)."""
         if not self.local_map.ready or pts.shape[0] < 10:
             pose, cov, honest = guess, None, None
         else:
-            pose, cov = self.local_map.match(pts, guess, self.odometry_noise.model, last_kf, dphi)
-            honest = (self.local_map.honest_covariance(pts, pose, dphi)
+            pose, cov = self.local_map.match(pts, guess, self.odometry_noise.model, last_kf)
+            honest = (self.local_map.honest_covariance(pts, pose)
                       if self.cfg.honest_covariances and cov is not None else None)
         self.scan_cov.append(cov)
         self.scan_honest.append(honest)
@@ -325,22 +319,13 @@ class LaserSLAM:
             self.odo_rel.append(relative_pose(self._odo[self.kf_scan[k - 1]], self._odo[scan_index])[0])
             self.odometry_noise.add(self.odo_rel[-1], rel, cov)
             self.odometry_noise.fit_if_due()
-            if fe.odometry_gate and cov is not None:
-                wide = self.odometry_noise.gate(self.odo_rel[-1], rel, cov)
-                if fe.gate_pose and wide is not cov:    # suspect match: the front end goes on from the
-                    self.kf_pose[k] = compose(self.kf_pose[k - 1], self.odo_rel[-1])[0]   # odometry's step
-                    self.values.update(X(k), _pose2(self.kf_pose[k]))
-                cov = wide
         noise = edge_noise(np.eye(3) * 1e-2 if cov is None else cov, fe.floor)
         self.chain_cov.append(noise.covariance())
         honest = self.scan_honest[scan_index] if scan_index < len(self.scan_honest) else None
         self.chain_honest.append(edge_noise(self.chain_cov[-1] if honest is None else honest, fe.floor).covariance())
         self.graph.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), _pose2(rel), noise))
-        self.match_rel.append(rel)
         if use_odometry:
             self.add_odometry_factors()
-            if self.span_odometry is not None:
-                self.add_span_factor(k)
         return k
 
     def add_odometry_factors(self) -> None:
@@ -362,22 +347,6 @@ class LaserSLAM:
                 self.stats["odometry_factors"] += 1
             self.odo_info.append(info if weaker else np.zeros((3, 3)))
             self.odo_honest.append(honest if weaker else np.zeros((3, 3)))
-
-    def add_span_factor(self, k: int) -> None:
-        """Odometry over the last L keyframes against the front end's chain (``SpanOdometry``): the
-        span residual joins the EM fit; every L-th keyframe after the fit a BetweenFactorPose2 of the
-        odometry increment k - L -> k with the learned mixture noise (``FrontEndConfig.span_odometry``)."""
-        so = self.span_odometry
-        L = so.span
-        if k < L:
-            return
-        odo_span = relative_pose(self._odo[self.kf_scan[k - L]], self._odo[self.kf_scan[k]])[0]
-        so.add(odo_span, compose_chain(np.zeros(3), np.array(self.match_rel[k - L:k]))[-1])
-        so.fit_if_due()
-        if so.due(k):
-            self.graph.add(gtsam.BetweenFactorPose2(X(k - L), X(k), _pose2(odo_span), so.model.model()))
-            self.stats["span_factors"] += 1
-            self._new_span_factor = True
 
     def search_loops(self, k: int) -> list[LoopClosure]:
         c = self.cfg.loops
@@ -450,9 +419,6 @@ class LaserSLAM:
         if new and (self._since_smooth >= self.cfg.smoother.every or self.verifier.moves_map):
             self.smooth()
             self.verifier.moves_map = False
-        elif self._new_span_factor:     # FrontEndConfig.span_odometry: the span factor acts at once (a
-            self.smooth()               # loop without closures is never smoothed before its return)
-        self._new_span_factor = False
         return self.kf_pose[k].copy()
 
     def attach_scan(self, pose: np.ndarray) -> None:
@@ -559,8 +525,7 @@ class LaserSLAM:
     def result(self, scans: list[LaserScan], odo: np.ndarray, t_start: float, mount: np.ndarray) -> LaserResult:
         kp = np.array(self.kf_pose)
         poses = compose(kp[np.asarray(self.scan_kf)], np.asarray(self.scan_rel))
-        stats = {**self.stats, **self.local_map.stats, **self.loop_search.stats, **self.verifier.stats,
-                 "suspect_steps": self.odometry_noise.suspect}
+        stats = {**self.stats, **self.local_map.stats, **self.loop_search.stats, **self.verifier.stats}
         return LaserResult(stamps=[s.stamp for s in scans], poses=poses, odometry=odo, keyframes=list(self.kf_scan),
                            keyframe_poses=kp, loop_closures=self.closures, seconds=time.perf_counter() - t_start,
                            optimize_iterations=self.opt_iterations, graph=self._graph_with_closures(1.0),
@@ -643,5 +608,3 @@ def build_map(result: LaserResult, scans: list[LaserScan], resolution: float = 0
     for k in it:
         grid.update(poses[k], ranges[k], angles[k], rm, clear_max_range=False)
     return grid
-
-

@@ -204,28 +204,3 @@ def test_cli_no_loops_runs_the_front_end_alone(shared_data, capsys):
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     assert out["loop_closure_candidates"] == 0 and out["relations"] > 0 and out["trans_err_mean_m"] < 0.05
-
-
-def test_surface_points_fill_one_surface_only():
-    """The segments between neighbours of one wall are filled (on the wall, spacing <= the field's
-    resolution), the jump to another wall is not; the field between a far wall's sparse end points
-    is then ~0 (a point map's rises to half their spacing there)."""
-    from factors.fields import DistanceField
-    from slam.frontend2d import surface_points
-    fe = FrontEndConfig()
-    a = np.deg2rad(np.arange(20.0, 81.0, 1.0))                      # a wall y = 2 at grazing incidence
-    near = 2.0 / np.sin(a)
-    pts = np.c_[near * np.cos(a), near * np.sin(a)]
-    dense = surface_points(pts, fe)
-    np.testing.assert_allclose(dense[:, 1], 2.0, atol=1e-9)
-    xs = np.sort(dense[:, 0])
-    assert np.diff(xs).max() <= fe.resolution + 1e-9 and dense.shape[0] > 3 * pts.shape[0]
-    two = np.r_[pts, np.c_[np.full(5, 9.0), np.linspace(6.0, 6.4, 5)]]   # + a post 7 m behind it
-    filled = surface_points(two, fe)
-    assert not ((filled[:, 1] > 2.0 + 1e-9) & (filled[:, 1] < 6.0 - 1e-9)).any()
-    far = np.hypot(pts[1:, 0] - pts[:-1, 0], pts[1:, 1] - pts[:-1, 1]) > 0.2   # neighbours > 0.2 m apart
-    mid = (0.5 * (pts[:-1] + pts[1:]))[far]                                     # halfway between them
-    assert mid.shape[0] >= 5
-    pf = DistanceField.from_points(pts, fe.resolution, max_dist=fe.max_dist)
-    sf = DistanceField.from_points(dense, fe.resolution, max_dist=fe.max_dist)
-    assert np.all(sf(mid) <= fe.resolution) and np.all(pf(mid) > 0.08)
