@@ -357,6 +357,9 @@ class LaserSLAM:
         cands = select_candidates(poses, self._bound, k, c,
                                   lambda p, q: self.loop_search.covers(p, q, self.kf_pose, self.kf_points, k))
         pts = self.kf_match_points[k]
+        if c.region_search and cands and cands[0].window_xy >= c.max_window_xy:   # the bound beyond the cap
+            cands += self.loop_search.region_candidate(k, poses, self._bound, pts, self.kf_points,
+                                                       self.stats["optimise_calls"] + self.stats["retracted"])
         return self.loop_search.search(k, pts, cands, self.kf_pose, self.kf_points,
                                        self.local_map.info_scale(pts.shape[0]))
 

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 import time
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -102,6 +103,15 @@ class LoopConfig:
                                       # (off: fr-clinic s=1500 0.2662 -> 0.4611, the other 7 draws equal; MIT CSAIL
                                       # median 0.0383 -> 0.0413, max 0.0439 -> 0.0590; FR079 0.0333 m / 0.0388 ->
                                       # 0.0343 m / 0.0554; Intel equal; FR101 0.0630 -> 0.0626; BENCHMARKS.md)
+    region_search: bool = False       # when the nearest candidate's window is capped (its k-sigma bound beyond
+                                      # ``max_window_xy``: after a long loop the true place may lie in no nearest
+                                      # submap): one more try per search in the map of the region's far keyframes
+                                      # (every older keyframe whose bound exceeds the cap, in the world frame, the
+                                      # ``region_res`` grid), branch and bound over the k-sigma window up to
+                                      # ``region_window_xy``; the submap of the keyframe nearest its optimum is
+                                      # then matched in the smallest window about it (``LoopSearch.region_candidate``)
+    region_window_xy: float = 60.0
+    region_res: float = 0.16
 
 
 # ---------------------------------------------------------------------- 1. uncertainty bound
@@ -177,6 +187,8 @@ class Candidate:
     window_xy: float
     window_th: float
     prior: np.ndarray | None = None   # (3, 3) bound of k relative to j, k's body frame (None: flat)
+    guess: np.ndarray | None = None   # window centre, k in j's frame (None: the estimate's relative pose)
+    region: bool = False              # the place of the region map's optimum (``region_search``)
 
 
 def select_candidates(poses: np.ndarray, bound: RelativeBound, k: int, cfg: LoopConfig,
@@ -301,7 +313,61 @@ class LoopSearch:
         self._exhaustive_budget = (2 * 1.2 / cfg.coarse_res + 1) ** 2 * (2 * 0.35 / cfg.step_th + 1)
         self.stats = {"loop_s": 0.0, "loop_tries": 0, "loop_ambiguous": 0, "loop_weak": 0}
         self.gate = k_sigma_gate(cfg.k_sigma)
+        self._region: tuple | None = None   # (key, region map) of ``region_candidate``
         self.trace: list | None = None   # (k, j, inlier fraction, quality, seen share) per try, if a list
+
+    def _region_map(self, far: np.ndarray, kf_pose: list[np.ndarray], kf_points: list[np.ndarray],
+                    version: int) -> MultiResolutionGrid:
+        """Max-pooled score tables of the end points of keyframes ``far`` in the world frame (the
+        ``region_res`` grid, padded for ``region_window_xy``); rebuilt when the estimate was smoothed
+        (``version``) or 25 more keyframes joined."""
+        c = self.cfg
+        key = (version, far.size // 25)
+        if self._region is not None and self._region[0] == key:
+            return self._region[1]
+        pts = np.concatenate([transform(kf_pose[j], kf_points[j]) for j in far])
+        _, first = np.unique(np.floor(pts / c.region_res).astype(np.int64), axis=0, return_index=True)
+        field = DistanceField.from_points(pts[first], c.region_res, margin=self.fe.max_dist, max_dist=self.fe.max_dist)
+        grid = ScoreGrid(field, self.coarse.model, pad=int(np.ceil(c.region_window_xy / c.region_res)) + 2)
+        levels = max(1, int(np.ceil(np.log2(2 * c.region_window_xy / c.region_res + 1))))
+        self._region = (key, MultiResolutionGrid(grid, levels))
+        self.stats["region_builds"] = self.stats.get("region_builds", 0) + 1
+        return self._region[1]
+
+    def region_candidate(self, k: int, poses: np.ndarray, bound: "RelativeBound", pts: np.ndarray,
+                         kf_points: list[np.ndarray], version: int) -> list[Candidate]:
+        """[the place the region map puts keyframe k] or []: the far keyframes (at least ``min_gap``
+        older, k-sigma bound beyond ``max_window_xy``) as one map, branch and bound of k's scan over
+        the k-sigma window (position up to ``region_window_xy``, heading up to ``max_window_th``) about
+        the estimate; the submap centre of the far keyframe nearest the optimum, if within
+        ``overlap_radius``, with the optimum (in its frame) as the smallest window's centre."""
+        c = self.cfg
+        last = k - c.min_gap
+        if last < 0:
+            return []
+        j = np.arange(last + 1)
+        lam = np.linalg.eigvalsh(bound.pos[j])[:, -1]
+        far = j[(c.k_sigma * np.sqrt(np.maximum(lam, 0.0)) > c.max_window_xy) & bound.reached[j]]
+        if far.size == 0:
+            return []
+        kf_pose = list(poses)
+        mr = self._region_map(far, kf_pose, kf_points, version)
+        jn = int(far[np.argmin(np.hypot(*(poses[far, :2] - poses[k, :2]).T))])
+        wxy, wth = _window(bound, jn, dataclasses.replace(c, max_window_xy=c.region_window_xy))
+        t0 = time.perf_counter()
+        pose, score = branch_and_bound_search(mr, pts[:: max(1, pts.shape[0] // 60)], poses[k], window_xy=wxy,
+                                              window_th=wth, step_th=c.step_th)
+        self.stats["region_s"] = self.stats.get("region_s", 0.0) + time.perf_counter() - t0
+        self.stats["region_tries"] = self.stats.get("region_tries", 0) + 1
+        if score == -np.inf:
+            return []
+        d = np.hypot(*(poses[far, :2] - pose[:2]).T)
+        if d.min() > c.overlap_radius:
+            return []
+        jc = int(_centres(np.array([far[int(np.argmin(d))]]), c, last)[0])
+        prior = _with_floor(bound.body(jc, float(poses[k, 2])), c.floor)
+        return [Candidate(jc, c.min_window_xy, c.min_window_th, prior, guess=relative_pose(poses[jc], pose)[0],
+                          region=True)]
 
     def _members(self, j: int, kf_pose: list[np.ndarray], newest: int) -> tuple[int, int, np.ndarray]:
         """Keyframes lo..hi-1 of submap j and their poses in j's frame."""
@@ -400,12 +466,14 @@ class LoopSearch:
             self.stats["loop_tries"] += 1
             fine, grid, view = self.submap(cand.j, kf_pose, kf_points, k)
             est = relative_pose(kf_pose[cand.j], kf_pose[k])[0]
-            poses = self._coarse(cand, grid, coarse_pts, est)
+            if cand.region:
+                self.stats["region_searched"] = self.stats.get("region_searched", 0) + 1
+            poses = self._coarse(cand, grid, coarse_pts, est if cand.guess is None else cand.guess)
             core = ScanToMap(fine, pts, self.fine)
             best = min((refine(core, p, iterations=20) for p in poses), key=lambda m: m.nll)
             quality, seen_share = overlap_quality(core, view, best.pose, self.fe.max_dist)
             if self.trace is not None:
-                self.trace.append([k, cand.j, best.inlier_fraction, quality, seen_share])
+                self.trace.append([k, cand.j, best.inlier_fraction, quality, seen_share, cand.region])
             if (quality if c.overlap_quality else best.inlier_fraction) < c.min_inliers:
                 self.stats["loop_weak"] += 1
                 continue
