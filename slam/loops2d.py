@@ -58,6 +58,8 @@ from slam.frontend2d import FrontEndConfig, k_sigma_gate, sandwich_covariance, s
 
 _J = np.array([[0.0, -1.0], [1.0, 0.0]])
 CACHED_SUBMAPS = 401              # submaps kept for later tries (fields, score grids, branch-and-bound
+REGION_REBUILD = 25                # the region map is rebuilt after this many more far keyframes (or a new estimate)
+REGION_SLACK = 20.0                # ... or when the robot moved this far (m) from where it was cropped
 CACHE_BYTES = 8 << 30             # tables), the oldest dropped first, and at most this memory
 
 
@@ -311,28 +313,36 @@ class LoopSearch:
         self._views: dict[int, SubmapView] = {}     # what submap j saw, for ``covers``
         # exhaustive search while the lattice is at most that of a 1.2 m / 0.35 rad window
         self._exhaustive_budget = (2 * 1.2 / cfg.coarse_res + 1) ** 2 * (2 * 0.35 / cfg.step_th + 1)
-        self.stats = {"loop_s": 0.0, "loop_tries": 0, "loop_ambiguous": 0, "loop_weak": 0}
+        self.stats = {"region_s": 0.0, "region_tries": 0, "region_builds": 0, "region_searched": 0,
+                      "loop_s": 0.0, "loop_tries": 0, "loop_ambiguous": 0, "loop_weak": 0}
         self.gate = k_sigma_gate(cfg.k_sigma)
-        self._region: tuple | None = None   # (key, region map) of ``region_candidate``
+        self._region: tuple | None = None   # (key, crop centre, region map) of ``region_candidate``
         self.trace: list | None = None   # (k, j, inlier fraction, quality, seen share) per try, if a list
 
-    def _region_map(self, far: np.ndarray, kf_pose: list[np.ndarray], kf_points: list[np.ndarray],
-                    version: int) -> MultiResolutionGrid:
+    def _region_map(self, far: np.ndarray, poses: np.ndarray, kf_points: list[np.ndarray], centre: np.ndarray,
+                    version: int) -> MultiResolutionGrid | None:
         """Max-pooled score tables of the end points of keyframes ``far`` in the world frame (the
-        ``region_res`` grid, padded for ``region_window_xy``); rebuilt when the estimate was smoothed
-        (``version``) or 25 more keyframes joined."""
+        ``region_res`` grid, padded for ``region_window_xy``), cropped to what a window about ``centre``
+        can reach (``region_window_xy`` + ``usable_range`` + ``REGION_SLACK``: bounded memory on any map);
+        rebuilt when the estimate changed (``version``), ``REGION_REBUILD`` more keyframes joined or the
+        robot left the crop's slack; None if no end point is in reach."""
         c = self.cfg
-        key = (version, far.size // 25)
-        if self._region is not None and self._region[0] == key:
-            return self._region[1]
-        pts = np.concatenate([transform(kf_pose[j], kf_points[j]) for j in far])
+        key = (version, far.size // REGION_REBUILD)
+        if (self._region is not None and self._region[0] == key
+                and np.abs(centre - self._region[1]).max() <= REGION_SLACK):
+            return self._region[2]
+        reach = c.region_window_xy + self.fe.usable_range + 2 * REGION_SLACK
+        pts = np.concatenate([transform(poses[j], kf_points[j]) for j in far])
+        pts = pts[np.abs(pts - centre).max(axis=1) <= reach]
+        if pts.shape[0] == 0:
+            return None
         _, first = np.unique(np.floor(pts / c.region_res).astype(np.int64), axis=0, return_index=True)
         field = DistanceField.from_points(pts[first], c.region_res, margin=self.fe.max_dist, max_dist=self.fe.max_dist)
         grid = ScoreGrid(field, self.coarse.model, pad=int(np.ceil(c.region_window_xy / c.region_res)) + 2)
         levels = max(1, int(np.ceil(np.log2(2 * c.region_window_xy / c.region_res + 1))))
-        self._region = (key, MultiResolutionGrid(grid, levels))
-        self.stats["region_builds"] = self.stats.get("region_builds", 0) + 1
-        return self._region[1]
+        self._region = (key, centre.copy(), MultiResolutionGrid(grid, levels))
+        self.stats["region_builds"] += 1
+        return self._region[2]
 
     def region_candidate(self, k: int, poses: np.ndarray, bound: "RelativeBound", pts: np.ndarray,
                          kf_points: list[np.ndarray], version: int) -> list[Candidate]:
@@ -350,15 +360,16 @@ class LoopSearch:
         far = j[(c.k_sigma * np.sqrt(np.maximum(lam, 0.0)) > c.max_window_xy) & bound.reached[j]]
         if far.size == 0:
             return []
-        kf_pose = list(poses)
-        mr = self._region_map(far, kf_pose, kf_points, version)
+        mr = self._region_map(far, poses, kf_points, poses[k, :2], version)
+        if mr is None:
+            return []
         jn = int(far[np.argmin(np.hypot(*(poses[far, :2] - poses[k, :2]).T))])
         wxy, wth = _window(bound, jn, dataclasses.replace(c, max_window_xy=c.region_window_xy))
         t0 = time.perf_counter()
         pose, score = branch_and_bound_search(mr, pts[:: max(1, pts.shape[0] // 60)], poses[k], window_xy=wxy,
                                               window_th=wth, step_th=c.step_th)
-        self.stats["region_s"] = self.stats.get("region_s", 0.0) + time.perf_counter() - t0
-        self.stats["region_tries"] = self.stats.get("region_tries", 0) + 1
+        self.stats["region_s"] += time.perf_counter() - t0
+        self.stats["region_tries"] += 1
         if score == -np.inf:
             return []
         d = np.hypot(*(poses[far, :2] - pose[:2]).T)
@@ -467,7 +478,7 @@ class LoopSearch:
             fine, grid, view = self.submap(cand.j, kf_pose, kf_points, k)
             est = relative_pose(kf_pose[cand.j], kf_pose[k])[0]
             if cand.region:
-                self.stats["region_searched"] = self.stats.get("region_searched", 0) + 1
+                self.stats["region_searched"] += 1
             poses = self._coarse(cand, grid, coarse_pts, est if cand.guess is None else cand.guess)
             core = ScanToMap(fine, pts, self.fine)
             best = min((refine(core, p, iterations=20) for p in poses), key=lambda m: m.nll)

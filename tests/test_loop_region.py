@@ -43,3 +43,23 @@ def test_region_map_stays_off_while_the_window_holds_the_bound():
     kf_pose, kf_points, scan, bound, _ = _far_scene(sigma=5.0)
     search = LoopSearch(LoopConfig(region_search=True), FrontEndConfig())
     assert search.region_candidate(len(kf_pose) - 1, np.array(kf_pose), bound, scan, kf_points, version=0) == []
+
+
+def test_region_map_is_cropped_to_the_reach_of_the_window():
+    """A far keyframe whose end points lie 1 km away (a large map) does not enter the region map: its
+    tables span at most the window, the usable range and the slack about the robot, and the candidate
+    is the one of the map without it."""
+    from slam.frontend2d import FrontEndConfig
+    from slam.loops2d import REGION_SLACK, LoopConfig, LoopSearch
+    cfg, fe = LoopConfig(region_search=True), FrontEndConfig()
+    kf_pose, kf_points, scan, bound, _ = _far_scene()
+    k, poses = len(kf_pose) - 1, np.array(kf_pose)
+    (ref,) = LoopSearch(cfg, fe).region_candidate(k, poses, bound, scan, kf_points, version=0)
+    poses[5] = poses[5] + np.array([1000.0, 0.0, 0.0])
+    search = LoopSearch(cfg, fe)
+    (cand,) = search.region_candidate(k, poses, bound, scan, kf_points, version=0)
+    grid = search._region[2].grid
+    reach = cfg.region_window_xy + fe.usable_range + 2 * REGION_SLACK + fe.max_dist
+    assert grid.table.shape[1] * grid.res <= 2 * reach + 2 * (grid.pad + 2) * grid.res
+    assert cand.j == ref.j
+    np.testing.assert_allclose(cand.guess, ref.guess, atol=1e-9)
