@@ -60,6 +60,6 @@ def test_region_map_is_cropped_to_the_reach_of_the_window():
     (cand,) = search.region_candidate(k, poses, bound, scan, kf_points, version=0)
     grid = search._region[2].grid
     reach = cfg.region_window_xy + fe.usable_range + 2 * REGION_SLACK + fe.max_dist
-    assert grid.table.shape[1] * grid.res <= 2 * reach + 2 * (grid.pad + 2) * grid.res
+    assert max(grid.table.shape) * grid.res <= 2 * reach + 2 * (grid.pad + 2) * grid.res
     assert cand.j == ref.j
     np.testing.assert_allclose(cand.guess, ref.guess, atol=1e-9)
