@@ -14,7 +14,11 @@
    first, each outside what the picks' submaps saw): after a long loop the true partner is tried
    even when a parallel corridor is nearer in the estimate. The search window of each is ``k_sigma`` standard deviations
    (position: largest eigenvalue; heading), at least the 1.2 m / 0.35 rad of the exhaustive
-   search, at most 20 m / 1 rad.
+   search, at most 20 m / 1 rad. Beyond that cap (after a long loop the true place may lie in no
+   nearest submap: ``region_search``, on) one more try per search: the older keyframes whose bound
+   exceeds the cap as one map in the world frame, cropped to the window's reach; branch and bound
+   of k's scan over the k-sigma window (up to 60 m) about the estimate; the submap of the keyframe
+   nearest the optimum is then matched in the smallest window about it (``region_candidate``).
 3. ``LoopSearch.search``: correlative search of k's scan in the submap of the candidate over
    that window (exhaustive ``factors.scan.correlative_search`` up to the lattice of a 1.2 m /
    0.35 rad window, beyond it the multi-resolution branch and bound of
@@ -105,14 +109,16 @@ class LoopConfig:
                                       # (off: fr-clinic s=1500 0.2662 -> 0.4611, the other 7 draws equal; MIT CSAIL
                                       # median 0.0383 -> 0.0413, max 0.0439 -> 0.0590; FR079 0.0333 m / 0.0388 ->
                                       # 0.0343 m / 0.0554; Intel equal; FR101 0.0630 -> 0.0626; BENCHMARKS.md)
-    region_search: bool = False       # when the nearest candidate's window is capped (its k-sigma bound beyond
+    region_search: bool = True        # when the nearest candidate's window is capped (its k-sigma bound beyond
                                       # ``max_window_xy``: after a long loop the true place may lie in no nearest
                                       # submap): one more try per search in the map of the region's far keyframes
                                       # (every older keyframe whose bound exceeds the cap, in the world frame, the
                                       # ``region_res`` grid), branch and bound over the k-sigma window up to
                                       # ``region_window_xy``; the submap of the keyframe nearest its optimum is
                                       # then matched in the smallest window about it (``LoopSearch.region_candidate``)
-    region_window_xy: float = 60.0
+                                      # (off: fr-clinic s=1500 / 4000 0.148 / 0.147 -> 0.266 / 0.266, the return
+                                      # not closed; MIT CSAIL, FR079, FR101: never fires; BENCHMARKS.md)
+    region_window_xy: float = 60.0    # 3 x the capped window (not tuned); the region map's cell: 2 x ``coarse_res``
     region_res: float = 0.16
 
 

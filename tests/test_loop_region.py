@@ -20,7 +20,7 @@ def test_region_map_reaches_the_partner_beyond_the_window_cap():
     with the optimum as the smallest window's centre, and the match lands at the truth (5 cm)."""
     from slam.frontend2d import FrontEndConfig
     from slam.loops2d import LoopConfig, LoopSearch, select_candidates
-    cfg = LoopConfig(region_search=True)
+    cfg = LoopConfig()
     kf_pose, kf_points, scan, bound, truth = _far_scene()
     k, poses = len(kf_pose) - 1, np.array(kf_pose)
     near = select_candidates(poses, bound, k, cfg)
@@ -41,7 +41,7 @@ def test_region_map_stays_off_while_the_window_holds_the_bound():
     from slam.frontend2d import FrontEndConfig
     from slam.loops2d import LoopConfig, LoopSearch
     kf_pose, kf_points, scan, bound, _ = _far_scene(sigma=5.0)
-    search = LoopSearch(LoopConfig(region_search=True), FrontEndConfig())
+    search = LoopSearch(LoopConfig(), FrontEndConfig())
     assert search.region_candidate(len(kf_pose) - 1, np.array(kf_pose), bound, scan, kf_points, version=0) == []
 
 
@@ -51,7 +51,7 @@ def test_region_map_is_cropped_to_the_reach_of_the_window():
     is the one of the map without it."""
     from slam.frontend2d import FrontEndConfig
     from slam.loops2d import REGION_SLACK, LoopConfig, LoopSearch
-    cfg, fe = LoopConfig(region_search=True), FrontEndConfig()
+    cfg, fe = LoopConfig(), FrontEndConfig()
     kf_pose, kf_points, scan, bound, _ = _far_scene()
     k, poses = len(kf_pose) - 1, np.array(kf_pose)
     (ref,) = LoopSearch(cfg, fe).region_candidate(k, poses, bound, scan, kf_points, version=0)
