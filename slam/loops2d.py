@@ -117,7 +117,8 @@ class LoopConfig:
                                       # ``region_window_xy``; the submap of the keyframe nearest its optimum is
                                       # then matched in the smallest window about it (``LoopSearch.region_candidate``)
                                       # (off: fr-clinic s=1500 / 4000 0.148 / 0.147 -> 0.266 / 0.266, the return
-                                      # not closed; MIT CSAIL, FR079, FR101: never fires; BENCHMARKS.md)
+                                      # not closed, 8 draws median 0.146 -> 0.153; MIT CSAIL, FR079, FR101: never
+                                      # fires; Intel 0.0199 -> 0.0201 m, score 0.0280 -> 0.0247; BENCHMARKS.md)
     region_window_xy: float = 60.0    # 3 x the capped window (not tuned); the region map's cell: 2 x ``coarse_res``
     region_res: float = 0.16
 
