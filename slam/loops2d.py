@@ -62,9 +62,9 @@ from slam.frontend2d import FrontEndConfig, k_sigma_gate, sandwich_covariance, s
 
 _J = np.array([[0.0, -1.0], [1.0, 0.0]])
 CACHED_SUBMAPS = 401              # submaps kept for later tries (fields, score grids, branch-and-bound
-REGION_REBUILD = 25                # the region map is rebuilt after this many more far keyframes (or a new estimate)
-REGION_SLACK = 20.0                # ... or when the robot moved this far (m) from where it was cropped
 CACHE_BYTES = 8 << 30             # tables), the oldest dropped first, and at most this memory
+REGION_REBUILD = 25               # the region map is rebuilt after this many more far keyframes (or a new estimate)
+REGION_SLACK = 20.0               # ... or when the robot moved this far (m) from where it was cropped
 
 
 
@@ -119,8 +119,8 @@ class LoopConfig:
                                       # (off: fr-clinic s=1500 / 4000 0.148 / 0.147 -> 0.266 / 0.266, the return
                                       # not closed, 8 draws median 0.146 -> 0.153; MIT CSAIL, FR079, FR101: never
                                       # fires; Intel 0.0199 -> 0.0201 m, score 0.0280 -> 0.0247; BENCHMARKS.md)
-    region_window_xy: float = 60.0    # 3 x the capped window (not tuned); the region map's cell: 2 x ``coarse_res``
-    region_res: float = 0.16
+    region_window_xy: float = 60.0    # 3 x the capped window (not tuned)
+    region_res: float = 0.16          # the region map's cell: 2 x ``coarse_res`` (not tuned)
 
 
 # ---------------------------------------------------------------------- 1. uncertainty bound
@@ -324,13 +324,14 @@ class LoopSearch:
                       "loop_s": 0.0, "loop_tries": 0, "loop_ambiguous": 0, "loop_weak": 0}
         self.gate = k_sigma_gate(cfg.k_sigma)
         self._region: tuple | None = None   # (key, crop centre, region map) of ``region_candidate``
-        self.trace: list | None = None   # (k, j, inlier fraction, quality, seen share) per try, if a list
+        self.trace: list | None = None   # (k, j, inlier fraction, quality, seen share, region?) per try, if a list
 
     def _region_map(self, far: np.ndarray, poses: np.ndarray, kf_points: list[np.ndarray], centre: np.ndarray,
                     version: int) -> MultiResolutionGrid | None:
         """Max-pooled score tables of the end points of keyframes ``far`` in the world frame (the
         ``region_res`` grid, padded for ``region_window_xy``), cropped to what a window about ``centre``
-        can reach (``region_window_xy`` + ``usable_range`` + ``REGION_SLACK``: bounded memory on any map);
+        can reach (``region_window_xy`` + ``usable_range`` + 2 ``REGION_SLACK``: the robot may move one slack
+        before a rebuild, the other covers the field's margin; bounded memory on any map);
         rebuilt when the estimate changed (``version``), ``REGION_REBUILD`` more keyframes joined or the
         robot left the crop's slack; None if no end point is in reach."""
         c = self.cfg
@@ -373,7 +374,7 @@ class LoopSearch:
         jn = int(far[np.argmin(np.hypot(*(poses[far, :2] - poses[k, :2]).T))])
         wxy, wth = _window(bound, jn, dataclasses.replace(c, max_window_xy=c.region_window_xy))
         t0 = time.perf_counter()
-        pose, score = branch_and_bound_search(mr, pts[:: max(1, pts.shape[0] // 60)], poses[k], window_xy=wxy,
+        pose, score = branch_and_bound_search(mr, _coarse_points(pts), poses[k], window_xy=wxy,
                                               window_th=wth, step_th=c.step_th)
         self.stats["region_s"] += time.perf_counter() - t0
         self.stats["region_tries"] += 1
@@ -479,7 +480,7 @@ class LoopSearch:
         c = self.cfg
         t0 = time.perf_counter()
         found = []
-        coarse_pts = pts[:: max(1, pts.shape[0] // 60)]
+        coarse_pts = _coarse_points(pts)
         for cand in cands:
             self.stats["loop_tries"] += 1
             fine, grid, view = self.submap(cand.j, kf_pose, kf_points, k)
@@ -533,6 +534,11 @@ def log_posterior(match, guess: np.ndarray, prior: np.ndarray | None, info_scale
         r = logmap(relative_pose(match.pose, guess))[0]
         out -= 0.5 * float(r @ np.linalg.solve(P, r)) + 0.5 * float(np.linalg.slogdet(2.0 * math.pi * P)[1])
     return out
+
+
+def _coarse_points(pts: np.ndarray) -> np.ndarray:
+    """About 60 of a scan's end points (every n-th): the coarse grids' query."""
+    return pts[:: max(1, pts.shape[0] // 60)]
 
 
 def _window_volume(cand: Candidate) -> float:
