@@ -163,7 +163,11 @@ def relative_bound(poses: np.ndarray, edges: np.ndarray, edge_cov: np.ndarray, r
     A = W - c[:, :, None] * m[:, None, :] - m[:, :, None] * c[:, None, :] + q[:, None, None] * m[:, :, None] * m[:, None, :]
     coef = np.concatenate([A.reshape(-1, 4), c, q[:, None] * m, q[:, None]], axis=1)   # (E, 9)
     # breadth-first tree from root over the undirected graph
-    G = sparse.coo_matrix((np.arange(1, len(a) + 1, dtype=float), (a, b)), shape=(n, n)).tocsr()
+    # one edge per pair of poses (the first: a closure between consecutive keyframes, or two
+    # closures of one pair, would otherwise add their ids in the sparse matrix)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    _, first = np.unique(lo.astype(np.int64) * n + hi, return_index=True)
+    G = sparse.coo_matrix((first + 1.0, (lo[first], hi[first])), shape=(n, n)).tocsr()
     G = G + G.T
     order, pred = breadth_first_order(G, root, directed=False, return_predecessors=True)
     reached = np.zeros(n, bool)

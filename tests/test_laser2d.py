@@ -288,6 +288,25 @@ def test_relative_bound_equals_the_chain_marginal():
     assert b.reached.all() and np.allclose(b.heading[-1], 0)
 
 
+def test_relative_bound_takes_one_edge_per_pair():
+    """A closure between consecutive keyframes, or two closures of one pair (either direction),
+    duplicate an edge: the bound takes the first edge of each pair (the chain's), as if the
+    duplicates were not there (it used to add their ids in the sparse matrix: IndexError on a
+    simulated ring corridor)."""
+    from slam.loops2d import relative_bound
+    rng = np.random.default_rng(2)
+    n = 12
+    poses = np.c_[np.arange(n) * 0.3, rng.normal(0, 0.05, n), rng.normal(0, 0.1, n)]
+    chain = np.c_[np.arange(n - 1), np.arange(1, n)]
+    covs = np.array([np.diag([1e-3, 2e-3, 1e-4]) * (1 + k) for k in range(n - 1)])
+    want = relative_bound(poses, chain, covs, n - 1)
+    dup = np.r_[chain, [[4, 5], [6, 5], [10, 11], [11, 10]]]
+    dcov = np.r_[covs, np.array([np.eye(3) * 9.0] * 4)]
+    got = relative_bound(poses, dup, dcov, n - 1)
+    for j in range(n):
+        np.testing.assert_allclose(got.body(j, poses[-1, 2]), want.body(j, poses[-1, 2]), rtol=1e-12, atol=1e-15)
+
+
 def test_loop_candidates_come_from_the_covariance_not_a_radius():
     """Keyframe 0 is 9 m from the current estimate: a candidate when the relative pose is
     uncertain (long loop, 2 m sigma), not when it is certain; the window follows the sigma."""
