@@ -113,3 +113,31 @@ def test_bad_inputs_raise():
         loop_trajectory(np.zeros((2, 2)))
     with pytest.raises(ValueError, match="min_separation"):
         landmark_world(0, 50, 2.0, min_separation=1.0)
+
+
+def test_corridor_log_is_seeded_with_drifting_odometry_and_long_relations():
+    """The held-out proxy (benchmarks/laser2d_corridor_loops.py): a seeded CARMEN-like log of two
+    laps around a ring corridor; its odometry carries the drawn scale and heading drift, its
+    relations come from the truth and include revisits a lap later."""
+    from slam.datasets.simulated import corridor_log
+    from slam.evaluate import relations_error
+    a = corridor_log(3, size=(30.0, 20.0), laps=1.2, step=0.2)
+    b = corridor_log(3, size=(30.0, 20.0), laps=1.2, step=0.2)
+    c = corridor_log(4, size=(30.0, 20.0), laps=1.2, step=0.2)
+    np.testing.assert_array_equal(np.array([s.ranges for s in a.scans]), np.array([s.ranges for s in b.scans]))
+    assert not np.array_equal(np.array([s.ranges for s in a.scans]), np.array([s.ranges for s in c.scans]))
+    n = len(a.scans)
+    assert n == len(a.poses) == len(a.times) and all(s.ranges.shape == (180,) for s in a.scans)
+    assert np.all(np.diff(a.times) > 0) and a.scans[5].stamp == f"{a.times[5]:.6f}"
+    gap = a.relations[:, 1] - a.relations[:, 0]
+    assert (gap < 30).sum() > 5 and (gap > 120).sum() >= 3
+    # the truth has no relations error, the odometry its drawn scale and drift
+    assert relations_error((a.times, a.poses), a.relations)["trans_mean_m"] < 1e-9
+    odo = np.array([s.odom for s in a.scans])
+    L_true = np.hypot(*np.diff(a.poses[:, :2], axis=0).T).sum()
+    L_odo = np.hypot(*np.diff(odo[:, :2], axis=0).T).sum()
+    assert abs(L_odo / L_true - a.scale) < 0.01
+    dth = np.unwrap(odo[:, 2]) - np.unwrap(a.poses[:, 2])
+    assert abs((dth[-1] - dth[0]) - a.drift * L_true) < np.radians(3.0)
+    with pytest.raises(ValueError, match="size"):
+        corridor_log(0, size=(-1.0, 20.0))

@@ -7,6 +7,9 @@
   gives the relative motions between(p_k, p_k+1) in the body frame, true and noisy.
 - ``simulate_laser``: expected ranges by ray casting on the grid, corrupted by drawing from the
   beam mixture (``factors.beam.BeamMixture.rvs``, Thrun et al. table 6.1).
+- ``corridor_log``: a CARMEN-like laser log (``LaserScan`` list, FLASER geometry) of laps around a
+  large ring corridor with drifting odometry, and Kuemmerle-style relations from the truth: the
+  held-out proxy for building logs with long corridors around large loops.
 - ``simulate_landmarks``: range/bearing readings (known correspondence) within range and field
   of view, drawn from the landmark detection model of ``factors.detection`` when available.
 
@@ -367,6 +370,70 @@ def simulate_laser(seed: int = 0, world: GridWorld | None = None, poses: np.ndar
     ranges = np.asarray(model.rvs(z_exp, random_state=rng), dtype=float)
     true, noisy = odometry(poses, odometry_sigma, seed=int(rng.integers(2 ** 31)))
     return SimulatedLaser(poses, noisy, ranges, angles, range_max, world, z_exp, true, model, seed)
+
+
+@dataclass
+class CorridorLog:
+    """A simulated laser log (``corridor_log``): ``scans`` (``slam.datasets.carmen.LaserScan``,
+    their pose fields the drifting odometry), the true robot ``poses`` (N, 3), the scans'
+    ``times`` (N,), ``relations`` (M, 5) [t1, t2, x, y, yaw] from the truth (short: the next
+    0.5-5 m of path; long: revisits within 1.5 m at least 120 s later), the ``world`` and the
+    odometry's systematic errors (``scale`` of its translation, heading ``drift`` in rad/m)."""
+
+    scans: list
+    poses: np.ndarray
+    times: np.ndarray
+    relations: np.ndarray
+    world: GridWorld
+    scale: float
+    drift: float
+
+
+def corridor_log(seed: int = 0, size: tuple[float, float] = (60.0, 40.0), laps: float = 2.0,
+                 step: float = 0.1, speed: float = 0.5, range_max: float = 40.0,
+                 scale: float | None = None, drift: float | None = None) -> CorridorLog:
+    """Laps around the ring corridor of ``room_world(seed, size)`` (2.4 m wide, a pillar every
+    ~6 m of wall, a door per ~8 m room) seen by a 180-beam, 1-degree laser (FLASER geometry) at
+    ``speed`` m/s, one scan every ``step`` m. Readings: the beam mixture z_hit 0.97, z_short
+    0.015, z_max / z_rand 0.0075, sigma_hit 0.02 m (a SICK LMS: ~1 cm range noise, Thrun et al.
+    table 6.1's outliers). Odometry: the true steps with the translation scaled by ``scale``
+    (default 1 + N(0, 0.02)), a heading drift of ``drift`` rad per metre (default N(0, 0.002):
+    ~20 deg per 200 m lap) and white noise (1 cm / 0.3 deg per sqrt(m)), drawn from ``seed``."""
+    from factors.beam import BeamMixture
+    from slam.datasets.carmen import LaserScan
+    W, H = (positive_scalar("size", v) for v in size)
+    step = positive_scalar("step", step)
+    speed = positive_scalar("speed", speed)
+    rng = np.random.default_rng(10_000 + int(seed))
+    scale = 1.0 + 0.02 * rng.standard_normal() if scale is None else float(scale)
+    drift = 0.002 * rng.standard_normal() if drift is None else float(drift)
+    world = room_world(seed, size=(W, H), corridor=2.4, n_rooms=max(int(W // 8), 1),
+                       n_pillars=int(2 * (W + H) // 6), n_boxes=max(int(W // 4), 1))
+    poses = loop_trajectory(world.loop, step=step, laps=laps)
+    n = len(poses)
+    angles = np.linspace(-np.pi / 2, np.pi / 2, 180, endpoint=False) + np.pi / 360
+    model = BeamMixture(z_hit=0.97, z_short=0.015, z_max=0.0075, z_rand=0.0075, sigma_hit=0.02,
+                        lambda_short=0.5, range_max=range_max)
+    ranges = np.minimum(np.asarray(model.rvs(expected_ranges(world, poses, angles, range_max),
+                                             random_state=rng), float), range_max)
+    true = relative_pose(poses[:-1], poses[1:])
+    d = np.hypot(true[:, 0], true[:, 1])
+    noisy = true.copy()
+    noisy[:, :2] = scale * true[:, :2] + rng.normal(size=(n - 1, 2)) * 0.01 * np.sqrt(d)[:, None]
+    noisy[:, 2] = true[:, 2] + drift * d + rng.normal(size=n - 1) * np.radians(0.3) * np.sqrt(d)
+    odo = compose_chain(poses[0], noisy)
+    times = np.round(np.arange(n) * step / speed, 6)
+    scans = [LaserScan(f"{t:.6f}", float(t), ranges[i], angles, range_max, odo[i], odo[i], line=i + 1,
+                       angular_resolution=np.pi / 180) for i, t in enumerate(times)]
+    pairs = [(i, i + int(rng.integers(5, 51))) for i in range(0, n - 50, 25)]
+    for i in range(0, n, 40):
+        near = np.flatnonzero((np.hypot(*(poses[:, :2] - poses[i, :2]).T) < 1.5) & (times - times[i] > 120.0))
+        if near.size:
+            pairs.append((i, int(rng.choice(near))))
+    pairs = np.array(pairs, dtype=int).reshape(-1, 2)
+    rel = relative_pose(poses[pairs[:, 0]], poses[pairs[:, 1]])
+    relations = np.column_stack([times[pairs[:, 0]], times[pairs[:, 1]], rel])
+    return CorridorLog(scans, poses, times, relations, world, scale, drift)
 
 
 # ====================================================================== landmarks
