@@ -93,6 +93,7 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="a variant beside the defaults (repeatable: each is its own variant)")
     ap.add_argument("--no-defaults", action="store_true", help="only the --set variants (and the odometry)")
+    ap.add_argument("--pipeline-only", action="store_true", help="no front-end-alone rows")
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1))
     args = ap.parse_args(argv)
     try:
@@ -105,7 +106,7 @@ def main(argv=None) -> int:
     variants = ([] if args.no_defaults else [("defaults", ())]) + [(s, (s,)) for s in args.set]
     jobs = [(s, "odometry", (), False) for s in seeds]
     for name, sets in variants:
-        jobs += [(s, f"front end alone, {name}", sets, False) for s in seeds]
+        jobs += [] if args.pipeline_only else [(s, f"front end alone, {name}", sets, False) for s in seeds]
         jobs += [(s, f"pipeline, {name}", sets, True) for s in seeds]
     load0 = os.getloadavg()[0]
     rows = {}
@@ -114,7 +115,8 @@ def main(argv=None) -> int:
             rows[(seed, name)] = (err, closures, sec, log)
             print(f"seed {seed} {name}: closures {closures or '-'}, all {err['all']:.4f} long {err['long']:.4f} m, path {err['path']:.4f}, "
                   f"{sec:.0f} s", file=sys.stderr, flush=True)
-    names = ["odometry"] + [f"{k}, {n}" for n, _ in variants for k in ("front end alone", "pipeline")]
+    kinds = ("pipeline",) if args.pipeline_only else ("front end alone", "pipeline")
+    names = ["odometry"] + [f"{k}, {n}" for n, _ in variants for k in kinds]
     print(f"load average {load0:.1f} -> {os.getloadavg()[0]:.1f}, {args.jobs} jobs\n")
     print("| seed | ring (m) | odometry scale, drift | run | closures (false) | all m | short m | long m | path / true | s |")
     print("|---|---|---|---|---|---|---|---|---|---|")
