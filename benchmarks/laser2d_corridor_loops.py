@@ -9,7 +9,7 @@ with the defaults and with every ``--set`` variant; relations error (all / short
 the path length against the truth (the front end's along-corridor bias).
 
     .venv/bin/python benchmarks/laser2d_corridor_loops.py --seeds 0-7
-    .venv/bin/python benchmarks/laser2d_corridor_loops.py --seeds 0-7 --set front_end.incidence_sigma=False
+    .venv/bin/python benchmarks/laser2d_corridor_loops.py --seeds 0-7 --pipeline-only --set loops.k_sigma=4.0
 
 Prints a markdown table (BENCHMARKS.md, "Laser SLAM 2D"). A closure counts as false when its relative pose is more
 than 0.5 m or 5 deg from the truth's (closure sigmas are centimetres).

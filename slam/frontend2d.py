@@ -83,12 +83,6 @@ class FrontEndConfig:
     recover_window_th: float = 0.4    # (rad, half width)
     surface_incidence: float = 0.1745 # end points of one surface up to this grazing angle (rad,
                                       # 10 deg, Borges & Aldon 2004): the sandwich's beam clusters
-    incidence_sigma: bool = False     # each beam's end-point distance in units of its own sigma along
-                                      # the ray: the hit sigma and the footprint's depth spread at its
-                                      # incidence (``beam_scales``, ``end_point_sigmas``)
-    footprint_map: bool = False       # the local map holds each keyframe end point as the strip of
-                                      # surface its beam's footprint covers (``footprint_points``), not
-                                      # as a point
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # edge sigma floor (m, m, rad)
     odometry_factors: bool = True     # odometry increments in the graph, noise learned by EM
 
@@ -168,91 +162,6 @@ def end_point_sigmas(r: np.ndarray, cos_inc: np.ndarray, dphi: float, sigma_hit:
     return along, w / np.sqrt(12.0)
 
 
-def incidence_cosines(pts: np.ndarray) -> np.ndarray:
-    """(n,) cos(a) of the angle a between each beam and the normal of the surface it ends on
-    (``pts`` (n, 2) in beam order, sensor frame): the surface's tangent is the direction to the
-    nearer of the two neighbouring end points (at a depth jump that one lies on the same
-    surface; along a wall at grazing incidence both lie along the wall). An end point without
-    neighbours gets 1 (no tangent: no incidence claimed)."""
-    n = pts.shape[0]
-    if n < 2:
-        return np.ones(n)
-    gap = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    back = np.r_[np.inf, gap]                  # to the previous end point
-    fwd = np.r_[gap, np.inf]                   # to the next
-    idx = np.arange(n)
-    nb = np.where(fwd <= back, np.minimum(idx + 1, n - 1), np.maximum(idx - 1, 0))
-    t = pts[nb] - pts
-    r = np.hypot(pts[:, 0], pts[:, 1])
-    tn = np.hypot(t[:, 0], t[:, 1])
-    cross = np.abs(pts[:, 0] * t[:, 1] - pts[:, 1] * t[:, 0])
-    return np.clip(cross / np.maximum(r * tn, 1e-12), 0.0, 1.0)
-
-
-def beam_scales(pts: np.ndarray, dphi: float, cfg: FrontEndConfig) -> np.ndarray:
-    """(n,) per-beam scale sigma / sigma_k of the end-point distances in the match
-    (``FrontEndConfig.incidence_sigma``): sigma_k is the end point's standard deviation along its
-    ray, ``end_point_sigmas`` (hit sigma and the beam footprint's depth spread r dphi tan(a),
-    ``incidence_cosines``). A beam at grazing incidence weighs (sigma / sigma_k)^2 of a beam
-    meeting the wall head-on: where its end point lies along the wall is set by the footprint,
-    not by the pose, and a point map samples that wall only where earlier scans' beams fell,
-    all behind a robot going forward (the pull that shortens a corridor, BENCHMARKS.md)."""
-    r = np.hypot(pts[:, 0], pts[:, 1])
-    along, _ = end_point_sigmas(r, incidence_cosines(pts), dphi, cfg.sigma)
-    return cfg.sigma / along
-
-
-def footprint_points(pts: np.ndarray, dphi: float, cfg: FrontEndConfig) -> np.ndarray:
-    """End points (n, 2, beam order, sensor frame) each with the strip of surface its beam's
-    footprint covers, sampled at ``cfg.resolution``: a beam dphi wide meets a surface at incidence
-    a over r dphi / cos(a), so its end point stands for a strip of that length along the surface,
-    centred on it (at grazing incidence neighbouring end points lie that far apart: the strips
-    tile the wall). The surface's direction is the segment to a neighbour whose own next end
-    point continues it in a line (within 3 ``cfg.sigma``, the hit sigma's convention): an end
-    point with no such run on either side (clutter, a lone return) stays a point; a strip reaches
-    at most the neighbour it was drawn towards. Without the strips the likelihood field of a
-    point map dips at each sample of a far wall and rises between them; a scan ahead of the map's
-    keyframes finds its end points' nearest samples behind it, and the last sample of each wall
-    is the end of the wall for the field: matches are pulled back, a corridor comes out short
-    (BENCHMARKS.md "A corridor that comes out short")."""
-    n = pts.shape[0]
-    if n < 3:
-        return pts
-    d = np.diff(pts, axis=0)
-    gap = np.hypot(d[:, 0], d[:, 1])
-
-    def off_line(a, b, c):          # distance of c from the line through a and b
-        ab = b - a
-        L = np.hypot(ab[:, 0], ab[:, 1])
-        return np.abs(ab[:, 0] * (c[:, 1] - a[:, 1]) - ab[:, 1] * (c[:, 0] - a[:, 0])) / np.maximum(L, 1e-12)
-
-    tol = 3.0 * cfg.sigma
-    idx = np.arange(n)
-    # run towards the previous point: i-2, i-1, i in a line; towards the next: i, i+1, i+2
-    back_ok = np.r_[False, False, off_line(pts[:-2], pts[1:-1], pts[2:]) < tol]
-    fwd_ok = np.r_[off_line(pts[2:], pts[1:-1], pts[:-2]) < tol, False, False]
-    back_gap = np.r_[np.inf, gap]
-    fwd_gap = np.r_[gap, np.inf]
-    use_fwd = fwd_ok & (~back_ok | (fwd_gap <= back_gap))
-    use_back = back_ok & ~use_fwd
-    nb = np.where(use_fwd, np.minimum(idx + 1, n - 1), np.maximum(idx - 1, 0))
-    reach = np.where(use_fwd, fwd_gap, np.where(use_back, back_gap, 0.0))
-    t = pts[nb] - pts
-    tn = np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-12)
-    r = np.hypot(pts[:, 0], pts[:, 1])
-    cos_a = np.clip(np.abs(pts[:, 0] * t[:, 1] - pts[:, 1] * t[:, 0]) / np.maximum(r * tn, 1e-12), 1e-6, 1.0)
-    half = np.minimum(0.5 * r * dphi / cos_a, reach)
-    m = np.floor(half / cfg.resolution).astype(np.int64)
-    total = int(2 * m.sum())
-    if total == 0:
-        return pts
-    i = np.repeat(idx, 2 * m)
-    k = np.arange(total) - np.repeat(np.cumsum(2 * m) - 2 * m, 2 * m)
-    step = (k - m[i] + (k >= m[i])) * cfg.resolution          # -m .. -1, 1 .. m cells
-    u = t / tn[:, None]
-    return np.concatenate([pts, pts[i] + step[:, None] * u[i]])
-
-
 def moved_enough(pose: np.ndarray, last: np.ndarray | None, cfg: FrontEndConfig) -> bool:
     return last is None or bool(np.hypot(*(pose[:2] - last[:2])) > cfg.kf_distance
                                 or abs(wrap_angle(pose[2] - last[2])) > cfg.kf_angle)
@@ -293,24 +202,17 @@ class LocalMap:
         that of ``info_beams`` beams, since neighbouring beams of a dense scan are correlated."""
         return max(1.0, n_points / self.cfg.info_beams)
 
-    def core(self, pts: np.ndarray, dphi: float | None = None) -> ScanToMap:
-        """The scan-to-map core of end points ``pts`` against the local map; with
-        ``incidence_sigma`` each beam's distance is scaled by ``beam_scales`` (``dphi``: the
-        log's beam width, ``beam_width``; None: the median bearing step of ``pts``)."""
-        scale = None
-        if self.cfg.incidence_sigma and pts.shape[0] >= 2:
-            if dphi is None:
-                dphi = float(np.median(np.abs(np.diff(np.arctan2(pts[:, 1], pts[:, 0])))))
-            scale = beam_scales(pts, dphi, self.cfg)
-        return ScanToMap(self.field, pts, self.residual, scale=scale)
+    def core(self, pts: np.ndarray) -> ScanToMap:
+        """The scan-to-map core of end points ``pts`` against the local map."""
+        return ScanToMap(self.field, pts, self.residual)
 
-    def honest_covariance(self, pts: np.ndarray, pose: np.ndarray, dphi: float | None = None) -> np.ndarray:
+    def honest_covariance(self, pts: np.ndarray, pose: np.ndarray) -> np.ndarray:
         """Sandwich covariance of the match at ``pose`` (see ``sandwich_covariance``): what the
         pose error of this match is, for the propagated uncertainty (loop search, gates)."""
-        return sandwich_covariance(self.core(pts, dphi), pose, surface_runs(pts, self.cfg))
+        return sandwich_covariance(self.core(pts), pose, surface_runs(pts, self.cfg))
 
     def match(self, pts: np.ndarray, guess: np.ndarray, prior: GaussianUniform | None = None,
-              last_kf: np.ndarray | None = None, dphi: float | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+              last_kf: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """(pose, covariance): LM on the tempered NLL from ``guess``; a correlative search around
         it when the match is poor (fast turn, slip). Covariance = (J^T J)^-1 * info_scale.
 
@@ -331,7 +233,7 @@ class LocalMap:
         posterior optimum over the search window whatever LM's inlier fraction: no threshold on
         it decides whether a wrong LM optimum is kept there (MIT CSAIL scan 1156: 0.498 / 0.518)."""
         t0 = time.perf_counter()
-        core = self.core(pts, dphi)
+        core = self.core(pts)
         m = refine(core, guess, iterations=15)
         if m.inlier_fraction < self.cfg.recover_below:
             m = self._recover(core, pts, guess, m, prior)

@@ -32,7 +32,7 @@ import numpy as np
 from factors.detection import wrap_angle
 from factors.noise import GaussianUniform
 from slam.datasets.carmen import LaserScan, laser_mount, laser_poses, robot_poses
-from slam.frontend2d import (FrontEndChain, FrontEndConfig, LocalMap, OdometryNoise, beam_width, footprint_points, moved_enough, scan_end_points,
+from slam.frontend2d import (FrontEndChain, FrontEndConfig, LocalMap, OdometryNoise, moved_enough, scan_end_points,
                              transform)
 from slam.loops2d import ClosureVerifier, LoopConfig, LoopSearch, Trial, relative_bound, select_candidates
 from slam.optimize import optimize
@@ -236,7 +236,6 @@ class LaserSLAM:
         self.kf_scan: list[int] = []          # scan index of each keyframe
         self.kf_pose: list[np.ndarray] = []   # current estimate of each keyframe
         self.kf_points: list[np.ndarray] = [] # robot-frame end points (all beams)
-        self.kf_surface: list[np.ndarray] = []  # ... as the local map holds them (``footprint_map``)
         self.kf_match_points: list[np.ndarray] = []   # ... subsampled as for matching
         self.chain_cov: list[np.ndarray] = [] # covariance (with floor) of the match edge k-1 -> k
         self.chain_honest: list[np.ndarray] = []  # its sandwich covariance (with floor): the bound's
@@ -269,13 +268,13 @@ class LaserSLAM:
         for i in self._progress(len(scans)):
             pose = self.predict(pose, odo, i)
             pts = scan_end_points(scans[i], self.cfg.front_end)
-            pose, cov = self.match(pts, pose, last_kf, beam_width(scans[i]))
+            pose, cov = self.match(pts, pose, last_kf)
             if self.is_keyframe(pose, last_kf, pts):
                 k = self.add_keyframe(i, pose, scans[i], pts, cov)
                 found = self.search_loops(k)
                 self.verify(found)
                 pose = last_kf = self.smooth_if_due(k)
-                self.local_map.rebuild(self.kf_pose, self.kf_surface, pose)
+                self.local_map.rebuild(self.kf_pose, self.kf_points, pose)
             self.attach_scan(pose)
         self.smooth(final=True)
         return self.result(scans, odo, t_start, laser_mount(scans) if mount is None else mount)
@@ -284,16 +283,15 @@ class LaserSLAM:
     def predict(self, pose: np.ndarray, odo: np.ndarray, i: int) -> np.ndarray:
         return pose if i == 0 else compose(pose, relative_pose(odo[i - 1], odo[i]))[0]
 
-    def match(self, pts: np.ndarray, guess: np.ndarray, last_kf: np.ndarray | None = None,
-              dphi: float | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    def match(self, pts: np.ndarray, guess: np.ndarray,
+              last_kf: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """(pose, covariance of the graph edge); records both covariances of the scan's match.
-        ``last_kf``: the last keyframe's pose (``FrontEndConfig.recover_keyframes``); ``dphi``:
-        the scan's beam width (``FrontEndConfig.incidence_sigma``)."""
+        ``last_kf``: the last keyframe's pose (``FrontEndConfig.recover_keyframes``)."""
         if not self.local_map.ready or pts.shape[0] < 10:
             pose, cov, honest = guess, None, None
         else:
-            pose, cov = self.local_map.match(pts, guess, self.odometry_noise.model, last_kf, dphi)
-            honest = (self.local_map.honest_covariance(pts, pose, dphi)
+            pose, cov = self.local_map.match(pts, guess, self.odometry_noise.model, last_kf)
+            honest = (self.local_map.honest_covariance(pts, pose)
                       if self.cfg.honest_covariances and cov is not None else None)
         self.scan_cov.append(cov)
         self.scan_honest.append(honest)
@@ -309,8 +307,6 @@ class LaserSLAM:
         self.kf_scan.append(scan_index)
         self.kf_pose.append(pose.copy())
         self.kf_points.append(scan_end_points(scan, fe, dense=True))
-        self.kf_surface.append(footprint_points(self.kf_points[-1], beam_width(scan), fe) if fe.footprint_map
-                               else self.kf_points[-1])
         self.kf_match_points.append(pts)
         self.values.insert(X(k), _pose2(pose))
         self._since_smooth += 1
