@@ -141,3 +141,5 @@ def test_corridor_log_is_seeded_with_drifting_odometry_and_long_relations():
     assert abs((dth[-1] - dth[0]) - a.drift * L_true) < np.radians(3.0)
     with pytest.raises(ValueError, match="size"):
         corridor_log(0, size=(-1.0, 20.0))
+    with pytest.raises(ValueError, match="laps"):
+        corridor_log(0, size=(30.0, 20.0), laps=0.0)

@@ -404,6 +404,8 @@ def corridor_log(seed: int = 0, size: tuple[float, float] = (60.0, 40.0), laps: 
     W, H = (positive_scalar("size", v) for v in size)
     step = positive_scalar("step", step)
     speed = positive_scalar("speed", speed)
+    laps = positive_scalar("laps", laps)
+    range_max = positive_scalar("range_max", range_max)
     rng = np.random.default_rng(10_000 + int(seed))
     scale = 1.0 + 0.02 * rng.standard_normal() if scale is None else float(scale)
     drift = 0.002 * rng.standard_normal() if drift is None else float(drift)
