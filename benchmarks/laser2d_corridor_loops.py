@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from laser2d_fragility import with_overrides  # noqa: E402
 
+from factors.detection import wrap_angle  # noqa: E402
 from slam.datasets.simulated import corridor_log  # noqa: E402
 from slam.evaluate import relations_error  # noqa: E402
 from slam.laser2d import LaserConfig, run_laser_slam  # noqa: E402
@@ -71,7 +72,7 @@ def false_closures(log, res) -> int:
             t = relative_pose(log.poses[a][None], log.poses[b][None])[0]
             m = np.asarray(c.relative, float)
             n += bool(np.hypot(*(m[:2] - t[:2])) > FALSE_M
-                      or abs(np.degrees(np.angle(np.exp(1j * (m[2] - t[2]))))) > FALSE_DEG)
+                      or abs(np.degrees(wrap_angle(m[2] - t[2]))) > FALSE_DEG)
     return n
 
 
