@@ -83,6 +83,9 @@ class FrontEndConfig:
     recover_window_th: float = 0.4    # (rad, half width)
     surface_incidence: float = 0.1745 # end points of one surface up to this grazing angle (rad,
                                       # 10 deg, Borges & Aldon 2004): the sandwich's beam clusters
+    footprint_map: bool = True        # the local map holds each keyframe end point as the strip of
+                                      # surface its beam's footprint covers (``footprint_points``), not
+                                      # as a point
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # edge sigma floor (m, m, rad)
     odometry_factors: bool = True     # odometry increments in the graph, noise learned by EM
 
@@ -160,6 +163,60 @@ def end_point_sigmas(r: np.ndarray, cos_inc: np.ndarray, dphi: float, sigma_hit:
     tan_inc = np.sqrt(np.maximum(1.0 - cos_inc ** 2, 0.0)) / np.maximum(cos_inc, 1e-9)
     along = np.sqrt(sigma_hit ** 2 + (w * np.minimum(tan_inc, 1e9)) ** 2 / 12.0)
     return along, w / np.sqrt(12.0)
+
+
+def footprint_points(pts: np.ndarray, dphi: float, cfg: FrontEndConfig) -> np.ndarray:
+    """End points (n, 2, beam order, sensor frame) each with the strip of surface its beam's
+    footprint covers, sampled at ``cfg.resolution``: a beam dphi wide meets a surface at incidence
+    a over r dphi / cos(a), so its end point stands for a strip of that length along the surface,
+    centred on it (at grazing incidence neighbouring end points lie that far apart: the strips
+    tile the wall). The surface's direction is the segment to a neighbour whose own next end
+    point continues it in a line (within 3 ``cfg.sigma``, the hit sigma's convention): an end
+    point with no such run on either side (clutter, a lone return) stays a point; a strip reaches
+    at most the neighbour it was drawn towards. Without the strips the likelihood field of a
+    point map dips at each sample of a far wall and rises between them; a scan ahead of the map's
+    keyframes finds its end points' nearest samples behind it, and the last sample of each wall
+    is the end of the wall for the field: matches are pulled back, a corridor comes out short
+    (BENCHMARKS.md "A corridor that comes out short")."""
+    n = pts.shape[0]
+    if n < 3:
+        return pts
+    d = np.diff(pts, axis=0)
+    gap = np.hypot(d[:, 0], d[:, 1])
+
+    def off_line(a, b, c):          # distance of c from the line through a and b
+        ab = b - a
+        L = np.hypot(ab[:, 0], ab[:, 1])
+        return np.abs(ab[:, 0] * (c[:, 1] - a[:, 1]) - ab[:, 1] * (c[:, 0] - a[:, 0])) / np.maximum(L, 1e-12)
+
+    tol = 3.0 * cfg.sigma
+    idx = np.arange(n)
+    # run towards the previous point: i-3 .. i in a line (i-2, i-1, i and i-3, i-2, i-1); towards
+    # the next: i .. i+3
+    back3 = np.r_[False, False, off_line(pts[:-2], pts[1:-1], pts[2:]) < tol]
+    fwd3 = np.r_[off_line(pts[2:], pts[1:-1], pts[:-2]) < tol, False, False]
+    back_ok = back3 & np.r_[False, back3[:-1]]
+    fwd_ok = fwd3 & np.r_[fwd3[1:], False]
+    back_gap = np.r_[np.inf, gap]
+    fwd_gap = np.r_[gap, np.inf]
+    use_fwd = fwd_ok & (~back_ok | (fwd_gap <= back_gap))
+    use_back = back_ok & ~use_fwd
+    nb = np.where(use_fwd, np.minimum(idx + 1, n - 1), np.maximum(idx - 1, 0))
+    reach = np.where(use_fwd, fwd_gap, np.where(use_back, back_gap, 0.0))
+    t = pts[nb] - pts
+    tn = np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-12)
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    cos_a = np.clip(np.abs(pts[:, 0] * t[:, 1] - pts[:, 1] * t[:, 0]) / np.maximum(r * tn, 1e-12), 1e-6, 1.0)
+    half = np.minimum(0.5 * r * dphi / cos_a, reach)
+    m = np.floor(half / cfg.resolution).astype(np.int64)
+    total = int(2 * m.sum())
+    if total == 0:
+        return pts
+    i = np.repeat(idx, 2 * m)
+    k = np.arange(total) - np.repeat(np.cumsum(2 * m) - 2 * m, 2 * m)
+    step = (k - m[i] + (k >= m[i])) * cfg.resolution          # -m .. -1, 1 .. m cells
+    u = t / tn[:, None]
+    return np.concatenate([pts, pts[i] + step[:, None] * u[i]])
 
 
 def moved_enough(pose: np.ndarray, last: np.ndarray | None, cfg: FrontEndConfig) -> bool:

@@ -32,7 +32,7 @@ import numpy as np
 from factors.detection import wrap_angle
 from factors.noise import GaussianUniform
 from slam.datasets.carmen import LaserScan, laser_mount, laser_poses, robot_poses
-from slam.frontend2d import (FrontEndChain, FrontEndConfig, LocalMap, OdometryNoise, moved_enough, scan_end_points,
+from slam.frontend2d import (FrontEndChain, FrontEndConfig, LocalMap, OdometryNoise, beam_width, footprint_points, moved_enough, scan_end_points,
                              transform)
 from slam.loops2d import ClosureVerifier, LoopConfig, LoopSearch, Trial, relative_bound, select_candidates
 from slam.optimize import optimize
@@ -236,6 +236,7 @@ class LaserSLAM:
         self.kf_scan: list[int] = []          # scan index of each keyframe
         self.kf_pose: list[np.ndarray] = []   # current estimate of each keyframe
         self.kf_points: list[np.ndarray] = [] # robot-frame end points (all beams)
+        self.kf_surface: list[np.ndarray] = []  # ... as the local map holds them (``footprint_map``)
         self.kf_match_points: list[np.ndarray] = []   # ... subsampled as for matching
         self.chain_cov: list[np.ndarray] = [] # covariance (with floor) of the match edge k-1 -> k
         self.chain_honest: list[np.ndarray] = []  # its sandwich covariance (with floor): the bound's
@@ -274,7 +275,7 @@ class LaserSLAM:
                 found = self.search_loops(k)
                 self.verify(found)
                 pose = last_kf = self.smooth_if_due(k)
-                self.local_map.rebuild(self.kf_pose, self.kf_points, pose)
+                self.local_map.rebuild(self.kf_pose, self.kf_surface, pose)
             self.attach_scan(pose)
         self.smooth(final=True)
         return self.result(scans, odo, t_start, laser_mount(scans) if mount is None else mount)
@@ -307,6 +308,8 @@ class LaserSLAM:
         self.kf_scan.append(scan_index)
         self.kf_pose.append(pose.copy())
         self.kf_points.append(scan_end_points(scan, fe, dense=True))
+        self.kf_surface.append(footprint_points(self.kf_points[-1], beam_width(scan), fe) if fe.footprint_map
+                               else self.kf_points[-1])
         self.kf_match_points.append(pts)
         self.values.insert(X(k), _pose2(pose))
         self._since_smooth += 1
