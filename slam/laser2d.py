@@ -478,10 +478,17 @@ class LaserSLAM:
             self._noise_cache[key] = GaussianUniform(1.0, self.cfg.loops.w_inlier, lc.outlier_density, dim=3)
         return self._noise_cache[key]
 
-    def _graph_with_closures(self, scale: float) -> gtsam.NonlinearFactorGraph:
+    def _graph_with_closures(self, scale: float, new: int | None = None) -> gtsam.NonlinearFactorGraph:
+        """The graph with every closure's mixture at inlier ``scale``; ``scale`` inf (the convex stage of
+        ``graduated_scales``): the closures from index ``new`` on as plain Gaussians, the older at 1."""
         g = gtsam.NonlinearFactorGraph(self.graph)
-        for lc in self.closures:
-            g.add(gtsam.BetweenFactorPose2(X(lc.i), X(lc.j), _pose2(lc.relative), self._closure_noise(lc, scale)))
+        floor = self.cfg.loops.floor
+        for n, lc in enumerate(self.closures):
+            if math.isinf(scale):
+                noise = edge_noise(lc.covariance, floor) if n >= (new or 0) else self._closure_noise(lc, 1.0)
+            else:
+                noise = self._closure_noise(lc, scale)
+            g.add(gtsam.BetweenFactorPose2(X(lc.i), X(lc.j), _pose2(lc.relative), noise))
         return g
 
     def _whitened(self, lc: LoopClosure, values: gtsam.Values) -> float:
@@ -498,10 +505,10 @@ class LaserSLAM:
         rmax = max((self._whitened(lc, self.values) for lc in new), default=0.0)
         scales = graduated_scales(rmax, sc.graduated, final, self.verifier.gate if sc.from_residual else None)
         self.stats["graduated_from_residual"] += scales[0] > max(sc.graduated, default=1.0)
-        self._n_optimised_closures = len(self.closures)
+        first_new, self._n_optimised_closures = self._n_optimised_closures, len(self.closures)
         vals = self.values
         for s in scales:
-            res = optimize(self._graph_with_closures(s), vals, "lm",
+            res = optimize(self._graph_with_closures(s, first_new), vals, "lm",
                            max_iterations=sc.final_iterations if final else sc.iterations, rel_tol=1e-5, abs_tol=1e-6)
             vals = res.values
             self.opt_iterations += res.iterations
@@ -559,19 +566,15 @@ def graduated_scales(rmax: float, fixed: tuple[float, ...], final: bool, gate: f
     al. 2020, "Graduated non-convexity for robust spatial perception"): the ``fixed`` ones below the
     largest new closure's whitened residual ``rmax`` (all of them when ``final``). With ``gate``
     (chi-square at k sigma, ``frontend2d.k_sigma_gate``): where rmax lies beyond the first scale's
-    gate (rmax / fixed[0] > sqrt(gate)), the schedule starts at s0 = rmax / sqrt(gate), at which that
-    closure is an inlier at k sigma, and goes down by the fixed schedule's ratio (fixed[0] /
-    fixed[1]) until it meets fixed[0]: a consistent set of closures that asks for a 15 m correction
-    (a long loop) would be outliers at 30 from the first stage on and could never pull the map
-    (fr-clinic's return under a 1 cm odometry nudge, BENCHMARKS.md)."""
+    gate (rmax / fixed[0] > sqrt(gate)), the schedule starts with the convex stage, ``inf``: the new
+    closures as plain Gaussians (GNC's surrogate at mu -> inf), then the whole fixed schedule. A
+    consistent set of closures that asks for a 10 m correction (a long loop) is an outlier at 30 from
+    the first stage on and could never pull the map; scaling its covariance up until it is an inlier
+    does not help either, the scaled closure is too weak to move the chain and LM lets it slide out
+    (proxy seed 5: the true closures of the first return rejected, BENCHMARKS.md)."""
     scales = [s for s in fixed if final or s < rmax]
     if gate is not None and fixed and rmax > fixed[0] * math.sqrt(gate):
-        ratio = fixed[0] / (fixed[1] if len(fixed) > 1 else 1.0)
-        s, top = rmax / math.sqrt(gate), []
-        while s > fixed[0] * 1.0001:
-            top.append(s)
-            s /= ratio
-        scales = top + list(fixed)
+        scales = [math.inf] + list(fixed)
     return scales + [1.0]
 
 
