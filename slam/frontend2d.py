@@ -39,7 +39,7 @@ from factors.fields import DistanceField
 from factors.noise import GaussianUniform
 from factors.scan import EndPointResidual, ScanToMap, ScoreGrid, correlative_search, refine, scan_points
 from slam.datasets.carmen import LaserScan
-from slam.se2 import compose, logmap, relative_pose
+from slam.se2 import compose, expmap, logmap, relative_pose
 
 
 
@@ -88,6 +88,9 @@ class FrontEndConfig:
                                       # as a point
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # edge sigma floor (m, m, rad)
     odometry_factors: bool = True     # odometry increments in the graph, noise learned by EM
+    odometry_calibration: bool = True # odometry's systematic error (scale, heading drift per metre and per
+                                      # radian turned) learned with its noise and removed from the
+                                      # increments (``OdometryNoise.calibrate``)
 
     @property
     def local_radius(self) -> float:
@@ -401,7 +404,9 @@ class OdometryNoise:
         self.cfg = cfg
         self.fit_after = fit_after
         self.residuals: list[np.ndarray] = []
+        self.increments: list[np.ndarray] = []   # the raw odometry increments of ``residuals``
         self.spread: list[float] = []
+        self.bias = np.zeros((3, 2))             # systematic error: r = bias @ (metres, radians turned)
         self.model: GaussianUniform | None = None     # the factor's noise (tempered)
         self.fitted: GaussianUniform | None = None    # the EM fit itself
         self._fitted_at = 0
@@ -410,6 +415,7 @@ class OdometryNoise:
         if match_cov is None:
             return
         self.residuals.append(logmap(relative_pose(odo_rel, match_rel))[0])
+        self.increments.append(np.asarray(odo_rel, dtype=float).reshape(3))
         self.spread.append(float(np.sqrt(np.linalg.eigvalsh(0.5 * (match_cov + match_cov.T))[-1])))
 
     def fit_if_due(self) -> bool:
@@ -418,10 +424,17 @@ class OdometryNoise:
         if n < self.fit_after or n < 2 * self._fitted_at:
             return False
         sp = np.array(self.spread)
-        r = np.array(self.residuals)[sp <= np.median(sp)]
+        keep = sp <= np.median(sp)
+        r, a = np.array(self.residuals)[keep], _systematic_terms(np.array(self.increments)[keep])
         c = self.cfg
         u = 1.0 / ((2 * c.recover_window_xy) ** 2 * 2 * c.recover_window_th)
         fit = GaussianUniform(np.maximum(r.std(axis=0), 1e-4), 0.9, u, dim=3).fit(r)
+        if c.odometry_calibration:          # EM of a regression mean: weighted least squares, refit
+            for _ in range(3):
+                g = fit.responsibilities(r - a @ self.bias.T)[0]
+                A = (a * g[:, None]).T @ a + 1e-9 * np.eye(2)
+                self.bias = np.linalg.solve(A, (a * g[:, None]).T @ r).T
+                fit = fit.fit(r - a @ self.bias.T)
         # odometry errors are correlated from step to step like neighbouring beams: the same
         # tempering alpha as the scan likelihood (information x alpha, sigma / sqrt(alpha))
         a = c.alpha
@@ -429,3 +442,19 @@ class OdometryNoise:
         self.model = GaussianUniform(fit.sigma / np.sqrt(a), fit.w_inlier, u * a ** 1.5, dim=3)
         self._fitted_at = n
         return True
+
+    def calibrate(self, odo_rel: np.ndarray) -> np.ndarray:
+        """Odometry increments (N, 3) with the learned systematic error removed (Thrun et al. 2005,
+        sec. 5.4: systematic vs random motion error): odo (+) Exp(bias @ (metres, radians turned)),
+        the mean of the residual r = Log(odo^-1 (+) match) as a function of the increment."""
+        odo_rel = np.atleast_2d(np.asarray(odo_rel, dtype=float))
+        if not self.bias.any():
+            return odo_rel
+        return compose(odo_rel, expmap(_systematic_terms(odo_rel) @ self.bias.T))
+
+
+def _systematic_terms(odo_rel: np.ndarray) -> np.ndarray:
+    """(N, 2) regressors of the odometry's systematic error: distance travelled (m) and signed
+    heading change (rad) of each increment (a wheel-radius error scales the first, a wheel-base
+    error the second)."""
+    return np.c_[np.hypot(odo_rel[:, 0], odo_rel[:, 1]), wrap_angle(odo_rel[:, 2])]

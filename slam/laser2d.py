@@ -282,7 +282,7 @@ class LaserSLAM:
 
     # ------------------------------------------------------------------ steps
     def predict(self, pose: np.ndarray, odo: np.ndarray, i: int) -> np.ndarray:
-        return pose if i == 0 else compose(pose, relative_pose(odo[i - 1], odo[i]))[0]
+        return pose if i == 0 else compose(pose, self.odometry_noise.calibrate(relative_pose(odo[i - 1], odo[i])))[0]
 
     def match(self, pts: np.ndarray, guess: np.ndarray,
               last_kf: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
@@ -346,7 +346,8 @@ class LaserSLAM:
         for k in range(len(self.odo_info) + 1, len(self.kf_pose)):
             weaker = np.linalg.eigvalsh(w[:, None] * self.chain_cov[k - 1] * w[None, :])[-1] > 1.0
             if weaker:
-                self.graph.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), _pose2(self.odo_rel[k - 1]), m.model()))
+                z = self.odometry_noise.calibrate(self.odo_rel[k - 1])[0]
+                self.graph.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), _pose2(z), m.model()))
                 self.stats["odometry_factors"] += 1
             self.odo_info.append(info if weaker else np.zeros((3, 3)))
             self.odo_honest.append(honest if weaker else np.zeros((3, 3)))

@@ -12,7 +12,7 @@ from slam.datasets.carmen import laser_poses, read_carmen, read_relations
 from slam.evaluate import relations_error
 from slam.laser2d import LaserConfig, LaserSLAM, odometry_at_scans, run_laser_slam
 from slam.posegraph import LoopClosure
-from slam.se2 import compose, logmap, relative_pose
+from slam.se2 import compose, expmap, logmap, relative_pose
 
 
 def test_intel_subset_accuracy(shared_data):
@@ -367,16 +367,14 @@ def test_wrong_closure_is_rejected_by_pairwise_consistency():
 
 def test_graduated_scales_start_from_the_largest_new_residual():
     """The fixed schedule below the residual (all of it at the end); with the gate, a residual
-    beyond the first scale's gate prepends scales from rmax / sqrt(gate) down by the same ratio."""
+    beyond the first scale's gate prepends the convex stage (new closures as plain Gaussians)."""
     from slam.laser2d import graduated_scales
     fixed, gate = (30.0, 10.0, 3.0), 14.16
     assert graduated_scales(5.0, fixed, False, gate) == [3.0, 1.0]
     assert graduated_scales(5.0, fixed, True, gate) == [30.0, 10.0, 3.0, 1.0]
     assert graduated_scales(100.0, fixed, False, gate) == [30.0, 10.0, 3.0, 1.0]     # 100 / 30 < 3.76
     assert graduated_scales(750.0, fixed, False, None) == [30.0, 10.0, 3.0, 1.0]
-    got = graduated_scales(750.0, fixed, False, gate)
-    np.testing.assert_allclose(got[:2], [750.0 / np.sqrt(gate), 750.0 / np.sqrt(gate) / 3.0])
-    assert got[2:] == [30.0, 10.0, 3.0, 1.0]
+    assert graduated_scales(750.0, fixed, False, gate) == [np.inf, 30.0, 10.0, 3.0, 1.0]   # the convex stage first
 
 
 def _loop_graph(from_residual: bool, bias: float, step_sigma=(0.05, 0.02), wrong: float = 0.0):
@@ -425,6 +423,12 @@ def test_graduated_start_lets_a_consistent_long_loop_pull():
         assert min(gamma) > 0.9 and end < 0.05
     gamma, end = _loop_graph(True, 0.0, step_sigma=(0.005, 0.001), wrong=5.0)
     assert max(gamma) < 0.01 and end < 0.05
+    # 10.8 m of loop error (0.03 rad per step): the covariance scaled until the closures are inliers at
+    # k sigma (the schedule before the convex stage) was too weak to move the chain, LM let them slide
+    # out (gamma 0, end 10.8 m); the convex stage pulls them in first
+    for bias in (0.03, 0.05):
+        gamma, end = _loop_graph(True, bias)
+        assert np.median(gamma) > 0.9 and end < 0.2
 
 
 def test_closure_noise_is_the_gaussian_uniform_density():
@@ -489,6 +493,33 @@ def test_odometry_noise_is_learned_by_em():
     np.testing.assert_allclose(on.fitted.sigma, sig, rtol=0.15)
     np.testing.assert_allclose(on.model.sigma, on.fitted.sigma / np.sqrt(fe.alpha))
     assert not on.fit_if_due()                                     # refits only when doubled
+
+
+def test_odometry_calibration_learns_the_systematic_error():
+    """Odometry 2 % short with 0.002 rad/m of drift and a 3 % heading-scale error (wheel radius,
+    wheel base): the residuals' mean as a function of the increment is learned beside the noise
+    (slips do not bias it) and ``calibrate`` removes it; off, the increments stay as logged."""
+    from slam.frontend2d import FrontEndConfig, OdometryNoise
+    rng = np.random.default_rng(4)
+    truth = np.array([[0.02, 0.0], [0.0, 0.0], [0.002, 0.03]])     # r = truth @ (metres, radians)
+    out = {}
+    for cal in (True, False):
+        fe = FrontEndConfig(odometry_calibration=cal)
+        on = OdometryNoise(fe)
+        rng = np.random.default_rng(4)
+        for k in range(400):
+            odo = np.array([rng.uniform(0.1, 0.6), 0.0, rng.uniform(-0.4, 0.4)])
+            a = np.array([np.hypot(*odo[:2]), odo[2]])
+            r = truth @ a + rng.normal(0, [0.005, 0.005, 0.002]) if rng.random() > 0.05 else rng.uniform(-0.3, 0.3, 3)
+            on.add(odo, compose(odo, expmap(r))[0], np.eye(3) * 1e-4)
+        assert on.fit_if_due()
+        out[cal] = on
+    np.testing.assert_allclose(out[True].bias, truth, atol=3e-3)
+    assert np.all(out[True].fitted.sigma < out[False].fitted.sigma)   # the bias is no longer noise
+    odo = np.array([[0.5, 0.0, 0.2]])
+    want = compose(odo, expmap(truth @ np.array([0.5, 0.2])))
+    np.testing.assert_allclose(out[True].calibrate(odo), want, atol=2e-3)
+    np.testing.assert_array_equal(out[False].calibrate(odo), odo)
 
 
 def _hall_scan(pose, x_far: float = 16.0, half_width: float = 10.0, x_back: float = -2.0, n: int = 181):
