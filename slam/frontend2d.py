@@ -398,6 +398,14 @@ class OdometryNoise:
     the recovery search window. The factor's noise is that fit tempered by the scan model's
     ``alpha`` (errors of consecutive steps are correlated, as neighbouring beams are):
     sigma / sqrt(alpha). Refitted whenever the number of residuals doubles.
+
+    Systematic error (``FrontEndConfig.odometry_calibration``): the residual's mean is a linear
+    function of the increment, r = B (metres, radians turned) (a wheel-radius and a wheel-base
+    error; Thrun et al. 2005, sec. 5.4), B fitted with the noise (EM of a regression mean: the
+    inlier responsibilities weigh the least squares). ``calibrate`` removes it from the
+    increments the front end predicts from and the graph's odometry factors hold: along a
+    featureless corridor the odometry carries the step, and a 1-3 % scale error there is metres
+    of error along a loop, beyond the window the bound sizes (proxy seed 3: 0.56 -> 0.049 m).
     """
 
     def __init__(self, cfg: FrontEndConfig, fit_after: int = 50) -> None:
@@ -406,6 +414,7 @@ class OdometryNoise:
         self.residuals: list[np.ndarray] = []
         self.increments: list[np.ndarray] = []   # the raw odometry increments of ``residuals``
         self.spread: list[float] = []
+        self.match_var: list[np.ndarray] = []   # the match's variance per tangent axis
         self.bias = np.zeros((3, 2))             # systematic error: r = bias @ (metres, radians turned)
         self.model: GaussianUniform | None = None     # the factor's noise (tempered)
         self.fitted: GaussianUniform | None = None    # the EM fit itself
@@ -417,6 +426,7 @@ class OdometryNoise:
         self.residuals.append(logmap(relative_pose(odo_rel, match_rel))[0])
         self.increments.append(np.asarray(odo_rel, dtype=float).reshape(3))
         self.spread.append(float(np.sqrt(np.linalg.eigvalsh(0.5 * (match_cov + match_cov.T))[-1])))
+        self.match_var.append(np.diag(match_cov).copy())
 
     def fit_if_due(self) -> bool:
         """(Re)fit when the number of residuals doubled since the last fit; True if refitted."""
@@ -425,16 +435,23 @@ class OdometryNoise:
             return False
         sp = np.array(self.spread)
         keep = sp <= np.median(sp)
-        r, a = np.array(self.residuals)[keep], _systematic_terms(np.array(self.increments)[keep])
+        r_all, a_all = np.array(self.residuals), _systematic_terms(np.array(self.increments))
         c = self.cfg
         u = 1.0 / ((2 * c.recover_window_xy) ** 2 * 2 * c.recover_window_th)
-        fit = GaussianUniform(np.maximum(r.std(axis=0), 1e-4), 0.9, u, dim=3).fit(r)
-        if c.odometry_calibration:          # EM of a regression mean: weighted least squares, refit
-            for _ in range(3):
-                g = fit.responsibilities(r - a @ self.bias.T)[0]
-                A = (a * g[:, None]).T @ a + 1e-9 * np.eye(2)
-                self.bias = np.linalg.solve(A, (a * g[:, None]).T @ r).T
-                fit = fit.fit(r - a @ self.bias.T)
+        fit = GaussianUniform(np.maximum(r_all[keep].std(axis=0), 1e-4), 0.9, u, dim=3).fit(r_all[keep])
+        if c.odometry_calibration:
+            var = np.array(self.match_var)
+            for _ in range(3):        # EM of a regression mean: weighted least squares, then the noise refit
+                d = r_all - a_all @ self.bias.T
+                g = fit.responsibilities(d)[0]
+                # per axis, generalised least squares: a step whose match is weak along an axis (a
+                # corridor) says nothing there about the odometry (its match follows the prediction)
+                w = g[:, None] / (fit.sigma ** 2 + var)
+                for i in range(3):
+                    A = (a_all * w[:, i:i + 1]).T @ a_all
+                    A += 1e-3 * np.trace(A) / 2 * np.eye(2) + 1e-12 * np.eye(2)   # a regressor never excited: B ~ 0
+                    self.bias[i] = np.linalg.solve(A, (a_all * w[:, i:i + 1]).T @ r_all[:, i])
+                fit = fit.fit(r_all[keep] - a_all[keep] @ self.bias.T)
         # odometry errors are correlated from step to step like neighbouring beams: the same
         # tempering alpha as the scan likelihood (information x alpha, sigma / sqrt(alpha))
         a = c.alpha

@@ -3,8 +3,10 @@
 One step per line of :meth:`LaserSLAM.run` (the model: kiss-icp's ``register_frame``)::
 
     for each scan:
-        predict       pose = previous pose (+) odometry increment
-        match         against the local map; covariance = inverse Hessian of the tempered NLL
+        predict       pose = previous pose (+) odometry increment, its systematic error (scale,
+                      drift) learned with its noise and removed (OdometryNoise.calibrate)
+        match         against the local map (each wall end point drawn as the strip its beam
+                      covers); covariance = inverse Hessian of the tempered NLL
                       (slam.frontend2d: honest in corridors, weak along them)
         if keyframe:  node + BetweenFactorPose2 with that covariance (+ floor)
             loop search    older keyframes inside the k-sigma region of the relative pose's
@@ -12,7 +14,8 @@ One step per line of :meth:`LaserSLAM.run` (the model: kiss-icp's ``register_fra
             verify         chi-square gate + pairwise cycle consistency of closures (+ ``trial``: a
                            correction no later independent closure confirms is retracted)
             smooth         gtsam LM (slam.optimize), every closure with the Gaussian-uniform
-                           mixture of factors.noise, graduated (inlier scale 30 -> 1; from a long loop's residual, graduated_scales)
+                           mixture of factors.noise, graduated (inlier scale 30 -> 1; a long loop's new
+                           closures as plain Gaussians first, graduated_scales)
     at the end:       smooth
     scan poses = optimised keyframe (+) matched offset of the scan from its keyframe
 
