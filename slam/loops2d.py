@@ -617,6 +617,7 @@ class ClosureVerifier:
         accepted: list[LoopClosure] = []
         fresh = []
         self.unproven = []
+        self._expire(max((lc.j for lc in found), default=None))
         for lc in found:
             r, S_z = self._innovation(lc, kf_pose, bound)
             if lc.mahalanobis ** 2 > self.gate:
@@ -640,17 +641,22 @@ class ClosureVerifier:
                     accepted.append(partner)
             else:
                 self.pending.append(lc)
-        newest = max((lc.j for lc in found), default=None)
-        if newest is not None:
-            keep = [p for p in self.pending if newest - p.j <= c.confirm_within]
-            self.stats["pending_dropped"] += len(self.pending) - len(keep)
-            self.pending = keep
         seen, out = set(), []
         for lc in accepted:
             if id(lc) not in seen:
                 seen.add(id(lc))
                 out.append(lc)
         return out
+
+    def _expire(self, newest: int | None) -> None:
+        """Drop the pending closures older than ``confirm_within`` keyframes at keyframe ``newest``,
+        before they can pair: a closure found 90 keyframes after a pending one is no partner for it
+        (proxy seed 7: a pending closure 17.6 m off, 92 keyframes old, confirmed one 10.1 m off)."""
+        if newest is None:
+            return
+        keep = [p for p in self.pending if newest - p.j <= self.cfg.confirm_within]
+        self.stats["pending_dropped"] += len(self.pending) - len(keep)
+        self.pending = keep
 
     def _innovation(self, lc: LoopClosure, kf_pose, bound: RelativeBound) -> tuple[np.ndarray, np.ndarray]:
         """(r, S_z): the closure's residual against the estimate and its floored covariance; sets

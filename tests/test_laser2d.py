@@ -765,3 +765,21 @@ def test_nearest_candidates_match_a_parallel_corridor_nearer_in_the_estimate():
         else:
             assert any(c.j < 40 for c in cands) and any(40 <= c.j < 80 for c in cands)   # both corridors tried
             assert {lc.i < 40 for lc in found} == {True, False}                        # both match
+
+
+def test_a_stale_pending_closure_is_no_partner():
+    """A pending closure waits ``confirm_within`` keyframes counted from the keyframe that finds the
+    next closure, even when none was found in between: a consistent partner found later than that
+    confirms nothing (proxy seed 7 before: a pending closure 92 keyframes old paired with a new one)."""
+    from slam.loops2d import ClosureVerifier, LoopConfig
+    cfg = LoopConfig()
+    est, b, seg, closure = straight_line(drift=0.5, bound_xy=0.5, bound_th=0.05, n=400)
+    v = ClosureVerifier(cfg)
+    assert v.verify([closure(10, 70)], list(est), b, seg) == []
+    late = 70 + cfg.confirm_within + 2
+    assert v.verify([closure(40, late)], list(est), b, seg) == []   # the first expired: alone, pending
+    assert [p.j for p in v.pending] == [late] and v.stats["pending_dropped"] == 1
+    v = ClosureVerifier(cfg)
+    v.verify([closure(10, 70)], list(est), b, seg)
+    got = v.verify([closure(12, 70 + cfg.confirm_within)], list(est), b, seg)   # within: pairs
+    assert len(got) == 2
