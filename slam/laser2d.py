@@ -273,7 +273,7 @@ class LaserSLAM:
             pose = self.predict(pose, odo, i)
             pts = scan_end_points(scans[i], self.cfg.front_end)
             pose, cov = self.match(pts, pose, last_kf)
-            if self.is_keyframe(pose, last_kf, pts):
+            if self.is_keyframe(pose, last_kf, pts, i):
                 k = self.add_keyframe(i, pose, scans[i], pts, cov)
                 found = self.search_loops(k)
                 self.verify(found)
@@ -301,8 +301,14 @@ class LaserSLAM:
         self.scan_honest.append(honest)
         return pose, cov
 
-    def is_keyframe(self, pose: np.ndarray, last_kf: np.ndarray | None, pts: np.ndarray) -> bool:
-        return moved_enough(pose, last_kf, self.cfg.front_end) and (pts.shape[0] >= 10 or last_kf is None)
+    def is_keyframe(self, pose: np.ndarray, last_kf: np.ndarray | None, pts: np.ndarray, i: int) -> bool:
+        """The estimate moved a keyframe step since the last keyframe, or the odometry did: a local map
+        that ends ahead of the robot pulls a corridor match back onto it, and while the estimate stalls
+        no keyframe would extend the map (proxy seed 6: 6 m of corridor travelled, 0.07 m estimated)."""
+        fe = self.cfg.front_end
+        odo_moved = (self._odo is not None and bool(self.kf_scan)
+                     and moved_enough(self._odo[i], self._odo[self.kf_scan[-1]], fe))
+        return (moved_enough(pose, last_kf, fe) or odo_moved) and (pts.shape[0] >= 10 or last_kf is None)
 
     def add_keyframe(self, scan_index: int, pose: np.ndarray, scan: LaserScan, pts: np.ndarray,
                      cov: np.ndarray | None) -> int:
