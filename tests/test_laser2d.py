@@ -783,3 +783,17 @@ def test_a_stale_pending_closure_is_no_partner():
     v.verify([closure(10, 70)], list(est), b, seg)
     got = v.verify([closure(12, 70 + cfg.confirm_within)], list(est), b, seg)   # within: pairs
     assert len(got) == 2
+
+
+def test_keyframe_when_the_odometry_moved_though_the_estimate_did_not():
+    """A corridor match that stalls (the local map ends ahead and pulls it back) must not freeze the
+    local map: a keyframe step of odometry makes a keyframe even when the estimate stayed."""
+    s = LaserSLAM(LaserConfig(progress=False))
+    fe = s.cfg.front_end
+    s._odo = np.array([[0.0, 0.0, 0.0], [0.2 * fe.kf_distance, 0.0, 0.0], [1.5 * fe.kf_distance, 0.0, 0.0]])
+    s.kf_scan = [0]
+    last = np.array([3.0, 1.0, 0.5])
+    pts = np.ones((20, 2))
+    assert not s.is_keyframe(last.copy(), last, pts, 1)
+    assert s.is_keyframe(last.copy(), last, pts, 2)                         # the odometry moved: keyframe
+    assert s.is_keyframe(last + [2 * fe.kf_distance, 0, 0], last, pts, 1)   # the estimate moved: as before
