@@ -415,6 +415,7 @@ class OdometryNoise:
         self.increments: list[np.ndarray] = []   # the raw odometry increments of ``residuals``
         self.spread: list[float] = []
         self.match_var: list[np.ndarray] = []   # the match's variance per tangent axis
+        self.bias_se = np.zeros((3, 2))          # ... its standard errors (generalised least squares)
         self.bias = np.zeros((3, 2))             # systematic error: r = bias @ (metres, radians turned)
         self.model: GaussianUniform | None = None     # the factor's noise (tempered)
         self.fitted: GaussianUniform | None = None    # the EM fit itself
@@ -451,6 +452,13 @@ class OdometryNoise:
                     A = (a_all * w[:, i:i + 1]).T @ a_all
                     A += 1e-3 * np.trace(A) / 2 * np.eye(2) + 1e-12 * np.eye(2)   # a regressor never excited: B ~ 0
                     self.bias[i] = np.linalg.solve(A, (a_all * w[:, i:i + 1]).T @ r_all[:, i])
+                    self.bias_se[i] = np.sqrt(np.diag(np.linalg.inv(A)))
+                fit = fit.fit(r_all[keep] - a_all[keep] @ self.bias.T)
+            # only what the data show: a coefficient within 3 standard errors of 0 is none (a bias fitted
+            # to 50 steps of MIT CSAIL was 1.6 deg/m of heading, 0.7 standard errors: noise)
+            weak = np.abs(self.bias) < 3.0 * self.bias_se
+            if weak.any():
+                self.bias[weak] = 0.0
                 fit = fit.fit(r_all[keep] - a_all[keep] @ self.bias.T)
         # odometry errors are correlated from step to step like neighbouring beams: the same
         # tempering alpha as the scan likelihood (information x alpha, sigma / sqrt(alpha))

@@ -498,7 +498,8 @@ def test_odometry_noise_is_learned_by_em():
 def test_odometry_calibration_learns_the_systematic_error():
     """Odometry 2 % short with 0.002 rad/m of drift and a 3 % heading-scale error (wheel radius,
     wheel base): the residuals' mean as a function of the increment is learned beside the noise
-    (slips do not bias it) and ``calibrate`` removes it; off, the increments stay as logged."""
+    (slips do not bias it) and ``calibrate`` removes it; a coefficient within 3 standard errors of 0
+    (the sideways one here) stays 0; off, the increments stay as logged."""
     from slam.frontend2d import FrontEndConfig, OdometryNoise
     rng = np.random.default_rng(4)
     truth = np.array([[0.02, 0.0], [0.0, 0.0], [0.002, 0.03]])     # r = truth @ (metres, radians)
@@ -515,7 +516,9 @@ def test_odometry_calibration_learns_the_systematic_error():
         assert on.fit_if_due()
         out[cal] = on
     np.testing.assert_allclose(out[True].bias, truth, atol=3e-3)
-    assert np.all(out[True].fitted.sigma < out[False].fitted.sigma)   # the bias is no longer noise
+    s_on, s_off = out[True].fitted.sigma, out[False].fitted.sigma
+    assert s_on[0] < s_off[0] and s_on[2] < s_off[2]                # the bias is no longer noise
+    assert np.all(out[True].bias[1] == 0.0) and s_on[1] == pytest.approx(s_off[1], rel=1e-4)   # none: not fitted to noise
     odo = np.array([[0.5, 0.0, 0.2]])
     want = compose(odo, expmap(truth @ np.array([0.5, 0.2])))
     np.testing.assert_allclose(out[True].calibrate(odo), want, atol=2e-3)
