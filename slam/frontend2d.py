@@ -85,7 +85,8 @@ class FrontEndConfig:
                                       # 10 deg, Borges & Aldon 2004): the sandwich's beam clusters
     footprint_map: bool = True        # the local map holds each keyframe end point as the strip of
                                       # surface its beam's footprint covers (``footprint_points``), not
-                                      # as a point
+                                      # as a point (off: the corridor proxy's front end 1.4-4.9 % short,
+                                      # BENCHMARKS.md "Simulated ring corridors")
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # edge sigma floor (m, m, rad)
     odometry_factors: bool = True     # odometry increments in the graph, noise learned by EM
     odometry_calibration: bool = True # odometry's systematic error (scale, heading drift per metre and per
@@ -180,7 +181,7 @@ def footprint_points(pts: np.ndarray, dphi: float, cfg: FrontEndConfig) -> np.nd
     point map dips at each sample of a far wall and rises between them; a scan ahead of the map's
     keyframes finds its end points' nearest samples behind it, and the last sample of each wall
     is the end of the wall for the field: matches are pulled back, a corridor comes out short
-    (BENCHMARKS.md "A corridor that comes out short")."""
+    (BENCHMARKS.md "Simulated ring corridors", Finding 1)."""
     n = pts.shape[0]
     if n < 3:
         return pts
@@ -242,20 +243,32 @@ class LocalMap:
     def ready(self) -> bool:
         return self.field is not None
 
-    def rebuild(self, kf_poses: list[np.ndarray], kf_points: list[np.ndarray], around: np.ndarray) -> None:
+    def rebuild(self, kf_poses: list[np.ndarray], kf_points: list[np.ndarray], around: np.ndarray,
+                kf_surface: list[np.ndarray] | None = None) -> None:
         """Likelihood field of the last ``local_keyframes`` keyframes' end points, cropped to
-        ``local_radius`` around ``around``."""
+        ``local_radius`` around ``around``; with ``kf_surface`` (their strips, ``footprint_points``)
+        the match's field is that of the strips, and the end points' own field stays for the
+        degenerate test (``point_field``)."""
         t0 = time.perf_counter()
+        self.point_field = self._field(kf_poses, kf_points, around)
+        self.field = self.point_field if kf_surface is None else self._field(kf_poses, kf_surface, around)
+        self._grid = None
+        self.stats["local_map_s"] += time.perf_counter() - t0
+
+    def _field(self, kf_poses: list[np.ndarray], kf_points: list[np.ndarray], around: np.ndarray) -> DistanceField:
         c = self.cfg
         k0 = max(0, len(kf_poses) - c.local_keyframes)
-        world = [transform(pose, p) for pose, p in zip(kf_poses[k0:], kf_points[k0:])]
-        pts = np.concatenate(world)
+        pts = np.concatenate([transform(pose, p) for pose, p in zip(kf_poses[k0:], kf_points[k0:])])
         near = np.hypot(pts[:, 0] - around[0], pts[:, 1] - around[1]) < c.local_radius
         if near.sum() >= 10:
             pts = pts[near]
-        self.field = DistanceField.from_points(pts, c.resolution, margin=c.max_dist, max_dist=c.max_dist)
-        self._grid = None
-        self.stats["local_map_s"] += time.perf_counter() - t0
+        return DistanceField.from_points(pts, c.resolution, margin=c.max_dist, max_dist=c.max_dist)
+
+    def agreement(self, pts: np.ndarray, pose: np.ndarray) -> float:
+        """Mean inlier responsibility of end points ``pts`` at ``pose`` against the keyframes' end
+        points themselves (``point_field``): what the map observed, not the strips drawn between."""
+        d, _ = self.point_field.interpolate(transform(pose, pts), check=False)
+        return float(self.residual.model.logpdf_and_grad(d)[2].mean())
 
     def info_scale(self, n_points: int) -> float:
         """Covariance inflation n / info_beams (>= 1): the information of one match is capped at
@@ -300,7 +313,8 @@ class LocalMap:
         elif self.should_search(m, guess, last_kf, prior):
             m = self._recover(core, pts, guess, m, prior, skip_basin=True)
         self.stats["match_s"] += time.perf_counter() - t0
-        if self.cfg.degenerate_odometry and m.inlier_fraction < self.cfg.recover_below:
+        if self.cfg.degenerate_odometry and min(m.inlier_fraction, self.agreement(pts, m.pose)) < self.cfg.recover_below:
+            # on the strips a near object's smooth curve finds a wall to lie along (tests/test_near_object.py)
             self.stats["degenerate"] += 1
             return guess.copy(), None
         return m.pose, m.covariance * self.info_scale(pts.shape[0])
