@@ -307,9 +307,6 @@ class LaserSLAM:
         that ends ahead of the robot pulls a corridor match back onto it, and while the estimate stalls
         no keyframe would extend the map (proxy seed 6: 6 m of corridor travelled, 0.07 m estimated)."""
         fe = self.cfg.front_end
-        if last_kf is not None and self.local_map.ready and self.scan_cov and self.scan_cov[-1] is None:
-            return False        # a degenerate match (``FrontEndConfig.degenerate_odometry``): its end points
-                                # disagree with the map, as a keyframe they would be the map the next scan meets
         odo_moved = (self._odo is not None and bool(self.kf_scan)
                      and moved_enough(self._odo[i], self._odo[self.kf_scan[-1]], fe))
         return (moved_enough(pose, last_kf, fe) or odo_moved) and (pts.shape[0] >= 10 or last_kf is None)

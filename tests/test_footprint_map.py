@@ -40,3 +40,17 @@ def test_a_lone_return_stays_a_point():
     out = footprint_points(mixed, np.pi / 180, fe)
     near = np.hypot(*(out - lone).T) < 0.5
     assert near.sum() == 1
+
+
+def test_three_returns_in_a_line_are_no_wall():
+    """A strip needs four neighbouring end points in a line (three collinear returns of furniture
+    are not a wall that goes on): three in a line between scattered returns stay points."""
+    fe = FrontEndConfig()
+    three = np.array([[3.0, 8.0], [3.0, 8.3], [3.0, 8.6]])          # 0.3 m apart: grazing, far
+    scatter = np.array([[1.0, -2.0], [8.0, 2.0], [-2.0, 6.0], [7.0, -1.0]])
+    pts = np.r_[scatter[:2], three, scatter[2:]]
+    out = footprint_points(pts, np.pi / 180, fe)
+    assert out.shape == pts.shape
+    wall = np.c_[np.full(4, 3.0), 8.0 + 0.3 * np.arange(4)]                  # four: strips drawn
+    pts4 = np.r_[scatter[:2], wall, scatter[2:]]
+    assert footprint_points(pts4, np.pi / 180, fe).shape[0] > pts4.shape[0]
