@@ -419,7 +419,7 @@ class OdometryNoise:
     inlier responsibilities weigh the least squares). ``calibrate`` removes it from the
     increments the front end predicts from and the graph's odometry factors hold: along a
     featureless corridor the odometry carries the step, and a 1-3 % scale error there is metres
-    of error along a loop, beyond the window the bound sizes (proxy seed 3: 0.56 -> 0.049 m).
+    of error along a loop, beyond the window the bound sizes (proxy seed 3: 0.56 -> 0.045 m).
     """
 
     def __init__(self, cfg: FrontEndConfig, fit_after: int = 50) -> None:
