@@ -606,7 +606,7 @@ class ClosureVerifier:
         self.pending: list[LoopClosure] = []
         self.moves_map = False      # a confirmed closure disagrees with the estimate: smooth now
         self.unproven: list[LoopClosure] = []    # this call's pairs without independent evidence (``trial``)
-        self.stats = {"gated_out": 0, "pending_dropped": 0, "confirmed_pairs": 0}
+        self.stats = {"gated_out": 0, "pending_dropped": 0, "confirmed_pairs": 0, "conflict_dropped": 0}
 
     def verify(self, found: list[LoopClosure], kf_pose: list[np.ndarray], bound: RelativeBound,
                segment_bound, closures: list[LoopClosure] = ()) -> list[LoopClosure]:
@@ -615,7 +615,7 @@ class ClosureVerifier:
         a pair consistent with an independent one of the last ``confirm_within`` keyframes is proven)."""
         c = self.cfg
         accepted: list[LoopClosure] = []
-        fresh = []
+        fresh, moved = [], []
         self.unproven = []
         self._expire(max((lc.j for lc in found), default=None))
         for lc in found:
@@ -634,11 +634,13 @@ class ClosureVerifier:
                 self.stats["confirmed_pairs"] += 1
                 self.moves_map = True
                 accepted.append(lc)
+                moved.append(lc)
                 if c.trial and not self._independent(lc, partner) and not self._proven(lc, closures, kf_pose, segment_bound):
                     self.unproven += [lc, partner]
                 if partner in self.pending:
                     self.pending.remove(partner)
                     accepted.append(partner)
+                    moved.append(partner)
             else:
                 self.pending.append(lc)
         seen, out = set(), []
@@ -646,7 +648,47 @@ class ClosureVerifier:
             if id(lc) not in seen:
                 seen.add(id(lc))
                 out.append(lc)
+        moving = [lc for lc in out if any(lc is m for m in moved)]
+        keep = self._largest_consistent(moving, kf_pose, segment_bound)
+        dropped = [lc for lc in moving if not any(lc is m for m in keep)]
+        if dropped:
+            self.stats["conflict_dropped"] += len(dropped)
+            out = [lc for lc in out if not any(lc is d for d in dropped)]
+            self.unproven = [lc for lc in self.unproven if not any(lc is d for d in dropped)]
         return out
+
+    def _largest_consistent(self, moving: list[LoopClosure], kf_pose, segment_bound) -> list[LoopClosure]:
+        """The closures of ``moving`` (those that would move the map) kept: the subset of greatest total
+        quality whose every pair passes the cycle test (maximum-weight clique of the consistency graph,
+        pairwise consistency maximisation, Mangelson et al. 2018). Two groups that each pair up but
+        contradict each other (proxy seed 4: 0-626/0-628 true, 4-626/4-628 an alias 2.4 m along the
+        corridor, found in one search) are not both accepted: the smoother then trusted the alias."""
+        n = len(moving)
+        if n < 3:
+            return moving
+        ok = np.eye(n, dtype=bool)
+        for a in range(n):
+            for b in range(a + 1, n):
+                ok[a, b] = ok[b, a] = self._consistent(moving[a], moving[b], kf_pose, segment_bound)
+        if ok.all():
+            return moving
+        w = np.array([lc.quality if np.isfinite(lc.quality) else 1.0 for lc in moving])
+        best: list[int] = []
+        best_w = -1.0
+
+        def grow(clique: list[int], rest: list[int]) -> None:     # Bron-Kerbosch without pivoting (n small)
+            nonlocal best, best_w
+            if not rest:
+                if w[clique].sum() > best_w:
+                    best, best_w = clique, float(w[clique].sum())
+                return
+            if w[clique].sum() + w[rest].sum() <= best_w:
+                return
+            v, rest = rest[0], rest[1:]
+            grow(clique + [v], [u for u in rest if ok[v, u]])
+            grow(clique, rest)
+        grow([], list(range(n)))
+        return [moving[a] for a in best]
 
     def _expire(self, newest: int | None) -> None:
         """Drop the pending closures older than ``confirm_within`` keyframes at keyframe ``newest``,

@@ -365,6 +365,25 @@ def test_wrong_closure_is_rejected_by_pairwise_consistency():
     assert not any(p.j in (70, 72) for p in v.pending)            # never confirmed: dropped
 
 
+def test_two_contradicting_consistent_pairs_keep_the_better_one():
+    """Two pairs found in one search, each consistent within itself, 2.4 m apart along a corridor (proxy
+    seed 4: the start corner and an alias one submap further): only the pair of greater total match
+    quality is accepted, whichever order they come in; the other is dropped, not left pending."""
+    from slam.loops2d import ClosureVerifier, LoopConfig
+    est, b, seg, closure = straight_line(drift=5.0, bound_xy=30.0, bound_th=0.1)
+    for q_true, q_alias in ((0.9, 0.85), (0.8, 0.95)):
+        def make(i, j, off, q):
+            lc = closure(i, j, off)
+            lc.quality = q
+            return lc
+        v = ClosureVerifier(LoopConfig())
+        assert v.verify([make(10, 70, 0.0, q_true), make(14, 70, 2.4, q_alias)], list(est), b, seg) == []
+        got = v.verify([make(10, 72, 0.0, q_true), make(14, 72, 2.4, q_alias)], list(est), b, seg)
+        want = [(10, 70), (10, 72)] if q_true > q_alias else [(14, 70), (14, 72)]
+        assert sorted((c.i, c.j) for c in got) == want
+        assert v.stats["conflict_dropped"] == 2 and v.pending == []
+
+
 def test_graduated_scales_start_from_the_largest_new_residual():
     """The fixed schedule below the residual (all of it at the end); with the gate, a residual
     beyond the first scale's gate prepends the convex stage (new closures as plain Gaussians)."""
