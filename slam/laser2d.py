@@ -11,8 +11,9 @@ One step per line of :meth:`LaserSLAM.run` (the model: kiss-icp's ``register_fra
         if keyframe:  node + BetweenFactorPose2 with that covariance (+ floor)
             loop search    older keyframes inside the k-sigma region of the relative pose's
                            propagated covariance; search window sized from it (slam.loops2d)
-            verify         chi-square gate + pairwise cycle consistency of closures (+ ``trial``: a
-                           correction no later independent closure confirms is retracted)
+            verify         chi-square gate + pairwise cycle consistency of closures, the largest
+                           consistent set of those that move the map (+ ``trial``: a correction no
+                           later independent closure confirms is retracted)
             smooth         gtsam LM (slam.optimize), every closure with the Gaussian-uniform
                            mixture of factors.noise, graduated (inlier scale 30 -> 1; a long loop's new
                            closures as plain Gaussians first, graduated_scales)
