@@ -89,6 +89,8 @@ class FrontEndConfig:
                                       # BENCHMARKS.md "Simulated ring corridors")
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # edge sigma floor (m, m, rad)
     odometry_factors: bool = True     # odometry increments in the graph, noise learned by EM
+    odometry_long_run: bool = True    # the odometry factor's variance = the residuals' long-run variance
+                                      # (``long_run_ratio``), not the per-step one, which holds the match's error too
     odometry_calibration: bool = True # odometry's systematic error (scale, heading drift per metre and per
                                       # radian turned) learned with its noise and removed from the
                                       # increments (``OdometryNoise.calibrate``)
@@ -433,6 +435,7 @@ class OdometryNoise:
         self.bias = np.zeros((3, 2))             # systematic error: r = bias @ (metres, radians turned)
         self.model: GaussianUniform | None = None     # the factor's noise (tempered)
         self.fitted: GaussianUniform | None = None    # the EM fit itself
+        self.long_run = np.ones(3)               # long-run / per-step variance of the residuals (``long_run_ratio``)
         self._fitted_at = 0
 
     def add(self, odo_rel: np.ndarray, match_rel: np.ndarray, match_cov: np.ndarray | None) -> None:
@@ -474,11 +477,17 @@ class OdometryNoise:
             if weak.any():
                 self.bias[weak] = 0.0
                 fit = fit.fit(r_all[keep] - a_all[keep] @ self.bias.T)
-        # odometry errors are correlated from step to step like neighbouring beams: the same
-        # tempering alpha as the scan likelihood (information x alpha, sigma / sqrt(alpha))
+        # the residual is odometry error minus match error; over consecutive steps the match's part
+        # telescopes (each match is against the map), the odometry's adds up: the long-run variance of
+        # the residual series is the odometry's own (Newey-West), ``long_run`` = its ratio to the
+        # per-step variance. Then the same tempering alpha as the scan likelihood (information x alpha)
         a = c.alpha
         self.fitted = fit
-        self.model = GaussianUniform(fit.sigma / np.sqrt(a), fit.w_inlier, u * a ** 1.5, dim=3)
+        if c.odometry_long_run:
+            d = r_all - a_all @ self.bias.T
+            self.long_run = long_run_ratio(np.where(fit.responsibilities(d)[0][:, None] > 0.5, d, 0.0))
+        sigma = fit.sigma * np.sqrt(self.long_run)
+        self.model = GaussianUniform(sigma / np.sqrt(a), fit.w_inlier, u * a ** 1.5 * float(np.prod(fit.sigma / sigma)), dim=3)
         self._fitted_at = n
         return True
 
@@ -497,3 +506,19 @@ def _systematic_terms(odo_rel: np.ndarray) -> np.ndarray:
     heading change (rad) of each increment (a wheel-radius error scales the first, a wheel-base
     error the second)."""
     return np.c_[np.hypot(odo_rel[:, 0], odo_rel[:, 1]), wrap_angle(odo_rel[:, 2])]
+
+
+def long_run_ratio(x: np.ndarray) -> np.ndarray:
+    """Per column, the long-run variance of the series ``x`` (n, d) over its variance: gamma_0 + 2 sum_l
+    (1 - l / (L + 1)) gamma_l, Bartlett weights, L = floor(4 (n / 100)^(2/9)) (Newey & West 1994), / gamma_0.
+    Below 1 when consecutive values are negatively correlated (a match error that telescopes from step
+    to step), above 1 when positively (slip or drift lasting several steps). Clipped to [0.05, 20]."""
+    x = np.asarray(x, dtype=float)
+    x = x - x.mean(axis=0)
+    n = x.shape[0]
+    L = int(4 * (n / 100.0) ** (2.0 / 9.0))
+    g0 = (x * x).mean(axis=0)
+    lrv = g0.copy()
+    for lag in range(1, min(L, n - 1) + 1):
+        lrv += 2 * (1 - lag / (L + 1)) * (x[lag:] * x[:-lag]).sum(axis=0) / n
+    return np.clip(lrv / np.maximum(g0, 1e-300), 0.05, 20.0)
