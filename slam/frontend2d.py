@@ -411,9 +411,12 @@ class OdometryNoise:
     below the median of all matches so far: a corridor match says nothing about the odometry
     along the corridor). Model: ``factors.noise.GaussianUniform`` with one sigma per tangent
     axis, fitted by EM; the uniform part (slip, bumps) has the density of a residual spread over
-    the recovery search window. The factor's noise is that fit tempered by the scan model's
-    ``alpha`` (errors of consecutive steps are correlated, as neighbouring beams are):
-    sigma / sqrt(alpha). Refitted whenever the number of residuals doubles.
+    the recovery search window. The residual holds the match's error as well as the odometry's; the
+    match's part telescopes over consecutive steps (each match is against the map), the odometry's adds
+    up, so the factor's variance is the residual series' long-run variance (``long_run_ratio`` x the
+    fit's, ``odometry_long_run``; FR079's per-step fit is 1.6x the long-run sigma along x, 3x in heading).
+    Then tempered by the scan model's ``alpha``, as the match edges are: sigma / sqrt(alpha). Refitted
+    whenever the number of residuals doubles.
 
     Systematic error (``FrontEndConfig.odometry_calibration``): the residual's mean is a linear
     function of the increment, r = B (metres, radians turned) (a wheel-radius and a wheel-base

@@ -510,8 +510,38 @@ def test_odometry_noise_is_learned_by_em():
         on.add(odo, match, cov)
     assert on.fit_if_due()
     np.testing.assert_allclose(on.fitted.sigma, sig, rtol=0.15)
-    np.testing.assert_allclose(on.model.sigma, on.fitted.sigma / np.sqrt(fe.alpha))
+    np.testing.assert_allclose(on.long_run, 1.0, atol=0.25)       # independent steps: no correction
+    np.testing.assert_allclose(on.model.sigma, on.fitted.sigma * np.sqrt(on.long_run) / np.sqrt(fe.alpha))
     assert not on.fit_if_due()                                     # refits only when doubled
+
+
+def test_long_run_variance_keeps_the_odometry_and_drops_the_telescoping_match_error():
+    """Residual of step k = odometry error o_k (independent, 5 mm) - (m_k - m_{k-1}), the match errors
+    (10 mm) against one map telescoping from step to step: the per-step fit sees sqrt(s^2 + 2 m^2) = 15 mm,
+    the factor's (untempered) sigma is the long-run one, near the odometry's 5 mm (Newey-West's
+    Bartlett weights leave m^2 / 4 of the match in it at 8 lags: 7 mm). ``long_run_ratio``: ~1 for
+    white noise, above 1 for errors that last (AR(1), 0.8), near 0 for a purely telescoping series."""
+    from slam.frontend2d import FrontEndConfig, OdometryNoise, long_run_ratio
+    rng = np.random.default_rng(5)
+    fe = FrontEndConfig()
+    on = OdometryNoise(fe, fit_after=2000)
+    s, m = np.array([0.005, 0.005, 0.002]), np.array([0.01, 0.01, 0.004])
+    e = rng.normal(0, m, (2001, 3))
+    r = rng.normal(0, s, (2000, 3)) - np.diff(e, axis=0)
+    odo = np.array([0.25, 0.0, 0.0])
+    for k in range(2000):
+        on.add(odo, compose(odo, r[k])[0], np.eye(3) * 1e-4)
+    assert on.fit_if_due()
+    np.testing.assert_allclose(on.fitted.sigma, np.sqrt(s ** 2 + 2 * m ** 2), rtol=0.1)
+    own = on.model.sigma * np.sqrt(fe.alpha)
+    assert np.all(own > 0.9 * s) and np.all(own < 1.6 * s), own
+    white = rng.normal(size=(4000, 1))
+    ar = np.zeros((4000, 1))
+    for k in range(1, 4000):
+        ar[k] = 0.8 * ar[k - 1] + white[k]
+    assert long_run_ratio(white)[0] == pytest.approx(1.0, abs=0.15)
+    assert long_run_ratio(ar)[0] > 3.0
+    assert long_run_ratio(np.diff(white, axis=0))[0] < 0.15        # pure telescoping: the kernel's 1 / (L + 1)
 
 
 def test_odometry_calibration_learns_the_systematic_error():
