@@ -414,7 +414,8 @@ class OdometryNoise:
     the recovery search window. The residual holds the match's error as well as the odometry's; the
     match's part telescopes over consecutive steps (each match is against the map), the odometry's adds
     up, so the factor's variance is the residual series' long-run variance (``long_run_ratio`` x the
-    fit's, ``odometry_long_run``; FR079's per-step fit is 1.6x the long-run sigma along x, 3x in heading).
+    fit's, ``odometry_long_run``; front end alone, FR079: 0.59, 0.77, 0.60 (x, y, heading); Intel
+    0.67, 1.42 (sideways slip lasting several steps), 0.75).
     Then tempered by the scan model's ``alpha``, as the match edges are: sigma / sqrt(alpha). Refitted
     whenever the number of residuals doubles.
 
