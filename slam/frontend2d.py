@@ -89,8 +89,11 @@ class FrontEndConfig:
                                       # BENCHMARKS.md "Simulated ring corridors")
     floor: tuple[float, float, float] = (0.01, 0.01, 0.005)   # edge sigma floor (m, m, rad)
     odometry_factors: bool = True     # odometry increments in the graph, noise learned by EM
-    odometry_long_run: bool = True    # the odometry factor's variance = the residuals' long-run variance
+    odometry_long_run: bool = False   # the odometry factor's variance = the residuals' long-run variance
                                       # (``long_run_ratio``), not the per-step one, which holds the match's error too
+                                      # (on: Intel 0.0249 -> 0.0195 m, score 0.048 -> 0.030, FR079 0.0347 -> 0.0343 m,
+                                      # score 0.054 -> 0.046, MIT CSAIL / FR101 equal, but fr-clinic 0.150 -> 0.194 and
+                                      # 2 of the proxy's 8 seeds with false closures again (0 off); BENCHMARKS.md)
     odometry_calibration: bool = True # odometry's systematic error (scale, heading drift per metre and per
                                       # radian turned) learned with its noise and removed from the
                                       # increments (``OdometryNoise.calibrate``)

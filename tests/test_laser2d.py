@@ -510,7 +510,7 @@ def test_odometry_noise_is_learned_by_em():
         on.add(odo, match, cov)
     assert on.fit_if_due()
     np.testing.assert_allclose(on.fitted.sigma, sig, rtol=0.15)
-    np.testing.assert_allclose(on.long_run, 1.0, atol=0.25)       # independent steps: no correction
+    assert np.all(on.long_run == 1.0)                              # ``odometry_long_run`` off by default
     np.testing.assert_allclose(on.model.sigma, on.fitted.sigma * np.sqrt(on.long_run) / np.sqrt(fe.alpha))
     assert not on.fit_if_due()                                     # refits only when doubled
 
@@ -523,7 +523,7 @@ def test_long_run_variance_keeps_the_odometry_and_drops_the_telescoping_match_er
     white noise, above 1 for errors that last (AR(1), 0.8), near 0 for a purely telescoping series."""
     from slam.frontend2d import FrontEndConfig, OdometryNoise, long_run_ratio
     rng = np.random.default_rng(5)
-    fe = FrontEndConfig()
+    fe = FrontEndConfig(odometry_long_run=True)
     on = OdometryNoise(fe, fit_after=2000)
     s, m = np.array([0.005, 0.005, 0.002]), np.array([0.01, 0.01, 0.004])
     e = rng.normal(0, m, (2001, 3))
