@@ -92,7 +92,7 @@ class FrontEndConfig:
     odometry_long_run: bool = False   # the odometry factor's variance = the residuals' long-run variance
                                       # (``long_run_ratio``), not the per-step one, which holds the match's error too
                                       # (on: Intel 0.0249 -> 0.0195 m, score 0.048 -> 0.030, FR079 0.0347 -> 0.0343 m,
-                                      # score 0.054 -> 0.046, MIT CSAIL / FR101 equal, but fr-clinic 0.150 -> 0.194 and
+                                      # score 0.054 -> 0.046, MIT CSAIL / FR101 equal, but fr-clinic median of 3 draws 0.153 -> 0.191 and
                                       # 2 of the proxy's 8 seeds with false closures again (0 off); BENCHMARKS.md)
     odometry_calibration: bool = True # odometry's systematic error (scale, heading drift per metre and per
                                       # radian turned) learned with its noise and removed from the
