@@ -648,13 +648,14 @@ class ClosureVerifier:
             if id(lc) not in seen:
                 seen.add(id(lc))
                 out.append(lc)
-        moving = [lc for lc in out if any(lc is m for m in moved)]
-        keep = self._largest_consistent(moving, kf_pose, segment_bound)
-        dropped = [lc for lc in moving if not any(lc is m for m in keep)]
+        moved_ids = {id(m) for m in moved}
+        moving = [lc for lc in out if id(lc) in moved_ids]
+        keep = {id(lc) for lc in self._largest_consistent(moving, kf_pose, segment_bound)}
+        dropped = {id(lc) for lc in moving} - keep
         if dropped:
             self.stats["conflict_dropped"] += len(dropped)
-            out = [lc for lc in out if not any(lc is d for d in dropped)]
-            self.unproven = [lc for lc in self.unproven if not any(lc is d for d in dropped)]
+            out = [lc for lc in out if id(lc) not in dropped]
+            self.unproven = [lc for lc in self.unproven if id(lc) not in dropped]
         return out
 
     def _largest_consistent(self, moving: list[LoopClosure], kf_pose, segment_bound) -> list[LoopClosure]:
